@@ -1,0 +1,12 @@
+"""deepim-warp: DeepIM 6D object pose refinement with a warp-lang rasterizer (no OpenGL, no EGL).
+
+Conventions (shared by every module): metres and radians; ``T_co`` object-to-camera ``(..., 4, 4)``;
+OpenCV camera (x right, y down, z forward); pixel centres at integer coordinates; quaternions (w, x, y, z);
+images ``(B, 3, H, W)`` in [0, 1], masks and depth ``(B, 1, H, W)``, depth 0 where empty.
+"""
+
+from deepim_warp.checks import ShapeError
+
+__version__ = "0.1.0"
+
+__all__ = ["ShapeError", "__version__"]

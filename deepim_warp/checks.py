@@ -1,0 +1,134 @@
+"""Input checks at the public boundary.
+
+Every public function checks its tensor arguments with these helpers, so that a bad input fails with an
+error that names the argument, what was expected and what came. They raise (never ``assert``), so the
+checks survive ``python -O``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+__all__ = [
+    "ShapeError",
+    "check_shape",
+    "check_finite",
+    "check_float",
+    "check_same_device",
+    "check_intrinsics",
+    "check_rotation",
+]
+
+
+class ShapeError(ValueError):
+    """A tensor argument has the wrong shape (number of dimensions or size of one)."""
+
+
+def check_shape(x: torch.Tensor, spec: Sequence[str | int], name: str) -> dict[str, int]:
+    """Check ``x`` against a shape spec and return the sizes bound to the named dimensions.
+
+    ``spec`` holds one entry per dimension: an int (that exact size), a digit string (``"4"``), a name
+    (``"B"``; every occurrence of one name must have the same size) or ``"*"`` (any size). A leading
+    ``"..."`` allows any number of leading dimensions. Example: ``check_shape(T_co, ("B", 4, 4), "T_co")``.
+
+    Raises:
+        TypeError: ``x`` is not a tensor.
+        ShapeError: the shape does not match; the message names ``name``, the spec and the shape.
+    """
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor of shape {_fmt(spec)}, got {type(x).__name__}")
+    spec = list(spec)
+    shape = tuple(x.shape)
+    if spec and spec[0] == "...":
+        spec = spec[1:]
+        if len(shape) < len(spec):
+            raise ShapeError(f"{name}: expected shape (..., {_fmt(spec)[1:-1]}), got {shape}")
+        shape = shape[len(shape) - len(spec):]
+    elif len(shape) != len(spec):
+        raise ShapeError(f"{name}: expected shape {_fmt(spec)}, got {tuple(x.shape)}")
+    bound: dict[str, int] = {}
+    for want, got in zip(spec, shape):
+        if want == "*":
+            continue
+        if isinstance(want, int) or (isinstance(want, str) and want.isdigit()):
+            if int(want) != got:
+                raise ShapeError(f"{name}: expected shape {_fmt(spec)}, got {tuple(x.shape)}")
+            continue
+        if want in bound and bound[want] != got:
+            raise ShapeError(
+                f"{name}: expected shape {_fmt(spec)} with one size for {want!r}, got {tuple(x.shape)}"
+            )
+        bound[want] = got
+    return bound
+
+
+def check_float(x: torch.Tensor, name: str) -> None:
+    """Raise ``TypeError`` unless ``x`` is a floating-point tensor (float16/bfloat16/float32/float64)."""
+    if not isinstance(x, torch.Tensor) or not x.is_floating_point():
+        got = x.dtype if isinstance(x, torch.Tensor) else type(x).__name__
+        raise TypeError(f"{name}: expected a floating-point tensor, got {got}")
+
+
+def check_finite(x: torch.Tensor, name: str) -> None:
+    """Raise ``ValueError`` if ``x`` holds NaN or infinity, naming how many entries and the first one."""
+    bad = ~torch.isfinite(x)
+    if bool(bad.any()):
+        first = tuple(int(i) for i in bad.nonzero()[0])
+        raise ValueError(
+            f"{name}: expected finite values, got {int(bad.sum())} non-finite entries "
+            f"(first at index {first}: {x[first].item()})"
+        )
+
+
+def check_same_device(tensors: dict[str, torch.Tensor], device: torch.device | None = None) -> torch.device:
+    """Check that all tensors live on one device (``device`` if given) and return it."""
+    items = [(n, t) for n, t in tensors.items() if t is not None]
+    if device is None:
+        device = items[0][1].device
+    for n, t in items:
+        if t.device != torch.device(device):
+            listing = ", ".join(f"{k} on {v.device}" for k, v in items)
+            raise ValueError(f"{n}: expected a tensor on {device}, got one on {t.device} ({listing})")
+    return torch.device(device)
+
+
+def check_intrinsics(K: torch.Tensor, name: str = "K") -> None:
+    """Check a pinhole intrinsics tensor ``(..., 3, 3)``: finite, positive focal lengths, last row 0 0 1."""
+    check_shape(K, ("...", 3, 3), name)
+    check_float(K, name)
+    check_finite(K, name)
+    fx, fy = K[..., 0, 0], K[..., 1, 1]
+    if bool((fx <= 0).any()) or bool((fy <= 0).any()):
+        raise ValueError(
+            f"{name}: expected positive focal lengths K[..., 0, 0] and K[..., 1, 1], "
+            f"got fx min {fx.min().item():.6g}, fy min {fy.min().item():.6g}"
+        )
+    last = K[..., 2, :]
+    want = torch.tensor([0.0, 0.0, 1.0], dtype=K.dtype, device=K.device)
+    if not bool(torch.allclose(last, want.expand_as(last), atol=1e-6)):
+        raise ValueError(f"{name}: expected the last row to be (0, 0, 1), got {last.reshape(-1, 3)[0].tolist()}")
+
+
+def check_rotation(R: torch.Tensor, name: str, atol: float | None = None) -> None:
+    """Check that ``R (..., 3, 3)`` holds proper rotations: R R^T = I and det R = +1 within ``atol``.
+
+    The default tolerance is 1e-4 for float32 and 1e-8 for float64.
+    """
+    check_shape(R, ("...", 3, 3), name)
+    if atol is None:
+        atol = 1e-8 if R.dtype == torch.float64 else 1e-4
+    eye = torch.eye(3, dtype=R.dtype, device=R.device)
+    ortho = (R @ R.transpose(-1, -2) - eye).abs().amax(dim=(-1, -2))
+    det = torch.linalg.det(R)
+    worst = ortho.max().item() if ortho.numel() else 0.0
+    if worst > atol or bool(((det - 1).abs() > atol * 10).any()):
+        raise ValueError(
+            f"{name}: expected rotation matrices (R R^T = I, det R = 1), got max |R R^T - I| = {worst:.3g}, "
+            f"det in [{det.min().item():.6g}, {det.max().item():.6g}]"
+        )
+
+
+def _fmt(spec: Sequence[str | int]) -> str:
+    return "(" + ", ".join(str(s) for s in spec) + ")"

@@ -1,0 +1,1 @@
+"""warp kernels (no torch here)."""

@@ -1,0 +1,40 @@
+"""Shared fixtures: the device under test (CPU always, CUDA where present) and seeded generators."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+_DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+def pytest_collection_modifyitems(config, items):
+    """Deselect tests marked ``slow`` unless DEEPIM_SLOW=1 (the default run stays lean but real)."""
+    if os.environ.get("DEEPIM_SLOW") == "1":
+        return
+    skip = pytest.mark.skip(reason="slow test: set DEEPIM_SLOW=1 to run it")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)
+
+
+@pytest.fixture(params=_DEVICES)
+def device(request) -> torch.device:
+    """Each test that takes ``device`` runs on CPU and, when a GPU is present, on CUDA."""
+    return torch.device(request.param)
+
+
+@pytest.fixture
+def cuda_device() -> torch.device:
+    """A CUDA device, or the test is skipped."""
+    if not torch.cuda.is_available():
+        pytest.skip("needs a CUDA device")
+    return torch.device("cuda")
+
+
+@pytest.fixture
+def gen() -> torch.Generator:
+    """A seeded CPU generator: tests draw their random inputs from it so failures reproduce."""
+    return torch.Generator().manual_seed(1234)

@@ -1,0 +1,1 @@
+"""Training: scene synthesis and the unrolled loop."""
