@@ -1,0 +1,370 @@
+"""Object meshes: loading (through trimesh), appearance, model points, and packed device copies.
+
+A :class:`Mesh` holds everything the renderer, the losses and the metrics need of one object, in metres:
+vertices, faces, per-vertex normals, appearance (vertex colours, a UV texture, or a uniform colour), the
+diameter (largest distance between two model points), ``n_points`` surface points sampled with a fixed
+seed (the point matching loss uses 3000) and the extents. Device copies are made once per device and
+cached; :class:`MeshSet` packs several meshes into padded buffers for one rendering launch.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+import trimesh
+
+__all__ = ["Mesh", "MeshSet", "load_mesh", "make_box", "make_sphere", "MILLIMETRE_DIAMETER_M"]
+
+MILLIMETRE_DIAMETER_M = 5.0
+"""A hand-held object's diameter is under this many metres; a larger one suggests millimetres."""
+
+_uid = itertools.count()
+
+
+@dataclass(eq=False)
+class Mesh:
+    """One object model, in metres (object frame), ready to render.
+
+    Attributes:
+        vertices: (V, 3) float32, metres, object frame.
+        faces: (F, 3) int64 vertex indices, counter-clockwise seen from outside.
+        normals: (V, 3) float32 unit vertex normals (object frame).
+        vertex_colors: (V, 3) float32 in [0, 1], or None.
+        uvs: (V, 2) float32 texture coordinates (u right, v up, as OBJ/GLB store them), or None.
+        texture: (3, Ht, Wt) float32 in [0, 1] (row 0 is the top of the image), or None.
+        color: (3,) float32 uniform albedo used when there are neither vertex colours nor a texture.
+        points: (n, 3) float32 surface points sampled with a fixed seed (model points for losses/metrics).
+        diameter: largest distance between two vertices, metres.
+        extents: (3,) float32 size of the axis-aligned bounding box, metres.
+        name: a label (file stem by default).
+    """
+
+    vertices: torch.Tensor
+    faces: torch.Tensor
+    normals: torch.Tensor
+    vertex_colors: torch.Tensor | None
+    uvs: torch.Tensor | None
+    texture: torch.Tensor | None
+    color: torch.Tensor
+    points: torch.Tensor
+    diameter: float
+    extents: torch.Tensor
+    name: str = "mesh"
+    uid: int = field(default_factory=lambda: next(_uid), repr=False)
+    _device_cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def num_vertices(self) -> int:
+        """Number of vertices V."""
+        return int(self.vertices.shape[0])
+
+    @property
+    def num_faces(self) -> int:
+        """Number of triangles F."""
+        return int(self.faces.shape[0])
+
+    @property
+    def appearance(self) -> Literal["texture", "vertex", "uniform"]:
+        """Where the albedo comes from: a UV texture, vertex colours, or the uniform colour."""
+        if self.texture is not None:
+            return "texture"
+        if self.vertex_colors is not None:
+            return "vertex"
+        return "uniform"
+
+    def to(self, device: torch.device | str) -> dict[str, torch.Tensor | None]:
+        """This mesh's tensors on ``device``: uploaded once per device, re-uploaded only if replaced."""
+        key = str(torch.device(device))
+        cache = self._device_cache.setdefault(key, {})
+        out = {}
+        for n in ("vertices", "faces", "normals", "vertex_colors", "uvs", "texture", "color", "points"):
+            src = getattr(self, n)
+            if n not in cache or cache[n][0] is not src:
+                cache[n] = (src, src.to(device) if src is not None else None)
+            out[n] = cache[n][1]
+        return out
+
+
+def load_mesh(
+    source: str | os.PathLike | trimesh.Trimesh | trimesh.Scene,
+    units: Literal["auto", "m", "mm", "cm"] = "auto",
+    n_points: int = 3000,
+    color: Sequence[float] = (0.7, 0.7, 0.7),
+    name: str | None = None,
+    seed: int = 0,
+) -> Mesh:
+    """Load a mesh file (anything trimesh reads: PLY, OBJ+MTL, GLB/GLTF, STL, ...) or a trimesh object.
+
+    Args:
+        source: a path, or a ``trimesh.Trimesh`` / ``trimesh.Scene`` (a scene's geometries are merged).
+        units: the unit the file's coordinates are in. ``"auto"`` keeps them as metres and raises if the
+            mesh looks like millimetres (diameter over 5 m): nothing is ever rescaled silently; pass
+            ``units="mm"`` to convert (BOP models are in mm) or ``units="m"`` to keep a large object.
+        n_points: how many surface points to sample (uniform by area, fixed ``seed``) for losses/metrics.
+        color: uniform albedo in [0, 1] for meshes without vertex colours or texture.
+        name: a label; defaults to the file stem.
+        seed: seed of the surface sampling.
+
+    Returns:
+        A :class:`Mesh` in metres. Textures referenced by an MTL in another folder are resolved by trimesh
+        relative to the MTL file.
+
+    Raises:
+        FileNotFoundError: the path does not exist. ValueError: empty mesh, non-finite vertices, faces out of
+        range, a millimetre-looking mesh with ``units="auto"``, or a bad ``units``/``n_points``/``color``.
+    """
+    scales = {"m": 1.0, "mm": 1e-3, "cm": 1e-2, "auto": 1.0}
+    if units not in scales:
+        raise ValueError(f"units: expected one of {sorted(scales)}, got {units!r}")
+    if not isinstance(n_points, int) or n_points < 1:
+        raise ValueError(f"n_points: expected a positive int, got {n_points!r}")
+    color_t = torch.as_tensor(color, dtype=torch.float32)
+    if color_t.shape != (3,) or bool(((color_t < 0) | (color_t > 1)).any()):
+        raise ValueError(f"color: expected 3 values in [0, 1], got {list(color)}")
+
+    if isinstance(source, (trimesh.Trimesh, trimesh.Scene)):
+        tm = source
+        label = name or getattr(source, "metadata", {}).get("name") or "mesh"
+    else:
+        path = os.fspath(source)
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"source: no such mesh file: {path}")
+        tm = trimesh.load(path, process=False)
+        label = name or os.path.splitext(os.path.basename(path))[0]
+    if isinstance(tm, trimesh.Scene):
+        geoms = [g for g in tm.dump() if isinstance(g, trimesh.Trimesh)] if tm.geometry else []
+        if not geoms:
+            raise ValueError(f"source: the scene {label!r} holds no triangle mesh")
+        tm = geoms[0] if len(geoms) == 1 else trimesh.util.concatenate(geoms)
+    if not isinstance(tm, trimesh.Trimesh):
+        raise ValueError(f"source: expected a triangle mesh, trimesh loaded a {type(tm).__name__}")
+    return mesh_from_trimesh(tm, units=units, n_points=n_points, color=color_t, name=label, seed=seed,
+                             _scale=scales[units])
+
+
+def mesh_from_trimesh(
+    tm: trimesh.Trimesh,
+    units: str,
+    n_points: int,
+    color: torch.Tensor,
+    name: str,
+    seed: int,
+    _scale: float,
+) -> Mesh:
+    """Build a :class:`Mesh` from a loaded ``trimesh.Trimesh`` (see :func:`load_mesh`)."""
+    vertices = np.asarray(tm.vertices, dtype=np.float64) * _scale
+    faces = np.asarray(tm.faces, dtype=np.int64)
+    if len(vertices) == 0 or len(faces) == 0:
+        raise ValueError(f"source: mesh {name!r} is empty ({len(vertices)} vertices, {len(faces)} faces)")
+    if not np.isfinite(vertices).all():
+        raise ValueError(f"source: mesh {name!r} has {int((~np.isfinite(vertices)).sum())} non-finite coordinates")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise ValueError(f"source: mesh {name!r} has face indices outside [0, {len(vertices)})")
+
+    diameter = _diameter(vertices)
+    if units == "auto" and diameter > MILLIMETRE_DIAMETER_M:
+        raise ValueError(
+            f"source: mesh {name!r} has a diameter of {diameter:.4g} (in file units), which as metres is "
+            f"larger than a hand-held object ({MILLIMETRE_DIAMETER_M} m): it looks like millimetres. "
+            f"Pass units='mm' to convert it, or units='m' if it really is that large."
+        )
+
+    vertex_colors = uvs = texture = None
+    visual = tm.visual
+    if isinstance(visual, trimesh.visual.TextureVisuals) and visual.uv is not None and len(visual.uv) == len(vertices):
+        image = _material_image(visual.material)
+        if image is not None:
+            uvs = torch.as_tensor(np.asarray(visual.uv, dtype=np.float32))
+            texture = image
+        else:
+            base = _material_color(visual.material)
+            if base is not None:
+                color = base
+    elif isinstance(visual, trimesh.visual.ColorVisuals) and visual.kind in ("vertex", "face"):
+        vc = np.asarray(visual.vertex_colors, dtype=np.float32)[:, :3] / 255.0
+        vertex_colors = torch.as_tensor(vc)
+
+    normals = _vertex_normals(vertices, faces)
+    rng = np.random.default_rng(seed)
+    points = _sample_surface(vertices, faces, n_points, rng)
+    return Mesh(
+        vertices=torch.as_tensor(vertices, dtype=torch.float32),
+        faces=torch.as_tensor(faces),
+        normals=torch.as_tensor(normals, dtype=torch.float32),
+        vertex_colors=vertex_colors,
+        uvs=uvs,
+        texture=texture,
+        color=color,
+        points=torch.as_tensor(points, dtype=torch.float32),
+        diameter=float(diameter),
+        extents=torch.as_tensor(vertices.max(0) - vertices.min(0), dtype=torch.float32),
+        name=name,
+    )
+
+
+def make_box(extents: Sequence[float] = (0.1, 0.1, 0.1), color=(0.7, 0.7, 0.7), n_points: int = 3000) -> Mesh:
+    """A closed box of 12 triangles centred at the origin, ``extents`` (x, y, z) in metres."""
+    tm = trimesh.creation.box(extents=list(extents))
+    return mesh_from_trimesh(tm, "m", n_points, torch.as_tensor(color, dtype=torch.float32), "box", 0, 1.0)
+
+
+def make_sphere(radius: float = 0.05, subdivisions: int = 3, color=(0.7, 0.7, 0.7), n_points: int = 3000) -> Mesh:
+    """An icosphere centred at the origin (20 * 4**subdivisions triangles), ``radius`` in metres."""
+    tm = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    return mesh_from_trimesh(tm, "m", n_points, torch.as_tensor(color, dtype=torch.float32), "sphere", 0, 1.0)
+
+
+def _diameter(vertices: np.ndarray) -> float:
+    """Largest distance between two vertices: exact, over the convex hull's vertices."""
+    pts = vertices
+    if len(pts) > 64:
+        from scipy.spatial import ConvexHull, QhullError
+
+        try:
+            pts = pts[ConvexHull(pts).vertices]
+        except (QhullError, ValueError):  # flat or degenerate point sets have no 3-D hull: use all points
+            pass
+    best = 0.0
+    t = torch.as_tensor(pts)
+    for i in range(0, len(t), 2048):
+        best = max(best, float(torch.cdist(t[i:i + 2048], t).max()))
+    return best
+
+
+def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals (unit; zero-area neighbourhoods get +z)."""
+    v = vertices[faces]
+    fn = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    n = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(n, faces[:, k], fn)
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    out = np.where(norm > 0, n / np.maximum(norm, 1e-30), np.array([0.0, 0.0, 1.0]))
+    return out
+
+
+def _sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` points uniform by area on the surface (vertices when the surface has no area)."""
+    v = vertices[faces]
+    area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+    if area.sum() <= 0:
+        return vertices[rng.integers(0, len(vertices), n)]
+    idx = rng.choice(len(faces), size=n, p=area / area.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    w = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
+    return (v[idx] * w[:, :, None]).sum(1)
+
+
+def _material_image(material) -> torch.Tensor | None:
+    """(3, H, W) float texture of a trimesh material (simple or PBR base colour), or None."""
+    image = getattr(material, "image", None)
+    if image is None:
+        image = getattr(material, "baseColorTexture", None)
+    if image is None:
+        return None
+    arr = np.asarray(image.convert("RGB"), dtype=np.float32) / 255.0
+    return torch.as_tensor(arr).permute(2, 0, 1).contiguous()
+
+
+def _material_color(material) -> torch.Tensor | None:
+    """Uniform diffuse/base colour of a material without a texture image, or None."""
+    c = getattr(material, "diffuse", None)
+    if c is None:
+        c = getattr(material, "baseColorFactor", None)
+    if c is None:
+        return None
+    c = np.asarray(c, dtype=np.float32)[:3]
+    if c.max() > 1.0:
+        c = c / 255.0
+    return torch.as_tensor(c)
+
+
+class MeshSet:
+    """Several meshes packed for one rendering launch.
+
+    Faces are packed once per device into ``faces (M, Fmax, 3) int32`` (padding: face 0) with
+    ``face_count (M,) int32`` (:meth:`face_buffers`). Per-vertex tensors are padded to ``(M, Vmax, C)`` on
+    each call by :meth:`padded` from the meshes' cached device copies, so gradients reach a mesh's own
+    ``vertices``, ``vertex_colors``, ``color`` or ``texture`` tensors when they require grad.
+    """
+
+    def __init__(self, meshes: Sequence[Mesh]):
+        if len(meshes) == 0:
+            raise ValueError("meshes: expected at least one Mesh, got an empty sequence")
+        for i, m in enumerate(meshes):
+            if not isinstance(m, Mesh):
+                raise TypeError(f"meshes[{i}]: expected a deepim_warp.Mesh (see load_mesh), got {type(m).__name__}")
+        self.meshes = list(meshes)
+        self.max_vertices = max(m.num_vertices for m in meshes)
+        self.max_faces = max(m.num_faces for m in meshes)
+        self._faces: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def __len__(self) -> int:
+        return len(self.meshes)
+
+    def face_buffers(self, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        """``faces (M, Fmax, 3) int32`` and ``face_count (M,) int32`` on ``device`` (built once per device)."""
+        key = str(torch.device(device))
+        if key not in self._faces:
+            faces = torch.zeros(len(self.meshes), self.max_faces, 3, dtype=torch.int32)
+            for i, m in enumerate(self.meshes):
+                faces[i, : m.num_faces] = m.faces.to(torch.int32)
+            count = torch.tensor([m.num_faces for m in self.meshes], dtype=torch.int32)
+            self._faces[key] = (faces.to(device), count.to(device))
+        return self._faces[key]
+
+    def padded(self, name: Literal["vertices", "normals", "albedo", "uvs"], device, dtype) -> torch.Tensor:
+        """(M, Vmax, C) per-vertex tensor ``name`` of every mesh, zero-padded, on ``device`` in ``dtype``.
+
+        ``albedo`` is the vertex colours, the uniform colour repeated, or white for textured meshes.
+        ``uvs`` is zero for meshes without a texture.
+        """
+        rows = []
+        for m in self.meshes:
+            d = m.to(device)
+            if name == "albedo":
+                if d["vertex_colors"] is not None:
+                    t = d["vertex_colors"]
+                elif d["texture"] is not None:
+                    t = torch.ones(m.num_vertices, 3, device=device)
+                else:
+                    t = d["color"].expand(m.num_vertices, 3)
+            elif name == "uvs":
+                t = d["uvs"] if d["uvs"] is not None else torch.zeros(m.num_vertices, 2, device=device)
+            else:
+                t = d[name]
+            rows.append(torch.nn.functional.pad(t.to(dtype), (0, 0, 0, self.max_vertices - m.num_vertices)))
+        return torch.stack(rows)
+
+    def textures(self, device) -> list[torch.Tensor | None]:
+        """Each mesh's (3, Ht, Wt) texture on ``device``, or None."""
+        return [m.to(device)["texture"] for m in self.meshes]
+
+
+_SET_CACHE: OrderedDict[tuple[int, ...], MeshSet] = OrderedDict()
+
+
+def as_mesh_set(meshes: Mesh | Sequence[Mesh] | MeshSet) -> MeshSet:
+    """A :class:`MeshSet` for ``meshes``; sets for the same meshes are reused (small LRU cache)."""
+    if isinstance(meshes, MeshSet):
+        return meshes
+    if isinstance(meshes, Mesh):
+        meshes = [meshes]
+    if not isinstance(meshes, Sequence):
+        raise TypeError(f"meshes: expected a Mesh, a sequence of Mesh or a MeshSet, got {type(meshes).__name__}")
+    key = tuple(m.uid if isinstance(m, Mesh) else -1 for m in meshes)
+    if -1 in key or key not in _SET_CACHE:
+        ms = MeshSet(meshes)
+        _SET_CACHE[key] = ms
+        while len(_SET_CACHE) > 32:
+            _SET_CACHE.popitem(last=False)
+    _SET_CACHE.move_to_end(key)
+    return _SET_CACHE[key]

@@ -1,0 +1,428 @@
+"""Rendering: the torch side of the warp rasterizer.
+
+Three composable steps, each usable alone:
+
+- :func:`rasterize` runs the warp kernels (``deepim_warp.kernels.raster``) and returns, per pixel, which
+  object slot and which face is visible. It carries no gradient: visibility is discrete.
+- :func:`barycentrics` computes perspective-correct barycentric coordinates of the visible face at every
+  foreground pixel centre, in torch, so they are differentiable with respect to vertex positions, ``T_co``
+  and ``K`` (any float dtype, float64 included).
+- :func:`render` strings them together with attribute interpolation, texturing and shading and returns a
+  :class:`RenderOutput`: RGB, depth, mask, instance ids, face ids and barycentrics.
+
+Gradients flow to vertex attributes (colours, normals), textures and, through the barycentrics, to vertex
+positions, ``T_co`` and ``K``. Visibility changes (which face wins a pixel, silhouettes) carry no gradient.
+The autograd boundary to warp is the rasterization alone, whose outputs are integer indices.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+import warp as wp
+
+from deepim_warp.checks import ShapeError, check_finite, check_float, check_intrinsics, check_same_device, check_shape
+from deepim_warp.kernels import raster as _raster
+from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
+from deepim_warp.warp_runtime import warp_device, warp_stream
+
+__all__ = ["Light", "RenderOutput", "Rasterization", "render", "rasterize", "barycentrics", "random_lights"]
+
+
+@dataclass(frozen=True)
+class Light:
+    """A directional light in the camera frame, per view or shared by all views.
+
+    Attributes:
+        direction: (3,) or (B, 3): direction from the surface towards the light, camera frame (OpenCV:
+            x right, y down, z forward), normalised internally. The default (0, 0, -1) is a headlight.
+        ambient: float or (B,): ambient term.
+        diffuse: float or (B,): Lambertian term.
+        specular: float or (B,): Blinn-Phong specular term (0 turns it off).
+        shininess: Blinn-Phong exponent.
+        color: (3,) or (B, 3): light colour in [0, 1].
+    """
+
+    direction: torch.Tensor | Sequence[float] = (0.0, 0.0, -1.0)
+    ambient: float | torch.Tensor = 0.5
+    diffuse: float | torch.Tensor = 0.6
+    specular: float | torch.Tensor = 0.0
+    shininess: float = 20.0
+    color: torch.Tensor | Sequence[float] = (1.0, 1.0, 1.0)
+
+
+def random_lights(batch: int, generator: torch.Generator | None = None, device: torch.device | str = "cpu") -> Light:
+    """One random light per view, as DeepIM's synthetic data uses (paper 4.1).
+
+    Directions lie in the hemisphere facing the camera, within 80 degrees of the optical axis; ambient in
+    [0.2, 0.6], diffuse in [0.3, 0.9], specular in [0, 0.3], colour near white (each channel in [0.8, 1]).
+    Draws from ``generator`` (CPU), so a seed reproduces the lights.
+    """
+    g = generator
+    theta = torch.rand(batch, generator=g) * torch.deg2rad(torch.tensor(80.0))
+    phi = torch.rand(batch, generator=g) * 2 * torch.pi
+    d = torch.stack([theta.sin() * phi.cos(), theta.sin() * phi.sin(), -theta.cos()], dim=-1)
+    u = lambda lo, hi, *shape: lo + (hi - lo) * torch.rand(*shape, generator=g)  # noqa: E731
+    return Light(
+        direction=d.to(device),
+        ambient=u(0.2, 0.6, batch).to(device),
+        diffuse=u(0.3, 0.9, batch).to(device),
+        specular=u(0.0, 0.3, batch).to(device),
+        shininess=20.0,
+        color=u(0.8, 1.0, batch, 3).to(device),
+    )
+
+
+@dataclass
+class Rasterization:
+    """Per-pixel visibility from :func:`rasterize` (no gradient).
+
+    Attributes:
+        slot: (B, H, W) int64 object slot drawn at each pixel, -1 where empty.
+        face: (B, H, W) int64 face index within that slot's mesh, -1 where empty.
+        mesh: (B, H, W) int64 mesh index (into the mesh set) at each pixel, -1 where empty.
+    """
+
+    slot: torch.Tensor
+    face: torch.Tensor
+    mesh: torch.Tensor
+
+
+@dataclass
+class RenderOutput:
+    """What :func:`render` returns. B views of size H x W.
+
+    Attributes:
+        rgb: (B, 3, H, W) float in [0, 1], shaded albedo; the background is 0 (or ``background``).
+        depth: (B, 1, H, W) float, camera z in metres, 0 on the background.
+        mask: (B, 1, H, W) float, 1 where any object is drawn, else 0.
+        instance: (B, 1, H, W) int64, 0 on the background, i + 1 where object slot i is visible.
+        tri_id: (B, 1, H, W) int64 index of the visible face within its mesh, -1 on the background.
+        bary: (B, 3, H, W) float perspective-correct barycentric coordinates of the visible face (0 on
+            the background). With ``tri_id`` this is what attribute interpolation needs.
+        mesh_id: (B, 1, H, W) int64 index of the visible mesh in the mesh list, -1 on the background.
+    """
+
+    rgb: torch.Tensor
+    depth: torch.Tensor
+    mask: torch.Tensor
+    instance: torch.Tensor
+    tri_id: torch.Tensor
+    bary: torch.Tensor
+    mesh_id: torch.Tensor
+
+
+def _broadcast_inputs(
+    mesh_set: MeshSet, T_co: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Check and broadcast to T (B, N, 4, 4), K (B, 3, 3), mesh_ids (B, N) int64."""
+    check_float(T_co, "T_co")
+    if T_co.dim() == 3:
+        T_co = T_co[:, None]
+    if T_co.dim() != 4:
+        raise ShapeError(f"T_co: expected shape (B, 4, 4) or (B, N, 4, 4), got {tuple(T_co.shape)}")
+    dims = check_shape(T_co, ("B", "N", 4, 4), "T_co")
+    B, N = dims["B"], dims["N"]
+    check_finite(T_co, "T_co")
+    check_intrinsics(K, "K")
+    if K.dim() == 2:
+        K = K.expand(B, 3, 3)
+    check_shape(K, (B, 3, 3), "K")
+    check_same_device({"T_co": T_co, "K": K})
+    if mesh_ids is None:
+        if N != len(mesh_set):
+            raise ShapeError(
+                f"T_co: expected one pose per mesh (N = {len(mesh_set)}) when mesh_ids is not given, "
+                f"got shape {tuple(T_co.shape)}"
+            )
+        mesh_ids = torch.arange(N, device=T_co.device).expand(B, N)
+    else:
+        if not isinstance(mesh_ids, torch.Tensor) or mesh_ids.dtype not in (torch.int32, torch.int64):
+            raise TypeError(f"mesh_ids: expected an integer tensor (B, N), got {getattr(mesh_ids, 'dtype', type(mesh_ids))}")
+        mesh_ids = mesh_ids.to(T_co.device).long()
+        if mesh_ids.dim() == 1:
+            mesh_ids = mesh_ids[:, None]
+        check_shape(mesh_ids, (B, N), "mesh_ids")
+        if bool(((mesh_ids < -1) | (mesh_ids >= len(mesh_set))).any()):
+            raise ValueError(
+                f"mesh_ids: expected values in [-1, {len(mesh_set) - 1}] (-1 = empty slot), "
+                f"got min {int(mesh_ids.min())}, max {int(mesh_ids.max())}"
+            )
+    return T_co, K, mesh_ids
+
+
+def _check_size(size) -> tuple[int, int]:
+    if (
+        not isinstance(size, (tuple, list))
+        or len(size) != 2
+        or not all(isinstance(s, int) and s > 0 for s in size)
+    ):
+        raise ValueError(f"size: expected (H, W) as two positive ints, got {size!r}")
+    return int(size[0]), int(size[1])
+
+
+def _camera_vertices(mesh_set: MeshSet, T_co: torch.Tensor, mesh_ids: torch.Tensor) -> torch.Tensor:
+    """(B, N, Vmax, 3) vertices of each slot's mesh in the camera frame (differentiable in T_co)."""
+    verts = mesh_set.padded("vertices", T_co.device, T_co.dtype)[mesh_ids.clamp(min=0)]  # (B, N, V, 3)
+    R, t = T_co[..., :3, :3], T_co[..., :3, 3]
+    return verts @ R.transpose(-1, -2) + t[..., None, :]
+
+
+def _project(X: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """(B, N, V, 3) camera points -> (x px, y px, z m); points at z <= 0 keep z (the kernel culls them)."""
+    z = X[..., 2]
+    zs = torch.where(z > 1e-12, z, torch.ones_like(z))
+    Kb = K[:, None, None]  # (B, 1, 1, 3, 3)
+    x = Kb[..., 0, 0] * X[..., 0] / zs + Kb[..., 0, 1] * X[..., 1] / zs + Kb[..., 0, 2]
+    y = Kb[..., 1, 1] * X[..., 1] / zs + Kb[..., 1, 2]
+    return torch.stack([x, y, z], dim=-1)
+
+
+def rasterize(
+    meshes: Mesh | Sequence[Mesh] | MeshSet,
+    verts_pix: torch.Tensor,
+    mesh_ids: torch.Tensor,
+    size: tuple[int, int],
+    near: float = 0.01,
+    far: float = 100.0,
+    cull_backfaces: bool = False,
+) -> Rasterization:
+    """Rasterize projected vertices with the warp kernels; one z-buffer per view across all slots.
+
+    Args:
+        meshes: the meshes (faces are read from them).
+        verts_pix: (B, N, Vmax, 3) projected vertices of each slot: x, y in pixels (OpenCV, pixel centres
+            at integers) and camera z in metres. Any float dtype; the kernels use float32.
+        mesh_ids: (B, N) int64 mesh drawn in each slot, -1 for an empty slot.
+        size: (H, W) of the output.
+        near, far: depth range in metres; triangles with a vertex outside it are culled (never clipped).
+        cull_backfaces: drop triangles whose outward normal points away from the camera.
+
+    Returns:
+        A :class:`Rasterization`. Launches on the current torch stream of the tensors' device.
+    """
+    mesh_set = as_mesh_set(meshes)
+    H, W = _check_size(size)
+    if not (0 < near < far):
+        raise ValueError(f"near, far: expected 0 < near < far, got near={near}, far={far}")
+    if far >= 2.0 ** (63 - 32 - _raster.DEPTH_BITS):
+        raise ValueError(f"far: expected less than {2.0 ** (63 - 32 - _raster.DEPTH_BITS):g} m, got {far}")
+    B, N = mesh_ids.shape
+    device = verts_pix.device
+    faces, face_count = mesh_set.face_buffers(device)
+    wp_device = warp_device(device)
+    stream = warp_stream(device)
+
+    verts32 = verts_pix.detach().to(torch.float32).contiguous()
+    slot_mesh = mesh_ids.to(torch.int32).contiguous()
+    fmax = mesh_set.max_faces
+    zbuf = torch.full((B, H, W), _raster.EMPTY_KEY, dtype=torch.int64, device=device)
+    queue_cap = max(1, min(B * N * fmax, max(1024, 64 * B * N)))
+    queue = torch.empty(queue_cap, 3, dtype=torch.int32, device=device)
+    queue_count = torch.zeros(1, dtype=torch.int32, device=device)
+    spread = 128 if device.type == "cuda" else 1
+
+    w_verts = wp.from_torch(verts32, dtype=wp.vec3)
+    w_faces = wp.from_torch(faces, dtype=wp.vec3i)
+    w_fcount = wp.from_torch(face_count)
+    w_slot = wp.from_torch(slot_mesh)
+    w_zbuf = wp.from_torch(zbuf)
+    w_queue = wp.from_torch(queue, dtype=wp.vec3i)
+    w_qcount = wp.from_torch(queue_count)
+    common = dict(device=wp_device, stream=stream)
+    cull = int(bool(cull_backfaces))
+    wp.launch(
+        _raster.raster_triangles_kernel,
+        dim=(B, N, fmax),
+        inputs=[w_verts, w_faces, w_fcount, w_slot, fmax, W, H, float(near), float(far), cull,
+                w_zbuf, w_queue, w_qcount],
+        **common,
+    )
+    wp.launch(
+        _raster.raster_large_kernel,
+        dim=(queue_cap, spread),
+        inputs=[w_verts, w_faces, w_slot, fmax, W, H, float(near), float(far), cull,
+                w_queue, w_qcount, spread, w_zbuf],
+        **common,
+    )
+    slot = torch.empty(B, H, W, dtype=torch.int32, device=device)
+    face = torch.empty(B, H, W, dtype=torch.int32, device=device)
+    wp.launch(
+        _raster.resolve_kernel,
+        dim=(B, H, W),
+        inputs=[w_zbuf, fmax, wp.from_torch(slot), wp.from_torch(face)],
+        **common,
+    )
+    slot, face = slot.long(), face.long()
+    mesh = torch.where(slot >= 0, mesh_ids.gather(1, slot.clamp(min=0).view(B, -1)).view(B, H, W), -1)
+    return Rasterization(slot=slot, face=face, mesh=mesh)
+
+
+def barycentrics(
+    verts_pix: torch.Tensor,
+    faces: torch.Tensor,
+    pix: torch.Tensor,
+    slot: torch.Tensor,
+    face: torch.Tensor,
+    mesh: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Perspective-correct barycentrics at foreground pixel centres (differentiable in ``verts_pix``).
+
+    Args:
+        verts_pix: (B, N, Vmax, 3) projected vertices (x px, y px, z m), any float dtype.
+        faces: (M, Fmax, 3) integer vertex indices per mesh.
+        pix: (P, 3) int64 (b, v, u) of the foreground pixels.
+        slot, face, mesh: (P,) int64 slot, face and mesh index at each of those pixels.
+
+    Returns:
+        bary (P, 3) in ``verts_pix``'s dtype (they sum to 1), and vid (P, 3) int64 vertex indices.
+    """
+    b, v, u = pix.unbind(-1)
+    vid = faces[mesh, face].long()  # (P, 3)
+    p = verts_pix[b[:, None], slot[:, None], vid]  # (P, 3, 3)
+    px, py = u.to(verts_pix.dtype), v.to(verts_pix.dtype)
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    # Screen-space barycentrics from 2-D edge functions, then the perspective correction w_i / z_i.
+    e0 = (x[:, 1] - px) * (y[:, 2] - py) - (x[:, 2] - px) * (y[:, 1] - py)
+    e1 = (x[:, 2] - px) * (y[:, 0] - py) - (x[:, 0] - px) * (y[:, 2] - py)
+    e2 = (x[:, 0] - px) * (y[:, 1] - py) - (x[:, 1] - px) * (y[:, 0] - py)
+    w = torch.stack([e0, e1, e2], dim=-1) / z
+    bary = w / w.sum(-1, keepdim=True)
+    return bary, vid
+
+
+def _light_tensors(light: Light, B: int, device, dtype) -> dict[str, torch.Tensor]:
+    def per_view(x, shape, name):
+        t = torch.as_tensor(x, dtype=dtype, device=device)
+        if t.dim() == len(shape):
+            t = t.expand(B, *shape)
+        if t.shape != (B, *shape):
+            raise ShapeError(f"light.{name}: expected shape {shape} or {(B, *shape)}, got {tuple(t.shape)}")
+        return t
+
+    d = per_view(light.direction, (3,), "direction")
+    d = d / d.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    return {
+        "direction": d,
+        "ambient": per_view(light.ambient, (), "ambient"),
+        "diffuse": per_view(light.diffuse, (), "diffuse"),
+        "specular": per_view(light.specular, (), "specular"),
+        "color": per_view(light.color, (3,), "color"),
+    }
+
+
+def render(
+    meshes: Mesh | Sequence[Mesh] | MeshSet,
+    T_co: torch.Tensor,
+    K: torch.Tensor,
+    size: tuple[int, int],
+    *,
+    mesh_ids: torch.Tensor | None = None,
+    light: Light | None = None,
+    shading: bool = True,
+    background: torch.Tensor | None = None,
+    near: float = 0.01,
+    far: float = 100.0,
+    cull_backfaces: bool = False,
+) -> RenderOutput:
+    """Render B views of a scene of N object slots with one z-buffer per view (objects occlude each other).
+
+    Args:
+        meshes: a :class:`~deepim_warp.mesh.Mesh`, a list of M meshes, or a :class:`MeshSet`.
+        T_co: (B, 4, 4) or (B, N, 4, 4) float, object-to-camera poses in metres, per view and slot.
+        K: (3, 3) or (B, 3, 3) float intrinsics in pixels (OpenCV; pixel centres at integer coordinates).
+            Rendering straight into a crop only needs the crop's intrinsics and size.
+        size: (H, W) of the output images.
+        mesh_ids: (B, N) int indices into ``meshes`` for each slot (-1 = empty slot). Default: slot i draws
+            mesh i in every view (then N must equal the number of meshes).
+        light: a :class:`Light` (default: headlight, ambient 0.5, diffuse 0.6); see :func:`random_lights`.
+        shading: False returns the unlit albedo as ``rgb``.
+        background: (B, 3, H, W) or (3, H, W) image put behind the objects (default black).
+        near, far: depth range in metres; triangles crossing it are culled whole, never clipped.
+        cull_backfaces: drop faces whose outward normal points away from the camera (speed; closed
+            meshes only).
+
+    Returns:
+        A :class:`RenderOutput` in ``T_co``'s dtype and device. Gradients flow to ``T_co``, ``K``, vertex
+        colours, uniform colours, textures and vertex positions of the meshes (their tensors, when they
+        require grad); visibility changes carry no gradient. An object fully outside the view or behind the
+        camera renders empty.
+    """
+    mesh_set = as_mesh_set(meshes)
+    H, W = _check_size(size)
+    T, Kb, ids = _broadcast_inputs(mesh_set, T_co, K, mesh_ids)
+    B, N = ids.shape
+    device, dtype = T.device, T.dtype
+
+    X_cam = _camera_vertices(mesh_set, T, ids)  # (B, N, V, 3)
+    verts_pix = _project(X_cam, Kb.to(dtype))
+    ras = rasterize(mesh_set, verts_pix, ids, (H, W), near=near, far=far, cull_backfaces=cull_backfaces)
+
+    fg = ras.slot >= 0
+    pix = fg.nonzero()  # (P, 3): b, v, u
+    b = pix[:, 0]
+    slot, face, mesh = ras.slot[fg], ras.face[fg], ras.mesh[fg]
+    bary, vid = barycentrics(verts_pix, mesh_set.face_buffers(device)[0], pix, slot, face, mesh)
+
+    def interp_slot(attr: torch.Tensor) -> torch.Tensor:  # attr (B, N, V, C) -> (P, C)
+        return (attr[b[:, None], slot[:, None], vid] * bary[..., None]).sum(1)
+
+    def interp_mesh(attr: torch.Tensor) -> torch.Tensor:  # attr (M, V, C) -> (P, C)
+        return (attr[mesh[:, None], vid] * bary[..., None]).sum(1)
+
+    pos = interp_slot(X_cam)
+    albedo = interp_mesh(mesh_set.padded("albedo", device, dtype))
+    textures = mesh_set.textures(device)
+    uvs = mesh_set.padded("uvs", device, dtype) if any(t is not None for t in textures) else None
+    for m, tex in enumerate(textures):
+        if tex is None:
+            continue
+        sel = mesh == m
+        if bool(sel.any()):
+            uv = interp_mesh(uvs)[sel]
+            uv = torch.remainder(uv, 1.0)  # textures repeat outside [0, 1]
+            grid = torch.stack([uv[:, 0] * 2 - 1, 1 - uv[:, 1] * 2], dim=-1)[None, None]  # v up -> row down
+            sampled = F.grid_sample(tex.to(dtype)[None], grid, mode="bilinear", align_corners=False)
+            albedo = albedo.index_put((sel.nonzero()[:, 0],), sampled[0, :, 0].T * albedo[sel])
+
+    if shading:
+        lt = _light_tensors(light or Light(), B, device, dtype)
+        R = T[..., :3, :3]
+        n_cam = mesh_set.padded("normals", device, dtype)[ids.clamp(min=0)] @ R.transpose(-1, -2)
+        n = F.normalize(interp_slot(n_cam), dim=-1)
+        view = F.normalize(-pos, dim=-1)
+        n = torch.where((n * view).sum(-1, keepdim=True) < 0, -n, n)  # two-sided lighting
+        L = lt["direction"][b]
+        diffuse = (n * L).sum(-1).clamp(min=0)
+        h = F.normalize(L + view, dim=-1)
+        spec = (n * h).sum(-1).clamp(min=0) ** float((light or Light()).shininess)
+        shade = lt["ambient"][b] + lt["diffuse"][b] * diffuse
+        color = (albedo * shade[:, None] + lt["specular"][b][:, None] * spec[:, None]) * lt["color"][b]
+        color = color.clamp(0.0, 1.0)
+    else:
+        color = albedo
+
+    lin = (pix[:, 0] * H + pix[:, 1]) * W + pix[:, 2]
+    rgb = torch.zeros(B * H * W, 3, dtype=dtype, device=device).index_copy(0, lin, color)
+    rgb = rgb.view(B, H, W, 3).permute(0, 3, 1, 2)
+    depth = torch.zeros(B * H * W, dtype=dtype, device=device).index_copy(0, lin, pos[:, 2]).view(B, 1, H, W)
+    bary_img = torch.zeros(B * H * W, 3, dtype=dtype, device=device).index_copy(0, lin, bary)
+    bary_img = bary_img.view(B, H, W, 3).permute(0, 3, 1, 2)
+    mask = fg[:, None].to(dtype)
+    if background is not None:
+        check_float(background, "background")
+        bg = background if background.dim() == 4 else background[None]
+        check_shape(bg, ("*", 3, H, W), "background")
+        rgb = rgb + (1 - mask) * bg.to(device=device, dtype=dtype)
+    return RenderOutput(
+        rgb=rgb,
+        depth=depth,
+        mask=mask,
+        instance=(ras.slot + 1)[:, None],
+        tri_id=ras.face[:, None],
+        bary=bary_img,
+        mesh_id=ras.mesh[:, None],
+    )
