@@ -6,7 +6,8 @@ images ``(B, 3, H, W)`` in [0, 1], masks and depth ``(B, 1, H, W)``, depth 0 whe
 """
 
 from deepim_warp.checks import ShapeError
+from deepim_warp.network import DeepIMNet, NetworkConfig, load_model, save_model
 
 __version__ = "0.1.0"
 
-__all__ = ["ShapeError", "__version__"]
+__all__ = ["DeepIMNet", "NetworkConfig", "ShapeError", "__version__", "load_model", "save_model"]

@@ -1,0 +1,346 @@
+"""Tests of deepim_warp.network: shapes, initialisation, input checks, weights IO, training signal."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix, quaternion_to_rotation_matrix
+from safetensors.torch import save_file
+
+from deepim_warp.checks import ShapeError
+from deepim_warp.losses import deepim_loss, point_matching_loss
+from deepim_warp.network import (
+    INPUT_CHANNELS,
+    DeepIMNet,
+    NetworkConfig,
+    count_parameters,
+    load_model,
+    save_model,
+)
+
+TINY = 0.125
+
+
+def _net(device=None, **kw) -> DeepIMNet:
+    kw.setdefault("width_mult", TINY)
+    kw.setdefault("input_size", (64, 64))
+    torch.manual_seed(0)
+    return DeepIMNet(NetworkConfig(**kw)).to(device or "cpu")
+
+
+def _input(cfg: NetworkConfig, B: int, gen: torch.Generator, device=None) -> torch.Tensor:
+    return torch.rand(B, cfg.in_channels, *cfg.input_size, generator=gen).to(device or "cpu")
+
+
+def _randomise_heads(net: DeepIMNet, gen: torch.Generator, scale: float = 0.1) -> None:
+    with torch.no_grad():
+        for p in (net.quat_head.weight, net.trans_head.weight, net.quat_head.bias, net.trans_head.bias):
+            p.add_(scale * torch.randn(p.shape, generator=gen).to(p.device))
+
+
+@pytest.mark.parametrize("use_depth", [False, True])
+@pytest.mark.parametrize("regressor", ["shared", "separate"])
+@pytest.mark.parametrize("size", [(64, 64), (96, 160)])  # 96x160: conv6 rounds up, deconv5 is cropped
+def test_output_shapes_and_dtypes(device, gen, use_depth, regressor, size):
+    net = _net(device, use_depth=use_depth, regressor=regressor, num_objects=3, input_size=size)
+    B = 2
+    x = _input(net.config, B, gen, device)
+    obj_idx = torch.tensor([0, 2], device=device)
+    out = net(x, obj_idx=obj_idx, aux=True)
+    assert set(out) == {"quat", "trans", "flow", "mask_logits"}
+    assert out["quat"].shape == (B, 4) and out["quat"].dtype == torch.float32
+    assert out["trans"].shape == (B, 3) and out["trans"].dtype == torch.float32
+    assert out["flow"].shape == (B, 2, *size) and out["flow"].dtype == torch.float32
+    assert out["mask_logits"].shape == (B, 1, *size) and out["mask_logits"].dtype == torch.float32
+    assert out["quat"].device.type == device.type
+    no_aux = net(x, obj_idx=obj_idx)
+    assert set(no_aux) == {"quat", "trans"}
+    assert net.config.in_channels == (10 if use_depth else 8)
+    assert len(INPUT_CHANNELS[: net.config.in_channels]) == net.encoder["conv1"].in_channels
+
+
+@pytest.mark.parametrize("regressor", ["shared", "separate"])
+def test_untrained_network_predicts_no_change(gen, regressor):
+    net = _net(regressor=regressor, num_objects=2, use_depth=True)
+    x = _input(net.config, 3, gen) * 5 - 2
+    out = net(x, obj_idx=torch.tensor([0, 1, 1]))
+    assert torch.equal(out["quat"], torch.tensor([[1.0, 0, 0, 0]]).expand(3, 4))
+    assert torch.equal(out["trans"], torch.zeros(3, 3))
+
+
+def test_quaternion_output_is_normalised(gen):
+    net = _net()
+    _randomise_heads(net, gen, scale=1.0)
+    out = net(_input(net.config, 4, gen))
+    norms = out["quat"].norm(dim=-1)
+    assert torch.allclose(norms, torch.ones(4), atol=1e-6)
+    assert not torch.allclose(out["quat"], torch.tensor([1.0, 0, 0, 0]).expand(4, 4))
+
+
+@pytest.mark.parametrize("use_depth", [False, True])
+def test_conv1_mask_and_depth_weights_start_at_zero(use_depth):
+    net = _net(use_depth=use_depth, width_mult=0.5)
+    w = net.encoder["conv1"].weight
+    assert w.shape[1] == (10 if use_depth else 8)
+    assert torch.count_nonzero(w[:, 6:]) == 0
+    rgb = w[:, :6]
+    assert torch.count_nonzero(rgb) == rgb.numel()
+    # Kaiming normal with the fan-in of the 6 RGB channels, LeakyReLU slope 0.1.
+    want = math.sqrt(2.0 / (1 + 0.1**2)) / math.sqrt(6 * 7 * 7)
+    assert abs(rgb.std().item() / want - 1) < 0.05
+
+
+def test_heads_start_at_identity_and_zero():
+    net = _net(regressor="separate", num_objects=4)
+    assert torch.count_nonzero(net.quat_head.weight) == 0
+    assert torch.count_nonzero(net.trans_head.weight) == 0
+    assert torch.count_nonzero(net.trans_head.bias) == 0
+    assert torch.equal(net.quat_head.bias, torch.tensor([[1.0, 0, 0, 0]]).expand(4, 4))
+
+
+def test_wrong_input_raises_naming_x(gen):
+    net = _net()
+    with pytest.raises(ShapeError, match=r"^x: .*input_size=\(64, 64\)"):
+        net(torch.rand(1, 8, 64, 96, generator=gen))
+    with pytest.raises(ShapeError, match=r"^x: .*in_channels=8"):
+        net(torch.rand(1, 10, 64, 64, generator=gen))
+    with pytest.raises(ShapeError, match=r"^x: "):
+        net(torch.rand(8, 64, 64, generator=gen))
+    with pytest.raises(TypeError, match=r"^x: "):
+        net(torch.ones(1, 8, 64, 64, dtype=torch.int64))
+
+
+def test_input_size_must_be_multiple_of_32():
+    with pytest.raises(ValueError, match="input_size"):
+        NetworkConfig(input_size=(100, 128))
+    with pytest.raises(ValueError, match="input_size"):
+        NetworkConfig(input_size=(64,))
+    assert NetworkConfig(input_size=(480, 640)).feature_size() == (8, 10)
+
+
+def test_obj_idx_checks(gen):
+    net = _net(regressor="separate", num_objects=3)
+    x = _input(net.config, 2, gen)
+    with pytest.raises(ValueError, match="obj_idx"):
+        net(x)
+    with pytest.raises(ValueError, match="obj_idx"):
+        net(x, obj_idx=torch.tensor([0, 3]))
+    with pytest.raises(TypeError, match="obj_idx"):
+        net(x, obj_idx=torch.tensor([0.0, 1.0]))
+    with pytest.raises(ShapeError, match="obj_idx"):
+        net(x, obj_idx=torch.tensor([0, 1, 2]))
+
+
+def test_separate_heads_are_selected_by_obj_idx(gen):
+    net = _net(regressor="separate", num_objects=3)
+    x = _input(net.config, 4, gen)
+    idx = torch.tensor([0, 1, 2, 1])
+    before = net(x, obj_idx=idx)
+    with torch.no_grad():
+        net.quat_head.bias[1] = torch.tensor([0.0, 1.0, 0.0, 0.0])
+        net.trans_head.bias[1] = torch.tensor([0.1, 0.2, 0.3])
+    after = net(x, obj_idx=idx)
+    changed = (after["trans"] != before["trans"]).any(dim=1)
+    assert changed.tolist() == [False, True, False, True]
+    assert torch.equal(after["quat"][1], torch.tensor([0.0, 1.0, 0.0, 0.0]))
+    assert torch.equal(after["quat"][0], before["quat"][0])
+
+
+def test_shared_regressor_ignores_obj_idx(gen):
+    net = _net(num_objects=3)
+    _randomise_heads(net, gen)
+    x = _input(net.config, 1, gen).expand(3, -1, -1, -1)
+    out = net(x, obj_idx=torch.tensor([0, 1, 2]))
+    assert torch.equal(out["trans"][0], out["trans"][2])
+    assert net.quat_head.weight.shape[0] == 1
+
+
+def test_widths_follow_width_mult():
+    cfg = NetworkConfig(width_mult=0.125)
+    assert [cfg.width(c) for c in (64, 128, 256, 512, 1024)] == [8, 16, 32, 64, 128]
+    assert NetworkConfig(width_mult=0.01).width(64) == 8
+    assert NetworkConfig(width_mult=0.3).width(1024) == 304  # 307.2 -> nearest multiple of 8
+    net = _net(width_mult=0.25)
+    widths = [net.encoder[n].out_channels for n in net.encoder]
+    assert widths == [16, 32, 64, 64, 128, 128, 128, 128, 256, 256]
+    kernels = [net.encoder[n].kernel_size[0] for n in net.encoder]
+    strides = [net.encoder[n].stride[0] for n in net.encoder]
+    assert kernels == [7, 5, 5, 3, 3, 3, 3, 3, 3, 3]
+    assert strides == [2, 2, 2, 1, 2, 1, 2, 1, 2, 1]
+
+
+def test_paper_network_parameter_count():
+    # Built on the meta device: counts without allocating 230 MB.
+    with torch.device("meta"):
+        net = DeepIMNet(NetworkConfig())
+        reduced = DeepIMNet(NetworkConfig(reduce_channels=128, aux_heads=False))
+    assert net.fc1.in_features == 1024 * 8 * 10
+    assert net.fc1.weight.numel() + net.fc1.bias.numel() == 20_971_776
+    assert count_parameters(net, include_aux=False) == 45_096_391
+    assert net.num_parameters == 57_682_378
+    encoder = sum(p.numel() for n, p in net.named_parameters() if n.startswith("encoder."))
+    assert encoder == 24_057_024
+    assert count_parameters(reduced) == 26_877_511
+    assert reduced.fc1.in_features == 128 * 8 * 10
+
+
+def test_reduce_channels_shrinks_fc1(gen):
+    plain = _net(input_size=(128, 128))
+    reduced = _net(input_size=(128, 128), reduce_channels=16)
+    assert plain.fc1.in_features == 128 * 2 * 2
+    assert reduced.fc1.in_features == 16 * 2 * 2
+    assert reduced.num_parameters < plain.num_parameters
+    out = reduced(_input(reduced.config, 2, gen))
+    assert out["trans"].shape == (2, 3)
+
+
+def test_aux_needs_aux_heads(gen):
+    net = _net(aux_heads=False)
+    assert net.aux is None
+    assert count_parameters(net) == count_parameters(net, include_aux=False)
+    with pytest.raises(ValueError, match="aux"):
+        net(_input(net.config, 1, gen), aux=True)
+
+
+def test_config_validation_and_round_trip():
+    with pytest.raises(ValueError, match="regressor"):
+        NetworkConfig(regressor="sep")
+    with pytest.raises(ValueError, match="width_mult"):
+        NetworkConfig(width_mult=0)
+    with pytest.raises(ValueError, match="num_objects"):
+        NetworkConfig(num_objects=0)
+    with pytest.raises(ValueError, match="reduce_channels"):
+        NetworkConfig(reduce_channels=0)
+    with pytest.raises(ValueError, match="fc_dim"):
+        NetworkConfig(fc_dim=0)
+    with pytest.raises(TypeError, match="use_depth"):
+        NetworkConfig(use_depth=1)
+    cfg = NetworkConfig(use_depth=True, width_mult=0.5, input_size=(96, 128), num_objects=4,
+                        regressor="separate", fc_dim=64, reduce_channels=32, aux_heads=False)
+    assert NetworkConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    with pytest.raises(ValueError, match="unknown"):
+        NetworkConfig.from_dict({**cfg.to_dict(), "dropout": 0.5})
+
+
+def test_save_load_round_trip(tmp_path, gen):
+    net = _net(use_depth=True, regressor="separate", num_objects=3, input_size=(64, 96), reduce_channels=16,
+               fc_dim=32)
+    _randomise_heads(net, gen)
+    x = _input(net.config, 2, gen)
+    idx = torch.tensor([2, 0])
+    ref = net(x, obj_idx=idx, aux=True)
+    path = save_model(net, tmp_path / "sub" / "model.safetensors")
+    beside = json.loads((tmp_path / "sub" / "model.json").read_text())
+    assert beside["config"] == net.config.to_dict()
+    assert beside["num_parameters"] == net.num_parameters
+
+    loaded = load_model(path)
+    assert loaded.config == net.config
+    assert not loaded.training
+    got = loaded(x, obj_idx=idx, aux=True)
+    for k in ref:
+        assert torch.equal(got[k], ref[k]), k
+
+    half = save_model(net, tmp_path / "model_bf16.safetensors", dtype=torch.bfloat16)
+    assert half.stat().st_size < 0.6 * path.stat().st_size
+    loaded16 = load_model(half)
+    assert next(loaded16.parameters()).dtype == torch.float32
+    got16 = loaded16(x, obj_idx=idx)
+    assert torch.allclose(got16["trans"], ref["trans"], atol=0.05 * ref["trans"].abs().max().item() + 1e-3)
+    assert not torch.equal(got16["trans"], ref["trans"])
+
+
+def test_load_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="path"):
+        load_model(tmp_path / "missing.safetensors")
+    junk = tmp_path / "junk.safetensors"
+    junk.write_bytes(b"this is not a safetensors file at all")
+    with pytest.raises(ValueError, match="path"):
+        load_model(junk)
+    other = tmp_path / "other.safetensors"
+    save_file({"w": torch.zeros(3)}, str(other), metadata={"format": "pt"})
+    with pytest.raises(ValueError, match="not a deepim-warp"):
+        load_model(other)
+
+
+def _pose(q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    T = torch.eye(4, dtype=q.dtype).repeat(q.shape[0], 1, 1)
+    T[:, :3, :3] = quaternion_to_rotation_matrix(q)
+    T[:, :3, 3] = t
+    return T
+
+
+def test_gradients_reach_every_parameter(gen):
+    net = _net(use_depth=True, regressor="separate", num_objects=2)
+    x = _input(net.config, 2, gen)
+    idx = torch.tensor([0, 1])
+    pts = torch.rand(50, 3, generator=gen) * 0.1 - 0.05
+    T_tgt = torch.eye(4).repeat(2, 1, 1)
+    T_tgt[:, :3, 3] = torch.tensor([[0.02, -0.01, 0.03], [0.0, 0.01, -0.02]])
+
+    # At initialisation the zero head weights block the pose gradient: only the heads receive it.
+    out = net(x, obj_idx=idx)
+    loss = point_matching_loss(_pose(out["quat"], out["trans"]), T_tgt, pts)
+    loss.backward()
+    assert net.trans_head.bias.grad.abs().sum() > 0
+    assert net.fc1.weight.grad.abs().sum() == 0
+
+    # With non-zero head weights every non-aux parameter gets a finite, non-zero gradient.
+    net.zero_grad(set_to_none=True)
+    _randomise_heads(net, gen)
+    out = net(x, obj_idx=idx)
+    point_matching_loss(_pose(out["quat"], out["trans"]), T_tgt, pts).backward()
+    for name, p in net.named_parameters():
+        if name.startswith("aux."):
+            assert p.grad is None, name
+            continue
+        assert p.grad is not None, name
+        assert torch.isfinite(p.grad).all(), name
+        assert p.grad.abs().sum() > 0, name
+
+    # The auxiliary losses reach the aux heads and the encoder.
+    net.zero_grad(set_to_none=True)
+    out = net(x, obj_idx=idx, aux=True)
+    flow_tgt = torch.randn(2, 2, 64, 64, generator=gen)
+    mask_tgt = (torch.rand(2, 1, 64, 64, generator=gen) > 0.5).float()
+    terms = deepim_loss(_pose(out["quat"], out["trans"]), T_tgt, pts, flow_pred=out["flow"], flow_tgt=flow_tgt,
+                        flow_valid=mask_tgt > 0, mask_logits=out["mask_logits"], mask_tgt=mask_tgt)
+    terms["total"].backward()
+    for name, p in net.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+def test_overfits_fixed_pose_deltas(gen):
+    """A tiny network learns four fixed, different pose deltas from four fixed random inputs."""
+    net = _net()
+    x = _input(net.config, 4, gen)
+    axis_angle = torch.randn(4, 3, generator=gen)
+    axis_angle = axis_angle / axis_angle.norm(dim=1, keepdim=True) * math.radians(20)
+    T_tgt = torch.eye(4).repeat(4, 1, 1)
+    T_tgt[:, :3, :3] = axis_angle_to_rotation_matrix(axis_angle)
+    T_tgt[:, :3, 3] = torch.randn(4, 3, generator=gen) * 0.02
+    pts = torch.rand(200, 3, generator=gen) * 0.1 - 0.05
+
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(60):
+        out = net(x)
+        loss = point_matching_loss(_pose(out["quat"], out["trans"]), T_tgt, pts)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < losses[0] / 5, losses[::10]
+    # The four targets differ, so the encoder must tell the inputs apart: each sample's prediction is
+    # closer to its own target than to any other sample's.
+    with torch.no_grad():
+        out = net(x)
+        T_pred = _pose(out["quat"], out["trans"])
+        cross = torch.stack(
+            [point_matching_loss(T_pred, T_tgt[j : j + 1].expand(4, 4, 4), pts, reduction="none") for j in range(4)],
+            dim=1,
+        )
+    assert torch.equal(cross.argmin(dim=1), torch.arange(4)), cross
