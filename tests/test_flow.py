@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -172,3 +173,74 @@ def test_bad_inputs(device):
         flow_target(depth, K, T, T, occlusion_tol=-1.0)
     with pytest.raises(ValueError, match="depth_rend_crop"):
         flow_target(depth * float("nan"), K, T, T)
+
+
+def _coloured_box():
+    """A subdivided box whose vertex colours vary smoothly with position (an appearance that pins points)."""
+    import trimesh
+
+    from deepim_warp.mesh import load_mesh
+
+    tm = trimesh.creation.box(extents=(0.1, 0.07, 0.05))
+    for _ in range(3):
+        tm = tm.subdivide()
+    p = tm.vertices
+    col = np.stack([0.5 + 0.4 * np.sin(40 * p[:, 0] + 1), 0.5 + 0.4 * np.sin(50 * p[:, 1] - 0.5),
+                    0.5 + 0.4 * np.cos(60 * p[:, 2] + 30 * p[:, 0])], 1)
+    tm.visual.vertex_colors = np.concatenate([(col * 255).round(), np.full((len(p), 1), 255)], 1).astype(np.uint8)
+    return load_mesh(tm, units="m", n_points=100)
+
+
+def test_flow_warps_the_rendered_crop_onto_the_observed_crop(device):
+    """Full pipeline: render at T_rend and T_obs, zoom both with one box, take the target flow; sampling the
+    observed crop at p + flow(p) gives back the rendered crop (unlit vertex colours) on visible points."""
+    from deepim_warp.render import render
+    from deepim_warp.zoom import zoom, zoom_box
+
+    mesh = _coloured_box()
+    K = torch.tensor([[250.0, 0.0, 79.5], [0.0, 250.0, 59.5], [0.0, 0.0, 1.0]], dtype=torch.float64, device=device)
+    a = 0.5
+    T_rend = _T(R=torch.tensor(_rot_y(a)) @ torch.tensor(_rot_z(0.4)), t=(0.01, -0.01, 0.6), device=device)
+    d = torch.eye(4, dtype=torch.float64, device=device)
+    d[:3, :3] = torch.tensor(_rot_y(0.06), dtype=torch.float64) @ torch.tensor(_rot_z(-0.05), dtype=torch.float64)
+    T_obs = T_rend.clone()
+    T_obs[:, :3, :3] = d[:3, :3] @ T_rend[:, :3, :3]  # rotation about the object centre
+    T_obs[:, :3, 3] += torch.tensor([0.008, 0.004, 0.02], dtype=torch.float64, device=device)
+    T_both = torch.cat([T_rend, T_obs])
+    full = render(mesh, T_both, K, (120, 160), shading=False)
+    box = zoom_box(full.mask[:1], T_rend, K, mask_obs=full.mask[1:], aspect=4 / 3)
+    box2 = box.expand(2, 4)
+    h2, w2 = 96, 128
+    crops = zoom({"rgb": full.rgb, "depth": full.depth, "mask": full.mask}, box2, K, out_size=(h2, w2))
+    K_crop = crops.K_crop[:1]
+    flow, valid = flow_target(crops["depth"][:1], K_crop, T_rend, T_obs, depth_obs_crop=crops["depth"][1:])
+    assert valid.sum() > 1500 and flow.abs().max() > 3  # a real displacement, several pixels
+
+    u, v = _pixels_of(h2, w2, device)
+    x2, y2 = u + flow[0, 0], v + flow[0, 1]
+    grid = torch.stack([(2 * x2 + 1) / w2 - 1, (2 * y2 + 1) / h2 - 1], -1)[None]
+    warped = torch.nn.functional.grid_sample(crops["rgb"][1:], grid, align_corners=False)
+    obs_inside = torch.nn.functional.grid_sample(crops["mask"][1:], grid, align_corners=False)[0, 0] > 0.999
+    keep = valid[0, 0] & obs_inside & (crops["mask"][0, 0] > 0.999)
+    assert keep.sum() > 1000
+    err = (warped[0] - crops["rgb"][0]).abs().amax(0)[keep]
+    unwarped = (crops["rgb"][1] - crops["rgb"][0]).abs().amax(0)[keep]
+    # Within interpolation error (the colour changes by ~0.05 per crop pixel): a pixel of flow error would show.
+    assert err.mean() < 0.004 and torch.quantile(err, 0.95) < 0.015, (err.mean(), torch.quantile(err, 0.95))
+    assert unwarped.mean() > 5 * err.mean()
+    # The observed depth at p + flow is the moved point's depth, and the rendered-side tri ids match.
+    z_obs = torch.nn.functional.grid_sample(crops["depth"][1:], grid, mode="nearest", align_corners=False)[0, 0]
+    rays = torch.stack([u, v, torch.ones_like(u)], -1) @ torch.linalg.inv(K_crop[0]).T
+    X = rays * crops["depth"][0, 0][..., None]
+    R_rel = T_obs[0, :3, :3] @ T_rend[0, :3, :3].T
+    z_moved = (X @ R_rel.T + (T_obs[0, :3, 3] - R_rel @ T_rend[0, :3, 3]))[..., 2]
+    assert (z_obs - z_moved)[keep].abs().median() < 1e-3
+
+
+def _pixels_of(h_, w_, device):
+    v, u = torch.meshgrid(
+        torch.arange(h_, dtype=torch.float64, device=device),
+        torch.arange(w_, dtype=torch.float64, device=device),
+        indexing="ij",
+    )
+    return u, v

@@ -291,3 +291,48 @@ def test_zoom_gradcheck():
     assert torch.autograd.gradcheck(lambda x: zoom(x, box, out_size=(5, 7))["image"], (img,))
     dep = (torch.rand(1, 1, 6, 8, dtype=torch.float64) + 1).requires_grad_(True)
     assert torch.autograd.gradcheck(lambda x: zoom({"depth": x}, box, out_size=(5, 7))["depth"], (dep,))
+
+
+def test_crop_of_a_render_is_the_render_at_K_crop(device):
+    """Downsampling by 3 with box edges on pixel edges samples input pixel centres exactly, so the nearest
+    crop of a full render must equal rendering straight into the crop with ``K_crop`` (same rays)."""
+    from deepim_warp.mesh import make_box
+    from deepim_warp.render import render
+
+    mesh = make_box((0.1, 0.07, 0.05))
+    Hf, Wf = 150, 210
+    K = torch.tensor([[300.0, 0.0, 104.5], [0.0, 300.0, 74.5], [0.0, 0.0, 1.0]], device=device)
+    c, s = math.cos(0.6), math.sin(0.6)
+    T = torch.tensor([[c, 0, s, 0.01], [0, 1, 0, -0.02], [-s, 0, c, 0.5], [0, 0, 0, 1]], device=device)[None]
+    T[0, :3, :3] = T[0, :3, :3] @ torch.tensor([[1, 0, 0], [0, 0.8, -0.6], [0, 0.6, 0.8]], device=device)
+    full = render(mesh, T, K, (Hf, Wf))
+    h, w = 30, 40
+    box = torch.tensor([[40 - 0.5, 20 - 0.5, 40 - 0.5 + 3 * w, 20 - 0.5 + 3 * h]], device=device)
+    out = zoom({"instance": full.instance, "depth": full.depth, "rgb": full.rgb}, box, K, out_size=(h, w),
+               modes={"depth": "nearest"})
+    direct = render(mesh, T, out.K_crop, (h, w))
+    same = out["instance"] == direct.instance
+    assert direct.mask.sum() > 200 and same.float().mean() > 0.995
+    fg = same & (direct.instance > 0)
+    torch.testing.assert_close(out["depth"][fg], direct.depth[fg], atol=1e-5, rtol=0)
+    torch.testing.assert_close(out["rgb"][fg.expand_as(out["rgb"])], direct.rgb[fg.expand_as(direct.rgb)],
+                               atol=1e-4, rtol=0)
+
+
+def test_zoom_box_on_a_render_contains_the_object(device):
+    """zoom_box on a rendered mask: the crop at K_crop shows the whole object, away from the border."""
+    from deepim_warp.mesh import make_box
+    from deepim_warp.render import render
+
+    mesh = make_box((0.1, 0.07, 0.05))
+    K = torch.tensor([[200.0, 0.0, 79.5], [0.0, 200.0, 59.5], [0.0, 0.0, 1.0]], device=device)
+    T = torch.eye(4, device=device).repeat(2, 1, 1)
+    T[:, :3, 3] = torch.tensor([[0.05, 0.03, 0.6], [-0.1, 0.0, 0.9]], device=device)
+    full = render(mesh, T, K, (120, 160))
+    boxes = zoom_box(full.mask, T, K, aspect=4 / 3)
+    K_crop = crop_intrinsics(K, boxes, (48, 64))
+    direct = render(mesh, T, K_crop, (48, 64))
+    m = direct.mask[:, 0] > 0
+    assert m.sum(dim=(1, 2)).min() > 100
+    # lam = 1.4: nothing within 2 px of the crop border.
+    assert not m[:, :2].any() and not m[:, -2:].any() and not m[:, :, :2].any() and not m[:, :, -2:].any()
