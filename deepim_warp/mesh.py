@@ -136,7 +136,7 @@ def load_mesh(
         path = os.fspath(source)
         if not os.path.exists(path):
             raise FileNotFoundError(f"source: no such mesh file: {path}")
-        tm = trimesh.load(path, process=False)
+        tm = trimesh.load(path, process=False, resolver=_resolver(path))
         label = name or os.path.splitext(os.path.basename(path))[0]
     if isinstance(tm, trimesh.Scene):
         geoms = [g for g in tm.dump() if isinstance(g, trimesh.Trimesh)] if tm.geometry else []
@@ -147,6 +147,16 @@ def load_mesh(
         raise ValueError(f"source: expected a triangle mesh, trimesh loaded a {type(tm).__name__}")
     return mesh_from_trimesh(tm, units=units, n_points=n_points, color=color_t, name=label, seed=seed,
                              _scale=scales[units])
+
+
+def _resolver(path: str) -> trimesh.resolvers.FilePathResolver:
+    """Resolve assets (MTL files, textures) relative to ``path``, including ``../textures/x.png``."""
+    try:
+        # trimesh >= 5 confines assets to the mesh's folder unless told otherwise; OBJ/MTL files
+        # commonly keep textures in a sibling folder.
+        return trimesh.resolvers.FilePathResolver(path, allow_anywhere=True)
+    except TypeError:  # older trimesh: no sandbox, relative paths resolve as they are
+        return trimesh.resolvers.FilePathResolver(path)
 
 
 def mesh_from_trimesh(

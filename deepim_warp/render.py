@@ -383,9 +383,11 @@ def render(
         sel = mesh == m
         if bool(sel.any()):
             uv = interp_mesh(uvs)[sel]
-            uv = torch.remainder(uv, 1.0)  # textures repeat outside [0, 1]
+            uv = torch.remainder(uv, 1.0)  # textures repeat outside [0, 1]; inside, edges clamp
             grid = torch.stack([uv[:, 0] * 2 - 1, 1 - uv[:, 1] * 2], dim=-1)[None, None]  # v up -> row down
-            sampled = F.grid_sample(tex.to(dtype)[None], grid, mode="bilinear", align_corners=False)
+            sampled = F.grid_sample(
+                tex.to(dtype)[None], grid, mode="bilinear", padding_mode="border", align_corners=False
+            )
             albedo = albedo.index_put((sel.nonzero()[:, 0],), sampled[0, :, 0].T * albedo[sel])
 
     if shading:

@@ -26,7 +26,7 @@ Coverage rules, for every triangle:
   there; DeepIM's objects sit in front of the camera.
 - Guard band: a triangle with a vertex projecting further than ``GUARD_PX`` pixels from the image origin
   is culled (its fixed-point products would overflow); with a 600 px focal length that needs a vertex
-  more than 1,700 focal widths off-axis, i.e. far outside any view.
+  more than 109 times further off-axis than in front of the camera, far outside any view.
 - Back faces are kept unless ``cull_back`` is 1: then a triangle whose outward normal (counter-clockwise
   vertex order, as trimesh and BOP models use) points away from the camera is dropped.
 
@@ -36,8 +36,8 @@ surfaces; ``deepim_warp.render`` recomputes exact, differentiable depth from the
 
 import warp as wp
 
-SUBPIXEL = 256  # fixed-point steps per pixel (8 bits of sub-pixel precision)
-GUARD_PX = 1048576.0  # 2**20 px: keeps fixed-point edge products below 2**63
+SUBPIXEL = 4096  # fixed-point steps per pixel (12 bits of sub-pixel precision)
+GUARD_PX = 65536.0  # 2**16 px: with 12 sub-pixel bits, fixed-point edge products stay below 2**63
 DEPTH_BITS = 22  # depth quantisation for the z-buffer key: 2**-22 m steps, so depths below 512 m fit
 LARGE_TRI_PIXELS = 256  # boxes bigger than this go to the tile queue
 TILE = 8  # tile side (pixels) for queued large triangles
