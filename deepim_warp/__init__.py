@@ -5,6 +5,7 @@ OpenCV camera (x right, y down, z forward); pixel centres at integer coordinates
 images ``(B, 3, H, W)`` in [0, 1], masks and depth ``(B, 1, H, W)``, depth 0 where empty.
 """
 
+from deepim_warp import geometry, metrics, symmetry
 from deepim_warp.bop import BopDataset, BopResult, read_bop_results, write_bop_results
 from deepim_warp.checks import ShapeError
 from deepim_warp.network import DeepIMNet, NetworkConfig, load_model, save_model
@@ -14,4 +15,5 @@ __version__ = "0.1.0"
 __all__ = [
     "BopDataset", "BopResult", "DeepIMNet", "NetworkConfig", "ShapeError", "__version__", "load_model",
     "read_bop_results", "save_model", "write_bop_results",
+    "geometry", "metrics", "symmetry",
 ]

@@ -1,0 +1,320 @@
+"""Tests of deepim_warp.metrics against hand-worked answers and brute-force references."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from deepim_warp.checks import ShapeError
+from deepim_warp.metrics import (
+    Evaluator,
+    add,
+    add_accuracy,
+    adds,
+    auc,
+    deg_cm_accuracy,
+    model_diameter,
+    pose_errors,
+    proj2d,
+    proj2d_accuracy,
+    rotation_error,
+    translation_error,
+)
+
+K = torch.tensor([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+def pose(R: np.ndarray | None = None, t=(0.0, 0.0, 1.0), dtype=torch.float64) -> torch.Tensor:
+    T = torch.eye(4, dtype=torch.float64)
+    if R is not None:
+        T[:3, :3] = torch.from_numpy(R)
+    T[:3, 3] = torch.tensor(t, dtype=torch.float64)
+    return T.to(dtype)
+
+
+def rz(deg: float) -> np.ndarray:
+    return Rotation.from_euler("z", deg, degrees=True).as_matrix()
+
+
+def random_poses(n: int, gen: torch.Generator, dtype=torch.float64, device="cpu") -> torch.Tensor:
+    q = torch.randn(n, 4, generator=gen, dtype=torch.float64)
+    T = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
+    T[:, :3, :3] = torch.from_numpy(Rotation.from_quat(q.numpy()).as_matrix())
+    T[:, :3, 3] = torch.rand(n, 3, generator=gen, dtype=torch.float64) * 0.2 + torch.tensor([-0.1, -0.1, 0.7],
+                                                                                            dtype=torch.float64)
+    return T.to(dtype=dtype, device=device)
+
+
+def plate_points() -> torch.Tensor:
+    """A flat square plate in the object's xy plane: symmetric under quarter turns about z."""
+    g = torch.linspace(-0.05, 0.05, 11, dtype=torch.float64)
+    xx, yy = torch.meshgrid(g, g, indexing="ij")
+    return torch.stack([xx.flatten(), yy.flatten(), torch.zeros(121, dtype=torch.float64)], -1)
+
+
+def quarter_turns() -> torch.Tensor:
+    return torch.stack([pose(rz(90 * k), (0, 0, 0)) for k in range(4)])
+
+
+# --------------------------------------------------------------------------------------------------------------
+# per-sample errors by hand
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_one_centimetre_shift(device, dtype):
+    pts = plate_points().to(device=device, dtype=dtype)
+    T_gt = pose(rz(20), (0.05, -0.02, 1.0), dtype).to(device)[None]
+    T_est = T_gt.clone()
+    T_est[:, 0, 3] += 0.01
+    tol = 1e-6 if dtype == torch.float32 else 1e-12
+    assert add(T_est, T_gt, pts).item() == pytest.approx(0.01, abs=tol)
+    assert translation_error(T_est, T_gt).item() == pytest.approx(1.0, abs=tol * 100)
+    assert rotation_error(T_est, T_gt).item() == pytest.approx(0.0, abs=1e-3)
+    assert 0.0 < adds(T_est, T_gt, pts).item() <= 0.01 + tol
+    # every plate point is at depth 1 m: a 1 cm shift in x moves each projection by fx * 0.01 = 5 px
+    assert proj2d(T_est, T_gt, pts, K.to(device=device, dtype=dtype)).item() == pytest.approx(5.0, abs=1e-4)
+
+
+def test_rotation_error_and_proj2d_by_hand():
+    T_gt = torch.stack([pose(None), pose(None)])
+    T_est = torch.stack([pose(rz(30)), pose(None, (0.0, 0.0, 2.0))])
+    torch.testing.assert_close(rotation_error(T_est, T_gt), torch.tensor([30.0, 0.0], dtype=torch.float64))
+    torch.testing.assert_close(translation_error(T_est, T_gt), torch.tensor([0.0, 100.0], dtype=torch.float64))
+    pts = torch.tensor([[0.1, 0.0, 0.0], [0.0, -0.2, 0.0]], dtype=torch.float64)
+    # sample 1: depth 1 m -> 2 m halves the offsets from the principal point: 50 px -> 25 px, 100 -> 50 px
+    # sample 0: (0.1, 0) turned 30 deg: a chord of 2 * 50 px * sin(15 deg) in the image, same for 100 px
+    chord = 2 * math.sin(math.radians(15))
+    expected = torch.tensor([(50 * chord + 100 * chord) / 2, (25 + 50) / 2], dtype=torch.float64)
+    torch.testing.assert_close(proj2d(T_est, T_gt, pts, K), expected)
+    torch.testing.assert_close(proj2d(T_est, T_gt, pts, K.expand(2, 3, 3)), expected)
+
+
+def test_symmetric_object_turned_by_its_symmetry(device):
+    pts, syms = plate_points().to(device), quarter_turns().to(device)
+    T_gt = pose(rz(10), (0.02, 0.01, 0.8)).to(device)[None]
+    T_est = T_gt @ syms[1]
+    assert adds(T_est, T_gt, pts).item() == pytest.approx(0.0, abs=1e-12)
+    assert add(T_est, T_gt, pts).item() > 0.03
+    errs = pose_errors(T_est, T_gt, pts, K.to(device), syms)
+    assert errs["rot_deg"].item() == pytest.approx(0.0, abs=1e-5)
+    assert errs["trans_cm"].item() == pytest.approx(0.0, abs=1e-9)
+    assert errs["proj2d_px"].item() == pytest.approx(0.0, abs=1e-9)
+    assert errs["add(-s)"].item() == pytest.approx(0.0, abs=1e-12)
+    assert deg_cm_accuracy(errs["rot_deg"], errs["trans_cm"])[5.0] == 100.0
+    # without its symmetries the same estimate is 90 degrees off and fails
+    plain = pose_errors(T_est, T_gt, pts, K.to(device))
+    assert plain["rot_deg"].item() == pytest.approx(90.0, abs=1e-6)
+    assert deg_cm_accuracy(plain["rot_deg"], plain["trans_cm"])[10.0] == 0.0
+    assert plain["add(-s)"].item() == pytest.approx(plain["add"].item())
+
+
+def brute_adds(T_est: torch.Tensor, T_gt: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
+    out = []
+    for b in range(T_est.shape[0]):
+        gt = pts @ T_gt[b, :3, :3].T + T_gt[b, :3, 3]
+        est = pts @ T_est[b, :3, :3].T + T_est[b, :3, 3]
+        d = (gt[:, None, :] - est[None, :, :]).norm(dim=-1)
+        out.append(d.min(dim=1).values.mean())
+    return torch.stack(out)
+
+
+def test_adds_matches_brute_force_and_chunking_is_exact(gen):
+    pts = torch.rand(60, 3, generator=gen, dtype=torch.float64) * 0.1 - 0.05
+    T_gt = random_poses(4, gen)
+    T_est = T_gt.clone()
+    T_est[:, :3, 3] += torch.randn(4, 3, generator=gen, dtype=torch.float64) * 0.01
+    T_est[1:] = random_poses(3, gen)
+    ref = brute_adds(T_est, T_gt, pts)
+    full = adds(T_est, T_gt, pts)
+    torch.testing.assert_close(full, ref, atol=1e-14, rtol=0)
+    for max_elements in (1, 59, 61, 1000):
+        assert torch.equal(adds(T_est, T_gt, pts, max_elements=max_elements), full)
+    assert bool((full <= add(T_est, T_gt, pts) + 1e-15).all())
+
+
+def test_model_diameter_exact_and_chunked():
+    corners = torch.tensor([[x, y, z] for x in (0, 0.1) for y in (0, 0.2) for z in (0, 0.3)], dtype=torch.float64)
+    d = math.sqrt(0.1**2 + 0.2**2 + 0.3**2)
+    assert model_diameter(corners) == pytest.approx(d, abs=1e-15)
+    assert model_diameter(corners, max_elements=3) == model_diameter(corners)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# accuracies and AUC
+
+
+def test_threshold_helpers_by_hand():
+    rot = torch.tensor([1.0, 3.0, 4.0, 9.0])
+    trans = torch.tensor([1.0, 1.0, 6.0, 11.0])
+    assert deg_cm_accuracy(rot, trans) == {2.0: 25.0, 5.0: 50.0, 10.0: 75.0}
+    dist = torch.tensor([0.001, 0.004, 0.009, 0.02])  # diameter 0.1 m: thresholds 2, 5, 10 mm
+    assert add_accuracy(dist, 0.1) == {0.02: 25.0, 0.05: 50.0, 0.1: 75.0}
+    assert proj2d_accuracy(torch.tensor([1.0, 4.9, 5.0, 12.0])) == {2.0: 25.0, 5.0: 50.0, 10.0: 75.0}
+
+
+def test_auc_extremes_and_hand_values():
+    assert auc(torch.zeros(7)).item() == pytest.approx(100.0)
+    assert auc(torch.tensor([0.11, 0.5, float("inf")])).item() == 0.0
+    # sorted within 10 cm: 2, 4, 6 cm with accuracies 1/4, 2/4, 3/4 (the 20 cm sample never counts); VOCap
+    # credits each interval with the accuracy at its right end:
+    # (0.02 * 1/4 + 0.02 * 2/4 + 0.02 * 3/4 + 0.04 * 3/4) / 0.1 = 60 %
+    hand = torch.tensor([0.02, 0.04, 0.2, 0.06], dtype=torch.float64)
+    assert auc(hand).item() == pytest.approx(60.0, abs=1e-12)
+    # ties: 1 cm twice -> 0.01 * 1/2 + 0.09 * 1 = 0.095 -> 95 %
+    assert auc(torch.tensor([0.01, 0.01], dtype=torch.float64)).item() == pytest.approx(95.0, abs=1e-12)
+    # a constant error e over n samples gives (e / n + 0.1 - e) / 0.1
+    assert auc(torch.full((5,), 0.025, dtype=torch.float64)).item() == pytest.approx(80.0, abs=1e-12)
+
+
+def vocap_reference(distances: np.ndarray, max_distance: float = 0.1) -> float:
+    """Line-by-line transcription of the YCB_Video_toolbox evaluation (evaluate_poses_keyframe.m + VOCap)."""
+    D = distances.copy()
+    D[D > max_distance] = np.inf
+    d = np.sort(D)
+    n = d.size
+    accuracy = np.cumsum(np.ones(n)) / n
+    index = np.isfinite(d)
+    rec, prec = d[index], accuracy[index]
+    if rec.size == 0:
+        return 0.0
+    mrec = np.concatenate([[0.0], rec, [0.1]])
+    mpre = np.concatenate([[0.0], prec, [prec[-1]]])
+    for i in range(1, mpre.size):
+        mpre[i] = max(mpre[i], mpre[i - 1])
+    i = np.nonzero(mrec[1:] != mrec[:-1])[0] + 1
+    return float(np.sum((mrec[i] - mrec[i - 1]) * mpre[i]) * 10 * 100)
+
+
+def test_auc_matches_posecnn_vocap(gen):
+    for n in (1, 5, 50, 333):
+        d = torch.rand(n, generator=gen, dtype=torch.float64) * 0.15
+        d[: n // 5] = torch.round(d[: n // 5] * 100) / 100  # some ties
+        assert auc(d).item() == pytest.approx(vocap_reference(d.numpy()), abs=1e-9)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# evaluator
+
+
+def test_evaluator_summary_and_tables(tmp_path):
+    pts, syms = plate_points(), quarter_turns()
+    ev = Evaluator()
+    ev.register_object(1, pts, diameter=0.1414, name="plate")
+    ev.register_object(2, pts, diameter=0.1414, symmetries=syms, name="square")
+    T_gt = torch.stack([pose(rz(5), (0.0, 0.0, 1.0)), pose(rz(-5), (0.05, 0.0, 1.0))])
+    shift3 = T_gt.clone()
+    shift3[:, 0, 3] += 0.03  # ADD 3 cm: fails 0.1d = 1.4 cm, (2deg, 2cm) and 5 px (15 px)
+    ok = T_gt.clone()
+    ok[:, 0, 3] += 0.001  # ADD 1 mm, 0.1 cm, 0.5 px: passes everything but ADD 0.02d (2.8 mm): it passes too
+    # plate: initial poses both 3 cm off, refined: one fixed, one still 3 cm off
+    ev.add(1, 0, shift3, T_gt, K)
+    ev.add(1, 1, torch.stack([ok[0], shift3[1]]), T_gt, K)
+    # square: initial poses both turned by its symmetry (exact under ADD-S), refined the same
+    turned = T_gt @ syms[1]
+    ev.add(2, 0, turned, T_gt, K)
+    ev.add(2, 1, turned, T_gt, K[None].expand(2, 3, 3))
+    s = ev.summary()
+    plate0 = s["objects"][1]["iterations"][0]
+    plate1 = s["objects"][1]["iterations"][1]
+    square1 = s["objects"][2]["iterations"][1]
+    assert plate0["n"] == 2 and plate0["add(-s)_0.1d"] == 0.0 and plate0["deg_cm_5"] == 100.0
+    assert plate0["proj2d_5px"] == 0.0 and plate0["proj2d_10px"] == 0.0
+    assert plate0["auc_add"] == pytest.approx(85.0, abs=1e-6)  # (0.03 / 2 + 0.1 - 0.03) / 0.1
+    assert plate1["add(-s)_0.1d"] == 50.0 and plate1["proj2d_5px"] == 50.0 and plate1["deg_cm_2"] == 50.0
+    assert plate1["auc_add"] == pytest.approx(100 * (0.001 * 0.5 + 0.029 * 1.0 + 0.07 * 1.0) / 0.1, abs=1e-6)
+    assert s["objects"][2]["symmetric"] is True
+    assert square1["add(-s)_0.1d"] == 100.0 and square1["deg_cm_2"] == 100.0 and square1["proj2d_2px"] == 100.0
+    assert square1["auc_add(-s)"] == pytest.approx(100.0) and square1["auc_add-s"] == pytest.approx(100.0)
+    # plain ADD does not forgive the quarter turn (ADD = sqrt(2) * mean |x| = 5.4 cm)
+    assert square1["auc_add"] == pytest.approx(auc(add(turned, T_gt, pts)).item()) and square1["auc_add"] < 80.0
+    assert s["mean"][1]["add(-s)_0.1d"] == 75.0 and s["mean"][1]["n"] == 4
+    assert s["mean"][0]["add(-s)_0.1d"] == 50.0
+
+    text = ev.format_tables()
+    lines = text.splitlines()
+    row = next(line for line in lines if line.startswith("ADD(-S) 0.1d"))
+    assert [c.strip() for c in row.split("|")[1:]] == ["50.0", "75.0"]
+    row = next(line for line in lines if line.startswith("Proj.2D 5px"))
+    assert [c.strip() for c in row.split("|")[1:]] == ["50.0", "75.0"]
+    header = next(line for line in lines if line.startswith("metric"))
+    assert [c.strip() for c in header.split("|")] == ["metric", "init", "iter 1"]
+    plate_row = next(line for line in lines if line.startswith("plate"))
+    # 3 cm is within (5deg, 5cm): both plate samples pass it
+    assert [c.strip() for c in plate_row.split("|")[1:]] == ["50.0", "100.0", "50.0",
+                                                              f"{plate1['auc_add(-s)']:.1f}", "2"]
+    square_row = next(line for line in lines if line.startswith("square *"))
+    assert [c.strip() for c in square_row.split("|")[1:]] == ["100.0", "100.0", "100.0", "100.0", "2"]
+    mean_row = next(line for line in lines if line.startswith("MEAN"))
+    assert [c.strip() for c in mean_row.split("|")[1:4]] == ["75.0", "100.0", "75.0"]
+    # aligned: every row of a table has its separators at the same columns
+    table2 = text.split("\n\n")[1].splitlines()[1:]
+    bars = {tuple(i for i, ch in enumerate(line) if ch == "|") for line in table2 if "|" in line}
+    assert len(bars) == 1
+    assert "at init" in ev.format_tables(iteration=0)
+
+    path = tmp_path / "results.json"
+    ev.to_json(path)
+    loaded = json.loads(path.read_text())
+    assert loaded["objects"]["1"]["iterations"]["1"]["add(-s)_0.1d"] == 50.0
+    assert loaded["mean"]["1"]["n"] == 4
+
+
+def test_evaluator_bad_input():
+    ev = Evaluator()
+    pts = plate_points()
+    with pytest.raises(ShapeError, match="^points:"):
+        ev.register_object(1, pts[:, :2], diameter=0.1)
+    with pytest.raises(ValueError, match="^diameter:"):
+        ev.register_object(1, pts, diameter=-1.0)
+    with pytest.raises(ShapeError, match="^symmetries:"):
+        ev.register_object(1, pts, diameter=0.1, symmetries=torch.eye(4))
+    ev.register_object(1, pts, diameter=0.1)
+    with pytest.raises(ValueError, match="^obj_id:"):
+        ev.register_object(1, pts, diameter=0.1)
+    T = pose()[None]
+    with pytest.raises(KeyError, match="obj_id"):
+        ev.add(7, 0, T, T, K)
+    with pytest.raises(ValueError, match="^iteration:"):
+        ev.add(1, -1, T, T, K)
+    with pytest.raises(ShapeError, match="^T_est:"):
+        ev.add(1, 0, T[0], T, K)
+    with pytest.raises(ShapeError, match="^K:"):
+        ev.add(1, 0, T, T, K.expand(2, 3, 3))
+
+
+def test_metrics_bad_input(gen):
+    pts = plate_points()
+    T = random_poses(2, gen)
+    with pytest.raises(ShapeError, match="^T_est:"):
+        add(T[0], T, pts)
+    with pytest.raises(ShapeError, match="^T_gt:"):
+        adds(T, T[:1], pts)
+    with pytest.raises(ShapeError, match="^points:"):
+        add(T, T, pts[None])
+    with pytest.raises(ShapeError, match="^K:"):
+        proj2d(T, T, pts, K[:2])
+    nan = T.clone()
+    nan[0, 1, 3] = float("nan")
+    with pytest.raises(ValueError, match="^T_gt: expected finite"):
+        translation_error(T, nan)
+    skew = T.clone()
+    skew[1, :3, :3] = skew[1, :3, :3] * 0.9
+    with pytest.raises(ValueError, match=r"^T_est: expected rotation matrices .*\|R R\^T - I\| = 0\.19"):
+        rotation_error(skew, T)
+    with pytest.raises(TypeError, match="^T_gt: expected dtype"):
+        add(T, T.float(), pts)
+    with pytest.raises(ValueError, match="^max_elements:"):
+        adds(T, T, pts, max_elements=0)
+    with pytest.raises(ShapeError, match="^distances:"):
+        auc(torch.zeros(2, 2))
+    with pytest.raises(ValueError, match="^distances: expected no NaN"):
+        auc(torch.tensor([0.1, float("nan")]))
+    with pytest.raises(ShapeError, match="^trans_err_cm:"):
+        deg_cm_accuracy(torch.zeros(3), torch.zeros(2))
+    with pytest.raises(ShapeError, match="^syms:"):
+        pose_errors(T, T, pts, K, torch.eye(4))

@@ -1,0 +1,194 @@
+"""Tests of deepim_warp.symmetry: BOP symmetry sets and the closest symmetric ground truth."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from deepim_warp.checks import ShapeError
+from deepim_warp.symmetry import closest_symmetric_pose, symmetric_pose_distances, symmetries_from_bop
+
+FLIP_X_10MM = [1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 10, 0, 0, 0, 1]  # half turn about x, then 10 mm along z
+
+
+def random_poses(n: int, gen: torch.Generator, dtype=torch.float64, device="cpu") -> torch.Tensor:
+    q = torch.randn(n, 4, generator=gen, dtype=torch.float64)
+    T = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
+    T[:, :3, :3] = torch.from_numpy(Rotation.from_quat(q.numpy()).as_matrix())
+    T[:, :3, 3] = torch.rand(n, 3, generator=gen, dtype=torch.float64) * 0.2 + torch.tensor([-0.1, -0.1, 0.6],
+                                                                                            dtype=torch.float64)
+    return T.to(dtype=dtype, device=device)
+
+
+def rot_z4(angle: float) -> torch.Tensor:
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3] = torch.from_numpy(Rotation.from_euler("z", angle).as_matrix())
+    return T
+
+
+def nearest_distance(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
+    return torch.cdist(A, B, compute_mode="donot_use_mm_for_euclid_dist").min(dim=1).values.max()
+
+
+def test_no_symmetry_gives_identity():
+    syms = symmetries_from_bop({"diameter": 100.0})
+    assert syms.shape == (1, 4, 4) and syms.dtype == torch.float32
+    assert torch.equal(syms[0], torch.eye(4))
+
+
+def test_discrete_symmetry_converted_to_metres():
+    syms = symmetries_from_bop({"symmetries_discrete": [FLIP_X_10MM]}, dtype=torch.float64)
+    assert syms.shape == (2, 4, 4)
+    assert torch.equal(syms[0], torch.eye(4, dtype=torch.float64))
+    expected = torch.tensor(FLIP_X_10MM, dtype=torch.float64).reshape(4, 4)
+    expected[2, 3] = 0.01
+    torch.testing.assert_close(syms[1], expected, atol=1e-15, rtol=0)
+
+
+def test_continuous_symmetry_every_ten_degrees():
+    syms = symmetries_from_bop({"symmetries_continuous": [{"axis": [0, 0, 2], "offset": [0, 0, 0]}]},
+                               dtype=torch.float64)
+    assert syms.shape == (36, 4, 4)
+    assert torch.equal(syms[0], torch.eye(4, dtype=torch.float64))
+    x = syms[:, :3, :3] @ torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
+    angles = torch.rad2deg(torch.atan2(x[:, 1], x[:, 0])) % 360
+    torch.testing.assert_close(angles, torch.arange(36, dtype=torch.float64) * 10, atol=1e-9, rtol=0)
+    torch.testing.assert_close(x[:, 2], torch.zeros(36, dtype=torch.float64), atol=1e-15, rtol=0)
+    assert len(symmetries_from_bop({"symmetries_continuous": [{"axis": [0, 0, 1]}]}, n_continuous=4)) == 4
+
+
+def test_continuous_symmetry_with_offset_fixes_the_axis():
+    syms = symmetries_from_bop({"symmetries_continuous": [{"axis": [0, 1, 0], "offset": [20, 0, -10]}]},
+                               n_continuous=8, dtype=torch.float64)
+    on_axis = torch.tensor([[0.02, 0.5, -0.01, 1.0]], dtype=torch.float64).T
+    torch.testing.assert_close((syms @ on_axis)[:, :, 0], on_axis[:, 0].expand(8, 4), atol=1e-15, rtol=0)
+    off_axis = torch.tensor([[0.0, 0.0, -0.01, 1.0]], dtype=torch.float64).T
+    moved = syms @ off_axis
+    # the point 2 cm from the axis turns on a circle of radius 2 cm around it
+    r = (moved[:, [0, 2], 0] - torch.tensor([0.02, -0.01], dtype=torch.float64)).norm(dim=-1)
+    torch.testing.assert_close(r, torch.full((8,), 0.02, dtype=torch.float64))
+    # a quarter turn about +y through the offset: (0, 0, -1 cm) -> (2 cm, 0, 1 cm)
+    torch.testing.assert_close(moved[2, :3, 0], torch.tensor([0.02, 0.0, 0.01], dtype=torch.float64),
+                               atol=1e-15, rtol=0)
+
+
+def test_combined_symmetries_map_a_symmetric_object_onto_itself():
+    """A ring of points at z = +-5 mm, repeated every 10 degrees about z: symmetric under turns about z and
+    under the half turn about x; every combined transform must map the cloud onto itself."""
+    info = {
+        "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}],
+        "symmetries_discrete": [[1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1]],
+    }
+    syms = symmetries_from_bop(info, dtype=torch.float64)
+    assert syms.shape == (72, 4, 4)
+    assert torch.equal(syms[0], torch.eye(4, dtype=torch.float64))
+    # discrete-major order, continuous applied after discrete: [36 + 9] = Rz(90 deg) @ flip_x
+    Rz90_flip = torch.tensor([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]], dtype=torch.float64)
+    torch.testing.assert_close(syms[36 + 9, :3, :3], Rz90_flip, atol=1e-15, rtol=0)
+    flat = syms.reshape(72, 16)
+    assert torch.cdist(flat, flat).add(torch.eye(72, dtype=torch.float64)).min() > 1e-3  # all distinct
+    a = torch.arange(36, dtype=torch.float64) * math.pi / 18
+    ring = torch.stack([0.03 * torch.cos(a), 0.03 * torch.sin(a), torch.full_like(a, 0.005)], -1)
+    ring = torch.cat([ring, ring * torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)])
+    moved = ring @ syms[:, :3, :3].transpose(-1, -2) + syms[:, None, :3, 3]
+    for k in range(72):
+        assert nearest_distance(moved[k], ring) < 1e-12
+    # a cloud that is only symmetric about z fails the flips: the set really holds them
+    cup = ring[:36]
+    assert max(nearest_distance(cup @ S[:3, :3].T + S[:3, 3], cup).item() for S in syms[36:]) > 1e-3
+
+
+def test_symmetries_from_bop_bad_input():
+    with pytest.raises(TypeError, match="^info:"):
+        symmetries_from_bop([FLIP_X_10MM])
+    with pytest.raises(ValueError, match=r"^info\['symmetries_discrete'\]\[1\]: expected a list of 16"):
+        symmetries_from_bop({"symmetries_discrete": [FLIP_X_10MM, FLIP_X_10MM[:15]]})
+    scaled = [2 * v if i in (0, 5, 10) else v for i, v in enumerate(FLIP_X_10MM)]
+    with pytest.raises(ValueError, match=r"^info\['symmetries_discrete'\]\[0\]: expected rotation"):
+        symmetries_from_bop({"symmetries_discrete": [scaled]})
+    with pytest.raises(ValueError, match=r"^info\['symmetries_continuous'\]\[0\]\['axis'\]: expected a non-zero"):
+        symmetries_from_bop({"symmetries_continuous": [{"axis": [0, 0, 0], "offset": [0, 0, 0]}]})
+    with pytest.raises(ValueError, match=r"^info\['symmetries_continuous'\]\[0\]\['offset'\]"):
+        symmetries_from_bop({"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, float("nan"), 0]}]})
+    with pytest.raises(ValueError, match="^n_continuous:"):
+        symmetries_from_bop({}, n_continuous=0)
+
+
+def square_points() -> torch.Tensor:
+    """Points of a square plate, symmetric under quarter turns about z (and nothing else)."""
+    g = torch.linspace(-0.04, 0.04, 9, dtype=torch.float64)
+    xx, yy = torch.meshgrid(g, g, indexing="ij")
+    pts = torch.stack([xx.flatten(), yy.flatten(), torch.zeros(81, dtype=torch.float64)], -1)
+    return torch.cat([pts, torch.tensor([[0.0, 0.0, 0.02]], dtype=torch.float64)])
+
+
+def quarter_turns() -> torch.Tensor:
+    return torch.stack([rot_z4(k * math.pi / 2) for k in range(4)])
+
+
+def test_closest_symmetric_pose_picks_the_matching_turn(device, gen):
+    syms, pts = quarter_turns().to(device), square_points().to(device)
+    T_gt = random_poses(4, gen, device=device)
+    turn = torch.tensor([0, 1, 2, 3], device=device)
+    wobble = torch.stack([rot_z4(0.1), rot_z4(-0.2), rot_z4(0.3), rot_z4(0.0)]).to(device)
+    T_est = T_gt @ syms[turn] @ wobble
+    T_est[:, :3, 3] += 0.003
+    T_closest, idx = closest_symmetric_pose(T_est, T_gt, syms, pts, return_index=True)
+    assert idx.tolist() == [0, 1, 2, 3]
+    torch.testing.assert_close(T_closest, T_gt @ syms[turn])
+    # the identity wins when the estimate is the ground truth
+    assert closest_symmetric_pose(T_gt, T_gt, syms, pts, return_index=True)[1].tolist() == [0, 0, 0, 0]
+
+
+def test_closest_symmetric_pose_continuous_picks_nearest_step(gen):
+    syms = symmetries_from_bop({"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]},
+                               dtype=torch.float64)
+    pts = square_points()
+    T_gt = random_poses(2, gen)
+    T_est = T_gt @ torch.stack([rot_z4(math.radians(37)), rot_z4(math.radians(-62))])
+    _, idx = closest_symmetric_pose(T_est, T_gt, syms, pts, return_index=True)
+    assert idx.tolist() == [4, 30]  # 40 deg and 300 deg = -60 deg
+
+
+def test_distances_by_hand_and_chunking_invariant(gen):
+    syms, pts = quarter_turns(), square_points()
+    T_gt = random_poses(3, gen)
+    T_est = T_gt.clone()
+    T_est[:, :3, 3] += torch.tensor([0.0, 0.0, 0.01], dtype=torch.float64)  # 1 cm shift in the camera frame
+    D = symmetric_pose_distances(T_est, T_gt, syms, pts)
+    assert D.shape == (3, 4)
+    torch.testing.assert_close(D[:, 0], torch.full((3,), 0.01, dtype=torch.float64))
+    brute = torch.stack([
+        torch.stack([((pts @ T_est[b, :3, :3].T + T_est[b, :3, 3])
+                      - (pts @ (T_gt[b] @ S)[:3, :3].T + (T_gt[b] @ S)[:3, 3])).norm(dim=-1).mean()
+                     for S in syms]) for b in range(3)])
+    torch.testing.assert_close(D, brute, atol=1e-14, rtol=0)
+    assert torch.equal(symmetric_pose_distances(T_est, T_gt, syms, pts, max_elements=100), D)
+
+
+def test_closest_symmetric_pose_is_differentiable_in_T_gt(gen):
+    syms, pts = quarter_turns(), square_points()
+    T_gt = random_poses(2, gen).requires_grad_(True)
+    T_est = (T_gt @ syms[2]).detach()
+    out = closest_symmetric_pose(T_est, T_gt, syms, pts)
+    out[:, :3, 3].sum().backward()
+    assert T_gt.grad is not None and bool(torch.isfinite(T_gt.grad).all())
+
+
+def test_closest_symmetric_pose_bad_input(gen):
+    syms, pts, T = quarter_turns(), square_points(), random_poses(2, gen)
+    with pytest.raises(ShapeError, match="^T_est:"):
+        closest_symmetric_pose(T[0], T, syms, pts)
+    with pytest.raises(ShapeError, match="^T_gt:"):
+        closest_symmetric_pose(T, T[:1], syms, pts)
+    with pytest.raises(ShapeError, match="^syms:"):
+        closest_symmetric_pose(T, T, syms[0], pts)
+    with pytest.raises(ShapeError, match="^points:"):
+        closest_symmetric_pose(T, T, syms, pts[:, :2])
+    bad = syms.clone()
+    bad[1, :3, :3] *= 0.5
+    with pytest.raises(ValueError, match="^syms: expected rotation"):
+        closest_symmetric_pose(T, T, bad, pts)
