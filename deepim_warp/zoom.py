@@ -28,7 +28,14 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 
-from deepim_warp.checks import ShapeError, check_finite, check_float, check_intrinsics, check_shape
+from deepim_warp.checks import (
+    ShapeError,
+    check_finite,
+    check_float,
+    check_intrinsics,
+    check_same_device,
+    check_shape,
+)
 
 __all__ = ["ResampleMode", "ZoomResult", "crop_intrinsics", "zoom", "zoom_box"]
 
@@ -128,6 +135,7 @@ def zoom_box(
             raise ValueError(f"{name}: expected a number > 0, got {value!r}")
     if mask_obs is not None:
         check_shape(mask_obs, (B, 1, H, W), "mask_obs")
+    check_same_device({"T_co": T_co, "mask_rend": mask_rend, "mask_obs": mask_obs})
     dtype, device = T_co.dtype, T_co.device
     K = K.to(dtype=dtype, device=device)
 
@@ -257,6 +265,7 @@ def zoom(
             raise ValueError(f"modes[{key!r}]: expected one of {_MODES}, got {mode!r}")
         modes[key] = mode
     H, W = HW
+    check_same_device({"boxes": boxes, **{f"images[{k!r}]": x for k, x in images.items()}})
 
     grid = _sampling_grid(boxes, (H, W), (h, w))
     crops: dict[str, torch.Tensor] = {}
