@@ -20,7 +20,7 @@ import numpy as np
 import torch
 import trimesh
 
-__all__ = ["Mesh", "MeshSet", "load_mesh", "make_box", "make_sphere", "MILLIMETRE_DIAMETER_M"]
+__all__ = ["MILLIMETRE_DIAMETER_M", "Mesh", "MeshSet", "load_mesh", "make_box", "make_sphere"]
 
 MILLIMETRE_DIAMETER_M = 5.0
 """A hand-held object's diameter is under this many metres; a larger one suggests millimetres."""
@@ -35,7 +35,8 @@ class Mesh:
     Attributes:
         vertices: (V, 3) float32, metres, object frame.
         faces: (F, 3) int64 vertex indices, counter-clockwise seen from outside.
-        normals: (V, 3) float32 unit vertex normals (object frame).
+        normals: (F, 3, 3) float32 unit normal at each corner of each face (object frame): smooth across
+            edges whose faces meet at less than 40 degrees, sharp at creases (a box's edges).
         vertex_colors: (V, 3) float32 in [0, 1], or None.
         uvs: (V, 2) float32 texture coordinates (u right, v up, as OBJ/GLB store them), or None.
         texture: (3, Ht, Wt) float32 in [0, 1] (row 0 is the top of the image), or None.
@@ -59,6 +60,9 @@ class Mesh:
     name: str = "mesh"
     uid: int = field(default_factory=lambda: next(_uid), repr=False)
     _device_cache: dict = field(default_factory=dict, repr=False)
+
+    CREASE_DEG = 40.0
+    """Faces meeting at a larger angle than this are shaded with a sharp edge between them."""
 
     @property
     def num_vertices(self) -> int:
@@ -201,7 +205,7 @@ def mesh_from_trimesh(
         vc = np.asarray(visual.vertex_colors, dtype=np.float32)[:, :3] / 255.0
         vertex_colors = torch.as_tensor(vc)
 
-    normals = _vertex_normals(vertices, faces)
+    normals = _corner_normals(vertices, faces, Mesh.CREASE_DEG)
     rng = np.random.default_rng(seed)
     points = _sample_surface(vertices, faces, n_points, rng)
     return Mesh(
@@ -248,16 +252,35 @@ def _diameter(vertices: np.ndarray) -> float:
     return best
 
 
-def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals (unit; zero-area neighbourhoods get +z)."""
+def _corner_normals(vertices: np.ndarray, faces: np.ndarray, crease_deg: float) -> np.ndarray:
+    """(F, 3, 3) corner normals: at each corner, the area-weighted mean normal of the faces around that
+    vertex that meet this face at less than ``crease_deg`` (so creases stay sharp, curved parts smooth).
+
+    Pathological fans (more than 2e7 corner pairs) fall back to plain face normals.
+    """
     v = vertices[faces]
-    fn = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
-    n = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
-    norm = np.linalg.norm(n, axis=1, keepdims=True)
-    out = np.where(norm > 0, n / np.maximum(norm, 1e-30), np.array([0.0, 0.0, 1.0]))
-    return out
+    fn = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])  # area-weighted
+    unit = fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-30)
+    F = len(faces)
+    inc_v = faces.reshape(-1)  # incidence i = 3 f + k
+    order = np.argsort(inc_v, kind="stable")
+    counts = np.bincount(inc_v, minlength=len(vertices))
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    size = counts[inc_v[order]]  # group size of each sorted incidence
+    total = int((size.astype(np.int64)).sum())
+    if total > 20_000_000:
+        return np.repeat(unit[:, None], 3, axis=1)
+    i_sorted = np.repeat(np.arange(len(order)), size)
+    group_start = np.repeat(starts[inc_v[order]], size)
+    offset = np.arange(total) - np.repeat(np.cumsum(size) - size, size)
+    j_sorted = group_start + offset
+    fi, fj = order[i_sorted] // 3, order[j_sorted] // 3
+    keep = (unit[fi] * unit[fj]).sum(1) > np.cos(np.deg2rad(crease_deg))
+    acc = np.zeros((3 * F, 3))
+    np.add.at(acc, order[i_sorted[keep]], fn[fj[keep]])
+    norm = np.linalg.norm(acc, axis=1, keepdims=True)
+    acc = np.where(norm > 0, acc / np.maximum(norm, 1e-30), np.repeat(unit, 3, axis=0))
+    return acc.reshape(F, 3, 3)
 
 
 def _sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -331,7 +354,12 @@ class MeshSet:
             self._faces[key] = (faces.to(device), count.to(device))
         return self._faces[key]
 
-    def padded(self, name: Literal["vertices", "normals", "albedo", "uvs"], device, dtype) -> torch.Tensor:
+    def padded_normals(self, device, dtype) -> torch.Tensor:
+        """(M, Fmax, 3, 3) corner normals of every mesh, zero-padded, on ``device`` in ``dtype``."""
+        rows = [m.to(device)["normals"].to(dtype) for m in self.meshes]
+        return torch.stack([torch.nn.functional.pad(r, (0, 0, 0, 0, 0, self.max_faces - len(r))) for r in rows])
+
+    def padded(self, name: Literal["vertices", "albedo", "uvs"], device, dtype) -> torch.Tensor:
         """(M, Vmax, C) per-vertex tensor ``name`` of every mesh, zero-padded, on ``device`` in ``dtype``.
 
         ``albedo`` is the vertex colours, the uniform colour repeated, or white for textured meshes.

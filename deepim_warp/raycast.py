@@ -16,7 +16,7 @@ from deepim_warp.kernels import raycast as _raycast
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.warp_runtime import warp_device, warp_stream
 
-__all__ = ["raycast", "MeshBVH"]
+__all__ = ["MeshBVH", "raycast"]
 
 
 class MeshBVH:

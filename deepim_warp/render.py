@@ -29,7 +29,16 @@ from deepim_warp.kernels import raster as _raster
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.warp_runtime import warp_device, warp_stream
 
-__all__ = ["Light", "RenderOutput", "Rasterization", "render", "rasterize", "barycentrics", "random_lights"]
+__all__ = [
+    "Light",
+    "Rasterization",
+    "RenderOutput",
+    "barycentrics",
+    "project_vertices",
+    "random_lights",
+    "rasterize",
+    "render",
+]
 
 
 @dataclass(frozen=True)
@@ -65,7 +74,7 @@ def random_lights(batch: int, generator: torch.Generator | None = None, device: 
     theta = torch.rand(batch, generator=g) * torch.deg2rad(torch.tensor(80.0))
     phi = torch.rand(batch, generator=g) * 2 * torch.pi
     d = torch.stack([theta.sin() * phi.cos(), theta.sin() * phi.sin(), -theta.cos()], dim=-1)
-    u = lambda lo, hi, *shape: lo + (hi - lo) * torch.rand(*shape, generator=g)  # noqa: E731
+    u = lambda lo, hi, *shape: lo + (hi - lo) * torch.rand(*shape, generator=g)
     return Light(
         direction=d.to(device),
         ambient=u(0.2, 0.6, batch).to(device),
@@ -141,7 +150,8 @@ def _broadcast_inputs(
         mesh_ids = torch.arange(N, device=T_co.device).expand(B, N)
     else:
         if not isinstance(mesh_ids, torch.Tensor) or mesh_ids.dtype not in (torch.int32, torch.int64):
-            raise TypeError(f"mesh_ids: expected an integer tensor (B, N), got {getattr(mesh_ids, 'dtype', type(mesh_ids))}")
+            got = getattr(mesh_ids, "dtype", type(mesh_ids).__name__)
+            raise TypeError(f"mesh_ids: expected an integer tensor (B, N), got {got}")
         mesh_ids = mesh_ids.to(T_co.device).long()
         if mesh_ids.dim() == 1:
             mesh_ids = mesh_ids[:, None]
@@ -179,6 +189,26 @@ def _project(X: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     x = Kb[..., 0, 0] * X[..., 0] / zs + Kb[..., 0, 1] * X[..., 1] / zs + Kb[..., 0, 2]
     y = Kb[..., 1, 1] * X[..., 1] / zs + Kb[..., 1, 2]
     return torch.stack([x, y, z], dim=-1)
+
+
+def project_vertices(
+    meshes: Mesh | Sequence[Mesh] | MeshSet,
+    T_co: torch.Tensor,
+    K: torch.Tensor,
+    mesh_ids: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Every slot's vertices in the camera frame and projected, the input of :func:`rasterize`.
+
+    Args: as :func:`render` (``T_co`` (B, 4, 4) or (B, N, 4, 4); ``K`` (3, 3) or (B, 3, 3)).
+
+    Returns:
+        X_cam (B, N, Vmax, 3) camera-frame vertices (metres), verts_pix (B, N, Vmax, 3) as (x px, y px,
+        z m), and mesh_ids (B, N) int64; differentiable in ``T_co``, ``K`` and the mesh vertices.
+    """
+    mesh_set = as_mesh_set(meshes)
+    T, Kb, ids = _broadcast_inputs(mesh_set, T_co, K, mesh_ids)
+    X_cam = _camera_vertices(mesh_set, T, ids)
+    return X_cam, _project(X_cam, Kb.to(T.dtype)), ids
 
 
 def rasterize(
@@ -353,12 +383,10 @@ def render(
     """
     mesh_set = as_mesh_set(meshes)
     H, W = _check_size(size)
-    T, Kb, ids = _broadcast_inputs(mesh_set, T_co, K, mesh_ids)
-    B, N = ids.shape
+    X_cam, verts_pix, ids = project_vertices(mesh_set, T_co, K, mesh_ids)
+    T = T_co if T_co.dim() == 4 else T_co[:, None]
+    B = ids.shape[0]
     device, dtype = T.device, T.dtype
-
-    X_cam = _camera_vertices(mesh_set, T, ids)  # (B, N, V, 3)
-    verts_pix = _project(X_cam, Kb.to(dtype))
     ras = rasterize(mesh_set, verts_pix, ids, (H, W), near=near, far=far, cull_backfaces=cull_backfaces)
 
     fg = ras.slot >= 0
@@ -393,8 +421,9 @@ def render(
     if shading:
         lt = _light_tensors(light or Light(), B, device, dtype)
         R = T[..., :3, :3]
-        n_cam = mesh_set.padded("normals", device, dtype)[ids.clamp(min=0)] @ R.transpose(-1, -2)
-        n = F.normalize(interp_slot(n_cam), dim=-1)
+        corner = mesh_set.padded_normals(device, dtype)[mesh, face]  # (P, 3, 3)
+        n_obj = F.normalize((corner * bary[..., None]).sum(1), dim=-1)  # object frame, per pixel
+        n = (R[b, slot] @ n_obj[..., None])[..., 0]
         view = F.normalize(-pos, dim=-1)
         n = torch.where((n * view).sum(-1, keepdim=True) < 0, -n, n)  # two-sided lighting
         L = lt["direction"][b]

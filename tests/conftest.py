@@ -7,7 +7,18 @@ import os
 import pytest
 import torch
 
-_DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+def _warp_cpu() -> bool:
+    """warp can compile CPU kernels (a CUDA-only warp install, as on some GPU hosts, cannot)."""
+    import warp as wp
+
+    from deepim_warp import warp_runtime  # noqa: F401  (quiet warp before it initialises)
+
+    wp.init()
+    return wp.is_cpu_available()
+
+
+_DEVICES = (["cpu"] if _warp_cpu() else []) + (["cuda"] if torch.cuda.is_available() else [])
 
 
 def pytest_collection_modifyitems(config, items):

@@ -58,7 +58,7 @@ def test_glb_and_stl(tmp_path):
 def test_millimetre_mesh_is_reported_not_rescaled(tmp_path):
     path = tmp_path / "obj_000002.ply"
     _box_tm(scale=1000.0).export(path)
-    with pytest.raises(ValueError, match="millimetres.*units='mm'"):
+    with pytest.raises(ValueError, match=r"millimetres.*units='mm'"):
         load_mesh(path)
     mm = load_mesh(path, units="mm")
     assert abs(mm.diameter - float(np.linalg.norm([0.1, 0.2, 0.3]))) < 1e-6
@@ -80,7 +80,7 @@ def test_diameter_matches_brute_force_and_points_lie_on_surface():
 
 
 def test_bad_inputs(tmp_path):
-    with pytest.raises(FileNotFoundError, match="no_such.ply"):
+    with pytest.raises(FileNotFoundError, match=r"no_such\.ply"):
         load_mesh(tmp_path / "no_such.ply")
     with pytest.raises(ValueError, match="empty"):
         load_mesh(trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=int)))

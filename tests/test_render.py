@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -270,7 +272,7 @@ def test_gradcheck_colours_texture_vertices_pose():
     base = render(sphere, T, K, size)
     inner = _interior(base.mask)[0]
     assert int(inner.sum()) > 20
-    sel = lambda img: img[0][:, inner]  # noqa: E731
+    sel = lambda img: img[0][:, inner]
 
     colours = torch.rand(V, 3, dtype=torch.float64, requires_grad=True)
 
@@ -328,10 +330,15 @@ def test_direct_barycentrics_op_gradcheck():
     faces = torch.tensor([[[0, 1, 2]]])
     pix = torch.tensor([[0, 8, 9], [0, 6, 5]])
     zeros = torch.zeros(2, dtype=torch.long)
-    bary, _ = barycentrics(verts, faces, pix, zeros, zeros, zeros)
-    # Perspective-correct: interpolating 1/z linearly in screen space must give the 3-D depth.
-    b0, _ = barycentrics(verts.detach(), faces, pix, zeros, zeros, zeros)
-    assert torch.allclose(b0.sum(-1), torch.ones(2, dtype=torch.float64))
+    bary, _ = barycentrics(verts.detach(), faces, pix, zeros, zeros, zeros)
+    assert torch.allclose(bary.sum(-1), torch.ones(2, dtype=torch.float64))
+    # Perspective-correct: with f = 1 and c = 0, the camera points are (x z, y z, z); their bary-weighted
+    # mean must be the 3-D point on the triangle seen through the pixel, i.e. it projects onto the pixel.
+    p = verts.detach()[0, 0]
+    X = torch.stack([p[:, 0] * p[:, 2], p[:, 1] * p[:, 2], p[:, 2]], -1)
+    Xp = bary @ X
+    assert torch.allclose(Xp[:, 0] / Xp[:, 2], pix[:, 2].double())
+    assert torch.allclose(Xp[:, 1] / Xp[:, 2], pix[:, 1].double())
     assert torch.autograd.gradcheck(lambda v: barycentrics(v, faces, pix, zeros, zeros, zeros)[0], (verts,))
 
 
@@ -367,17 +374,32 @@ def test_device_mismatch_is_reported(cuda_device):
         render(make_box(), T, K0, (H, W))
 
 
-def test_cuda_matches_cpu(cuda_device):
-    meshes = [ycb_mesh(), make_box((0.05, 0.05, 0.05)), torus_mesh()]
+GOLDEN = Path(__file__).parent / "data" / "render_golden.npz"
+
+
+def _golden_scene():
+    meshes = [make_sphere(0.05, 4), make_box((0.05, 0.05, 0.05)), torus_mesh()]
     T = random_poses(12, seed=9).view(4, 3, 4, 4)
-    big = torch.eye(4)[None, None].repeat(4, 3, 1, 1)  # huge triangles: the large-triangle path
-    big[:, 1, 2, 3] = 0.06
-    T[:, 1] = big[:, 1]
-    cpu = render(meshes, T, K0, (H, W))
-    gpu = render(meshes, T.to(cuda_device), K0.to(cuda_device), (H, W))
-    assert torch.equal(cpu.instance, gpu.instance.cpu())
-    assert torch.equal(cpu.tri_id, gpu.tri_id.cpu())
-    assert float((cpu.depth - gpu.depth.cpu()).abs().max()) < 1e-5
+    T[:, 1] = torch.eye(4)
+    T[:, 1, 2, 3] = 0.06  # a box close to the camera: huge triangles, the large-triangle path
+    return meshes, T
+
+
+def test_matches_golden_on_every_device(device):
+    """CPU and CUDA give the same ids and depths: both are held to one golden file made on the CPU.
+
+    Regenerate it (on a CPU with warp's CPU compiler) with ``DEEPIM_REGEN_GOLDEN=1``.
+    """
+    meshes, T = _golden_scene()
+    out = render(meshes, T.to(device), K0.to(device), (H, W))
+    inst, face, depth = (x.cpu().numpy() for x in (out.instance, out.tri_id, out.depth))
+    if os.environ.get("DEEPIM_REGEN_GOLDEN") == "1" and device.type == "cpu":
+        GOLDEN.parent.mkdir(exist_ok=True)
+        np.savez_compressed(GOLDEN, instance=inst.astype(np.int8), face=face.astype(np.int32), depth=depth)
+    ref = np.load(GOLDEN)
+    assert (inst == ref["instance"]).all()
+    assert (face == ref["face"]).all()
+    assert np.abs(depth - ref["depth"]).max() < 1e-5
 
 
 def test_large_triangles_close_to_camera_match_ray_caster(device):

@@ -1,0 +1,149 @@
+"""The ``deepim-warp`` command: one entry point, one subcommand per job.
+
+    deepim-warp render      render the built-in scene (or your meshes) to a PNG: RGB | depth | instances
+    deepim-warp bench       time the rasterizer, render() and the BVH ray caster on this machine
+    deepim-warp bop-export  write a synthetic scene set in BOP format, rendered with render()
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+__all__ = ["build_parser", "main"]
+
+
+def _device(name: str | None) -> torch.device:
+    if name in (None, "auto"):
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(name)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit(f"--device: {name} was asked for, but torch sees no CUDA device here")
+    return dev
+
+
+def _load_meshes(paths: list[str] | None, units: str):
+    from deepim_warp.mesh import load_mesh
+    from deepim_warp.scenes import builtin_meshes
+
+    if not paths:
+        return builtin_meshes()
+    return [load_mesh(p, units=units) for p in paths]
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    """Render a scene and write a PNG strip (RGB, depth, instance ids) per view."""
+    import numpy as np
+    from PIL import Image
+
+    from deepim_warp.render import random_lights, render
+    from deepim_warp.scenes import builtin_scene, colorize_instances, depth_to_image
+
+    device = _device(args.device)
+    size = (args.height, args.width)
+    meshes, T, K = builtin_scene(args.views, size=size, seed=args.seed)
+    if args.mesh:
+        meshes = _load_meshes(args.mesh, args.units)
+        T = T[:, : len(meshes)]
+        if len(meshes) > T.shape[1]:
+            raise SystemExit(f"--mesh: at most {T.shape[1]} meshes in the built-in layout, got {len(meshes)}")
+    light = random_lights(args.views, torch.Generator().manual_seed(args.seed), device)
+    t0 = time.perf_counter()
+    out = render(meshes, T.to(device), K.to(device), size, light=light)
+    elapsed = time.perf_counter() - t0
+    strip = torch.cat([out.rgb.detach().cpu(), depth_to_image(out.depth), colorize_instances(out.instance)], dim=3)
+    grid = torch.cat(list(strip), dim=1)  # views stacked vertically
+    img = (grid.clamp(0, 1).permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
+    out_path = Path(args.out)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(img).save(out_path)
+    visible = [sorted(set(v.unique().tolist()) - {0}) for v in out.instance.cpu()]
+    print(f"rendered {args.views} view(s) of {len(meshes)} objects at {args.width}x{args.height} on {device} "
+          f"in {elapsed * 1e3:.1f} ms (first call includes kernel loading); visible instance ids per view: "
+          f"{visible}")
+    print(f"wrote {out_path} (left to right: RGB, depth, instance ids)")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    """Time rasterize / render / raycast and print a table (optionally write JSON)."""
+    from deepim_warp.bench import bench_render, format_render_table, machine
+
+    device = _device(args.device)
+    batches = args.batches or ([1, 16, 64] if device.type == "cuda" else [1])
+    print(f"machine: {machine(device)}; 640x480 views")
+    rows = bench_render(device, batches, args.meshes, args.objects, args.ops, args.repeat)
+    print(format_render_table(rows))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({"machine": machine(device), "rows": rows}, indent=1))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def cmd_bop_export(args: argparse.Namespace) -> int:
+    """Write a synthetic BOP dataset rendered with render()."""
+    from deepim_warp.bop import export_synthetic_bop
+
+    meshes = _load_meshes(args.mesh, args.units)
+    root = export_synthetic_bop(
+        args.out, list(enumerate(meshes, start=1)), n_scenes=args.scenes, n_images_per_scene=args.images,
+        size=(args.height, args.width), seed=args.seed, device=str(_device(args.device)),
+    )
+    print(f"wrote a BOP dataset with {args.scenes} scene(s) x {args.images} image(s) to {root}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``deepim-warp`` (subcommands and their options)."""
+    p = argparse.ArgumentParser(prog="deepim-warp", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def common(sp, size=(480, 640)):
+        sp.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (CUDA when present)")
+        sp.add_argument("--height", type=int, default=size[0], help="image height in pixels")
+        sp.add_argument("--width", type=int, default=size[1], help="image width in pixels")
+        sp.add_argument("--seed", type=int, default=0, help="seed of poses and lights")
+        sp.add_argument("--mesh", nargs="+", default=None, help="mesh files to use instead of the built-in objects")
+        sp.add_argument("--units", default="auto", choices=["auto", "m", "mm", "cm"], help="units of --mesh files")
+
+    r = sub.add_parser("render", help="render the built-in scene to a PNG", description=cmd_render.__doc__)
+    common(r)
+    r.add_argument("--views", type=int, default=2, help="how many views (rows of the PNG)")
+    r.add_argument("--out", default="out/render.png", help="PNG to write")
+    r.set_defaults(func=cmd_render)
+
+    b = sub.add_parser("bench", help="time the renderer on this machine", description=cmd_bench.__doc__)
+    b.add_argument("--device", default="auto", help="cpu, cuda or auto")
+    b.add_argument("--batches", type=int, nargs="+", default=None,
+                   help="views per call (default 1 16 64 on CUDA, 1 on CPU)")
+    b.add_argument("--meshes", nargs="+", default=["box12", "1k", "20k"], choices=["box12", "1k", "20k", "100k"])
+    b.add_argument("--objects", type=int, nargs="+", default=[1, 5])
+    b.add_argument("--ops", nargs="+", default=["raster", "render", "raycast"], choices=["raster", "render", "raycast"])
+    b.add_argument("--repeat", type=int, default=5)
+    b.add_argument("--json", default=None, help="also write the rows as JSON here")
+    b.set_defaults(func=cmd_bench)
+
+    e = sub.add_parser("bop-export", help="write a synthetic BOP dataset", description=cmd_bop_export.__doc__)
+    common(e)
+    e.add_argument("out", help="dataset root to write")
+    e.add_argument("--scenes", type=int, default=1, help="number of scene folders")
+    e.add_argument("--images", type=int, default=10, help="images per scene")
+    e.set_defaults(func=cmd_bop_export)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``deepim-warp`` with ``argv`` (default: the process arguments)."""
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
