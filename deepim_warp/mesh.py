@@ -382,6 +382,27 @@ class MeshSet:
             rows.append(torch.nn.functional.pad(t.to(dtype), (0, 0, 0, self.max_vertices - m.num_vertices)))
         return torch.stack(rows)
 
+    def texture_atlas(self, device) -> tuple[torch.Tensor, torch.Tensor]:
+        """All textures packed for the fused shading kernel: ``atlas (T, 3) float32`` texels (row-major,
+        row 0 = top of each image) and ``tex_info (M, 3) int32`` = (offset, width, height), width 0 for
+        meshes without a texture. Rebuilt only when a mesh's texture tensor is replaced."""
+        key = (str(torch.device(device)), tuple(id(m.texture) for m in self.meshes))
+        if getattr(self, "_atlas_key", None) != key:
+            chunks, info, offset = [], [], 0
+            for m in self.meshes:
+                t = m.to(device)["texture"]
+                if t is None:
+                    info.append((0, 0, 0))
+                    continue
+                _, h, w = t.shape
+                chunks.append(t.detach().to(torch.float32).permute(1, 2, 0).reshape(-1, 3))
+                info.append((offset, w, h))
+                offset += h * w
+            atlas = torch.cat(chunks) if chunks else torch.zeros(1, 3, device=device)
+            self._atlas = (atlas.contiguous(), torch.tensor(info, dtype=torch.int32, device=device))
+            self._atlas_key = key
+        return self._atlas
+
     def textures(self, device) -> list[torch.Tensor | None]:
         """Each mesh's (3, Ht, Wt) texture on ``device``, or None."""
         return [m.to(device)["texture"] for m in self.meshes]

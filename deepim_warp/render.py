@@ -26,6 +26,7 @@ import warp as wp
 
 from deepim_warp.checks import ShapeError, check_finite, check_float, check_intrinsics, check_same_device, check_shape
 from deepim_warp.kernels import raster as _raster
+from deepim_warp.kernels import shade as _shade
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.warp_runtime import warp_device, warp_stream
 
@@ -211,6 +212,60 @@ def project_vertices(
     return X_cam, _project(X_cam, Kb.to(T.dtype)), ids
 
 
+def _zbuffer(
+    mesh_set: MeshSet,
+    verts_pix: torch.Tensor,
+    mesh_ids: torch.Tensor,
+    H: int,
+    W: int,
+    near: float,
+    far: float,
+    cull_backfaces: bool,
+) -> torch.Tensor:
+    """Run the rasterization kernels; returns the (B, H, W) int64 z-buffer of ``depth << 32 | id`` keys."""
+    if not (0 < near < far):
+        raise ValueError(f"near, far: expected 0 < near < far, got near={near}, far={far}")
+    if far >= 2.0 ** (63 - 32 - _raster.DEPTH_BITS):
+        raise ValueError(f"far: expected less than {2.0 ** (63 - 32 - _raster.DEPTH_BITS):g} m, got {far}")
+    B, N = mesh_ids.shape
+    device = verts_pix.device
+    faces, face_count = mesh_set.face_buffers(device)
+    verts32 = verts_pix.detach().to(torch.float32).contiguous()
+    slot_mesh = mesh_ids.to(torch.int32).contiguous()
+    fmax = mesh_set.max_faces
+    zbuf = torch.full((B, H, W), _raster.EMPTY_KEY, dtype=torch.int64, device=device)
+    # Large-triangle queue: room for 64 per view and slot (more than a closed mesh shows); any overflow
+    # is rasterized by the triangle's own thread, slower but still correct.
+    queue_cap = max(1, min(B * N * fmax, max(1024, 64 * B * N)))
+    queue = torch.empty(queue_cap, 3, dtype=torch.int32, device=device)
+    queue_count = torch.zeros(1, dtype=torch.int32, device=device)
+    spread = 128 if device.type == "cuda" else 1
+
+    w_verts = wp.from_torch(verts32, dtype=wp.vec3)
+    w_faces = wp.from_torch(faces, dtype=wp.vec3i)
+    w_slot = wp.from_torch(slot_mesh)
+    w_zbuf = wp.from_torch(zbuf)
+    w_queue = wp.from_torch(queue, dtype=wp.vec3i)
+    w_qcount = wp.from_torch(queue_count)
+    common = dict(device=warp_device(device), stream=warp_stream(device))
+    cull = int(bool(cull_backfaces))
+    wp.launch(
+        _raster.raster_triangles_kernel,
+        dim=(B, N, fmax),
+        inputs=[w_verts, w_faces, wp.from_torch(face_count), w_slot, fmax, W, H, float(near), float(far), cull,
+                w_zbuf, w_queue, w_qcount],
+        **common,
+    )
+    wp.launch(
+        _raster.raster_large_kernel,
+        dim=(queue_cap, spread),
+        inputs=[w_verts, w_faces, w_slot, fmax, W, H, float(near), float(far), cull,
+                w_queue, w_qcount, spread, w_zbuf],
+        **common,
+    )
+    return zbuf
+
+
 def rasterize(
     meshes: Mesh | Sequence[Mesh] | MeshSet,
     verts_pix: torch.Tensor,
@@ -236,55 +291,17 @@ def rasterize(
     """
     mesh_set = as_mesh_set(meshes)
     H, W = _check_size(size)
-    if not (0 < near < far):
-        raise ValueError(f"near, far: expected 0 < near < far, got near={near}, far={far}")
-    if far >= 2.0 ** (63 - 32 - _raster.DEPTH_BITS):
-        raise ValueError(f"far: expected less than {2.0 ** (63 - 32 - _raster.DEPTH_BITS):g} m, got {far}")
-    B, N = mesh_ids.shape
+    zbuf = _zbuffer(mesh_set, verts_pix, mesh_ids, H, W, near, far, cull_backfaces)
+    B = mesh_ids.shape[0]
     device = verts_pix.device
-    faces, face_count = mesh_set.face_buffers(device)
-    wp_device = warp_device(device)
-    stream = warp_stream(device)
-
-    verts32 = verts_pix.detach().to(torch.float32).contiguous()
-    slot_mesh = mesh_ids.to(torch.int32).contiguous()
-    fmax = mesh_set.max_faces
-    zbuf = torch.full((B, H, W), _raster.EMPTY_KEY, dtype=torch.int64, device=device)
-    queue_cap = max(1, min(B * N * fmax, max(1024, 64 * B * N)))
-    queue = torch.empty(queue_cap, 3, dtype=torch.int32, device=device)
-    queue_count = torch.zeros(1, dtype=torch.int32, device=device)
-    spread = 128 if device.type == "cuda" else 1
-
-    w_verts = wp.from_torch(verts32, dtype=wp.vec3)
-    w_faces = wp.from_torch(faces, dtype=wp.vec3i)
-    w_fcount = wp.from_torch(face_count)
-    w_slot = wp.from_torch(slot_mesh)
-    w_zbuf = wp.from_torch(zbuf)
-    w_queue = wp.from_torch(queue, dtype=wp.vec3i)
-    w_qcount = wp.from_torch(queue_count)
-    common = dict(device=wp_device, stream=stream)
-    cull = int(bool(cull_backfaces))
-    wp.launch(
-        _raster.raster_triangles_kernel,
-        dim=(B, N, fmax),
-        inputs=[w_verts, w_faces, w_fcount, w_slot, fmax, W, H, float(near), float(far), cull,
-                w_zbuf, w_queue, w_qcount],
-        **common,
-    )
-    wp.launch(
-        _raster.raster_large_kernel,
-        dim=(queue_cap, spread),
-        inputs=[w_verts, w_faces, w_slot, fmax, W, H, float(near), float(far), cull,
-                w_queue, w_qcount, spread, w_zbuf],
-        **common,
-    )
     slot = torch.empty(B, H, W, dtype=torch.int32, device=device)
     face = torch.empty(B, H, W, dtype=torch.int32, device=device)
     wp.launch(
         _raster.resolve_kernel,
         dim=(B, H, W),
-        inputs=[w_zbuf, fmax, wp.from_torch(slot), wp.from_torch(face)],
-        **common,
+        inputs=[wp.from_torch(zbuf), mesh_set.max_faces, wp.from_torch(slot), wp.from_torch(face)],
+        device=warp_device(device),
+        stream=warp_stream(device),
     )
     slot, face = slot.long(), face.long()
     mesh = torch.where(slot >= 0, mesh_ids.gather(1, slot.clamp(min=0).view(B, -1)).view(B, H, W), -1)
@@ -357,6 +374,7 @@ def render(
     near: float = 0.01,
     far: float = 100.0,
     cull_backfaces: bool = False,
+    differentiable: bool | None = None,
 ) -> RenderOutput:
     """Render B views of a scene of N object slots with one z-buffer per view (objects occlude each other).
 
@@ -374,6 +392,10 @@ def render(
         near, far: depth range in metres; triangles crossing it are culled whole, never clipped.
         cull_backfaces: drop faces whose outward normal points away from the camera (speed; closed
             meshes only).
+        differentiable: True runs interpolation and shading in torch (autograd, any float dtype); False
+            runs them fused in one warp kernel (float32, no gradient, much faster). Default: torch only
+            where a gradient is wanted (grad mode on and an input requires grad) or the dtype is not
+            float32. Both give the same images.
 
     Returns:
         A :class:`RenderOutput` in ``T_co``'s dtype and device. Gradients flow to ``T_co``, ``K``, vertex
@@ -387,6 +409,15 @@ def render(
     T = T_co if T_co.dim() == 4 else T_co[:, None]
     B = ids.shape[0]
     device, dtype = T.device, T.dtype
+    lt = _light_tensors(light or Light(), B, device, dtype)
+    if differentiable is None:
+        differentiable = dtype != torch.float32 or (torch.is_grad_enabled() and _wants_grad(mesh_set, T_co, K, lt))
+    if not differentiable:
+        if dtype != torch.float32:
+            raise TypeError(f"T_co: the fused (differentiable=False) path renders float32, got {dtype}")
+        out = _render_fused(mesh_set, X_cam, verts_pix, T, ids, (H, W), lt,
+                            float((light or Light()).shininess), shading, near, far, cull_backfaces)
+        return _with_background(out, background, H, W)
     ras = rasterize(mesh_set, verts_pix, ids, (H, W), near=near, far=far, cull_backfaces=cull_backfaces)
 
     fg = ras.slot >= 0
@@ -419,7 +450,6 @@ def render(
             albedo = albedo.index_put((sel.nonzero()[:, 0],), sampled[0, :, 0].T * albedo[sel])
 
     if shading:
-        lt = _light_tensors(light or Light(), B, device, dtype)
         R = T[..., :3, :3]
         corner = mesh_set.padded_normals(device, dtype)[mesh, face]  # (P, 3, 3)
         n_obj = F.normalize((corner * bary[..., None]).sum(1), dim=-1)  # object frame, per pixel
@@ -442,18 +472,103 @@ def render(
     depth = torch.zeros(B * H * W, dtype=dtype, device=device).index_copy(0, lin, pos[:, 2]).view(B, 1, H, W)
     bary_img = torch.zeros(B * H * W, 3, dtype=dtype, device=device).index_copy(0, lin, bary)
     bary_img = bary_img.view(B, H, W, 3).permute(0, 3, 1, 2)
-    mask = fg[:, None].to(dtype)
-    if background is not None:
-        check_float(background, "background")
-        bg = background if background.dim() == 4 else background[None]
-        check_shape(bg, ("*", 3, H, W), "background")
-        rgb = rgb + (1 - mask) * bg.to(device=device, dtype=dtype)
-    return RenderOutput(
+    out = RenderOutput(
         rgb=rgb,
         depth=depth,
-        mask=mask,
+        mask=fg[:, None].to(dtype),
         instance=(ras.slot + 1)[:, None],
         tri_id=ras.face[:, None],
         bary=bary_img,
         mesh_id=ras.mesh[:, None],
+    )
+    return _with_background(out, background, H, W)
+
+
+def _with_background(out: RenderOutput, background: torch.Tensor | None, H: int, W: int) -> RenderOutput:
+    """Put ``background`` (B, 3, H, W) or (3, H, W) behind the objects."""
+    if background is None:
+        return out
+    check_float(background, "background")
+    bg = background if background.dim() == 4 else background[None]
+    check_shape(bg, ("*", 3, H, W), "background")
+    out.rgb = out.rgb + (1 - out.mask) * bg.to(device=out.rgb.device, dtype=out.rgb.dtype)
+    return out
+
+
+def _wants_grad(mesh_set: MeshSet, T_co: torch.Tensor, K: torch.Tensor, lt: dict) -> bool:
+    """Whether any input of a render needs a gradient."""
+    tensors = [T_co, K, *lt.values()]
+    for m in mesh_set.meshes:
+        tensors += [m.vertices, m.vertex_colors, m.color, m.texture, m.uvs]
+    return any(t is not None and t.requires_grad for t in tensors)
+
+
+def _render_fused(
+    mesh_set: MeshSet,
+    X_cam: torch.Tensor,
+    verts_pix: torch.Tensor,
+    T: torch.Tensor,
+    ids: torch.Tensor,
+    size: tuple[int, int],
+    lt: dict,
+    shininess: float,
+    shading: bool,
+    near: float,
+    far: float,
+    cull_backfaces: bool,
+) -> RenderOutput:
+    """Rasterize, then resolve + interpolate + shade in one warp kernel (float32, no gradient)."""
+    H, W = size
+    B = ids.shape[0]
+    device = T.device
+    f32 = torch.float32
+    with torch.no_grad():
+        zbuf = _zbuffer(mesh_set, verts_pix, ids, H, W, near, far, cull_backfaces)
+        faces, _ = mesh_set.face_buffers(device)
+        atlas, tex_info = mesh_set.texture_atlas(device)
+        normals = mesh_set.padded_normals(device, f32)
+        M, Fmax = normals.shape[:2]
+        rgb = torch.empty(B, 3, H, W, device=device)
+        depth = torch.empty(B, H, W, device=device)
+        bary = torch.empty(B, 3, H, W, device=device)
+        slot = torch.empty(B, H, W, dtype=torch.int32, device=device)
+        face = torch.empty(B, H, W, dtype=torch.int32, device=device)
+        coef = torch.stack([lt["ambient"], lt["diffuse"], lt["specular"]], -1).to(f32).contiguous()
+        wp.launch(
+            _shade.shade_kernel,
+            dim=(B, H, W),
+            inputs=[
+                wp.from_torch(zbuf),
+                mesh_set.max_faces,
+                wp.from_torch(ids.to(torch.int32).contiguous()),
+                wp.from_torch(faces, dtype=wp.vec3i),
+                wp.from_torch(verts_pix.detach().to(f32).contiguous(), dtype=wp.vec3),
+                wp.from_torch(X_cam.detach().to(f32).contiguous(), dtype=wp.vec3),
+                wp.from_torch(T[..., :3, :3].detach().to(f32).contiguous(), dtype=wp.mat33),
+                wp.from_torch(mesh_set.padded("albedo", device, f32).detach().contiguous(), dtype=wp.vec3),
+                wp.from_torch(mesh_set.padded("uvs", device, f32).detach().contiguous(), dtype=wp.vec2),
+                wp.from_torch(normals.reshape(M, Fmax * 3, 3).contiguous(), dtype=wp.vec3),
+                wp.from_torch(tex_info, dtype=wp.vec3i),
+                wp.from_torch(atlas, dtype=wp.vec3),
+                wp.from_torch(lt["direction"].to(f32).contiguous(), dtype=wp.vec3),
+                wp.from_torch(coef, dtype=wp.vec3),
+                wp.from_torch(lt["color"].to(f32).contiguous(), dtype=wp.vec3),
+                shininess,
+                int(bool(shading)),
+            ],
+            outputs=[wp.from_torch(rgb), wp.from_torch(depth), wp.from_torch(bary), wp.from_torch(slot),
+                     wp.from_torch(face)],
+            device=warp_device(device),
+            stream=warp_stream(device),
+        )
+        slot, face = slot.long(), face.long()
+        mesh = torch.where(slot >= 0, ids.gather(1, slot.clamp(min=0).view(B, -1)).view(B, H, W), -1)
+    return RenderOutput(
+        rgb=rgb,
+        depth=depth[:, None],
+        mask=(slot >= 0)[:, None].to(f32),
+        instance=(slot + 1)[:, None],
+        tri_id=face[:, None],
+        bary=bary,
+        mesh_id=mesh[:, None],
     )

@@ -412,3 +412,29 @@ def test_large_triangles_close_to_camera_match_ray_caster(device):
     assert int((m ^ mr).sum()) <= 6
     both = m & mr
     assert float((out.depth[:, 0][both] - depth_ref[both]).abs().max()) < 1e-5
+
+
+def test_fused_kernel_matches_torch_path(device):
+    """The fused warp shading kernel and the differentiable torch path give the same render."""
+    box = make_box((0.06, 0.05, 0.04), color=(0.3, 0.6, 0.9))
+    sphere = make_sphere(0.04, 3)
+    sphere.vertex_colors = torch.rand(sphere.num_vertices, 3, generator=torch.Generator().manual_seed(0))
+    plane = trimesh.Trimesh([[-0.05, -0.05, 0], [0.05, -0.05, 0], [0.05, 0.05, 0], [-0.05, 0.05, 0]],
+                            [[0, 2, 1], [0, 3, 2]], process=False)
+    tex = mesh_from_trimesh(plane, "m", 10, torch.tensor([0.5, 0.5, 0.5]), "plane", 0, 1.0)
+    tex.uvs = torch.tensor([[-0.3, 0.1], [1.4, 0.1], [1.4, 0.9], [-0.3, 0.9]])  # wraps around
+    tex.texture = torch.rand(3, 5, 7, generator=torch.Generator().manual_seed(1))
+    meshes = [box, sphere, tex]
+    T = random_poses(9, seed=21, z=(0.35, 0.6), xy=0.05).view(3, 3, 4, 4).to(device)
+    lights = random_lights(3, torch.Generator().manual_seed(2), device)
+    lights = Light(lights.direction, lights.ambient, lights.diffuse, lights.specular + 0.2, 15.0, lights.color)
+    a = render(meshes, T, K0.to(device), (H, W), light=lights, differentiable=True)
+    b = render(meshes, T, K0.to(device), (H, W), light=lights, differentiable=False)
+    assert torch.equal(a.instance, b.instance) and torch.equal(a.tri_id, b.tri_id)
+    assert torch.equal(a.mesh_id, b.mesh_id) and torch.equal(a.mask, b.mask)
+    assert float((a.depth - b.depth).abs().max()) < 1e-6
+    assert float((a.bary - b.bary).abs().max()) < 1e-4
+    assert float((a.rgb - b.rgb).abs().max()) < 1e-4
+    assert int((b.instance == 3).sum()) > 50  # the textured plane is in view
+    # Default: no input wants a gradient, so the fused path runs; it is the same image.
+    assert torch.equal(render(meshes, T, K0.to(device), (H, W), light=lights).rgb, b.rgb)
