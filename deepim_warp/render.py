@@ -229,6 +229,7 @@ def _zbuffer(
         raise ValueError(f"far: expected less than {2.0 ** (63 - 32 - _raster.DEPTH_BITS):g} m, got {far}")
     B, N = mesh_ids.shape
     device = verts_pix.device
+    common = dict(device=warp_device(device), stream=warp_stream(device))  # initialises warp
     faces, face_count = mesh_set.face_buffers(device)
     verts32 = verts_pix.detach().to(torch.float32).contiguous()
     slot_mesh = mesh_ids.to(torch.int32).contiguous()
@@ -247,7 +248,6 @@ def _zbuffer(
     w_zbuf = wp.from_torch(zbuf)
     w_queue = wp.from_torch(queue, dtype=wp.vec3i)
     w_qcount = wp.from_torch(queue_count)
-    common = dict(device=warp_device(device), stream=warp_stream(device))
     cull = int(bool(cull_backfaces))
     wp.launch(
         _raster.raster_triangles_kernel,

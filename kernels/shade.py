@@ -11,7 +11,6 @@ height)`` locates mesh m's texture (width 0: no texture). Sampling matches ``tor
 """
 
 import warp as wp
-
 from deepim_warp.kernels.raster import EMPTY_KEY
 
 _ID_MASK = wp.constant(wp.int64(0xFFFFFFFF))
