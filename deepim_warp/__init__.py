@@ -9,11 +9,12 @@ from deepim_warp import geometry, metrics, symmetry
 from deepim_warp.bop import BopDataset, BopResult, read_bop_results, write_bop_results
 from deepim_warp.checks import ShapeError
 from deepim_warp.network import DeepIMNet, NetworkConfig, load_model, save_model
+from deepim_warp.refine import RefineResult, refine
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "BopDataset", "BopResult", "DeepIMNet", "NetworkConfig", "ShapeError", "__version__", "load_model",
-    "read_bop_results", "save_model", "write_bop_results",
+    "BopDataset", "BopResult", "DeepIMNet", "NetworkConfig", "RefineResult", "ShapeError", "__version__",
+    "load_model", "read_bop_results", "refine", "save_model", "write_bop_results",
     "geometry", "metrics", "symmetry",
 ]

@@ -1,0 +1,223 @@
+"""Benchmark of ``deepim_warp.refine``: latency and throughput, split into render / zoom / network / update.
+
+For each batch size (objects refined together in one ``refine`` call, all in one image) the script times
+whole calls of ``refine(..., iters=N)`` and reads the per-phase seconds that refine itself reports through its
+``profile=`` dict (CUDA is synchronised at each phase boundary only while profiling, so the phase split
+comes from separate, profiled calls and the headline latency from unprofiled ones). Phases:
+
+- ``prepare``: input checks, conversion and transfer (once per call);
+- ``render``: the full-image visibility pass for the zoom box and the render into the crop;
+- ``zoom``: zoom box, crop intrinsics, resampling of the observed image;
+- ``network``: building the input stack and the forward pass (bf16 autocast on CUDA; channels_last weights);
+- ``update``: the disentangled update (``delta_to_pose``) and the update sizes.
+
+The network is a randomly initialised ``DeepIMNet`` (no trained weights exist yet) with small random head
+weights, so that poses move and every iteration renders a new pose. The object is a procedural sphere
+(``--subdivisions``) or any mesh file (``--mesh``), seen by a VGA-like camera (LINEMOD's focal length, scaled
+to ``--image-size``) at 0.5 - 0.9 m.
+
+Examples::
+
+    python benchmarks/refine.py --device cpu --width-mult 0.25 --input-size 192x256 --json cpu.json
+    python benchmarks/refine.py --device cuda --json h100.json           # 480x640, full width, batches 1/16/64
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import statistics
+import time
+
+import torch
+import warp as wp
+
+from deepim_warp.geometry import euler_to_rotation_matrix
+from deepim_warp.mesh import load_mesh, make_sphere
+from deepim_warp.network import DeepIMNet, NetworkConfig, count_parameters
+from deepim_warp.refine import PHASES, refine
+
+# Targets from issue 4 (480x640, full width, one H100): a reference for the printed table, not a result.
+TARGET_LATENCY_MS_1x4 = 8.0
+TARGET_OBJECT_ITERS_PER_S = 1200 * 4
+
+
+def _size(text: str) -> tuple[int, int]:
+    parts = text.lower().replace(",", "x").split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        raise argparse.ArgumentTypeError(f"expected HxW such as 480x640, got {text!r}")
+    return int(parts[0]), int(parts[1])
+
+
+def _batches(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated ints such as 1,16,64, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"expected positive batch sizes, got {text!r}")
+    return values
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu or cuda")
+    p.add_argument("--iters", type=int, default=4, help="refinement iterations per call (default 4)")
+    p.add_argument("--batch", type=_batches, default=[1, 16, 64], help="objects per call, e.g. 1,16,64")
+    p.add_argument("--width-mult", type=float, default=1.0, help="network width multiplier (1.0 = paper)")
+    p.add_argument("--input-size", type=_size, default=(480, 640),
+                   help="network input HxW, multiples of 32 (default 480x640)")
+    p.add_argument("--image-size", type=_size, default=(480, 640), help="observed image HxW (default 480x640)")
+    p.add_argument("--mesh", default=None, help="a mesh file (trimesh-readable); default: a sphere")
+    p.add_argument("--mesh-units", default="auto", choices=["auto", "m", "mm", "cm"], help="units of --mesh")
+    p.add_argument("--subdivisions", type=int, default=4, help="icosphere subdivisions of the default mesh")
+    p.add_argument("--repeats", type=int, default=10, help="timed calls per batch size")
+    p.add_argument("--warmup", type=int, default=2, help="untimed calls per batch size first")
+    p.add_argument("--amp", choices=["auto", "on", "off"], default="auto",
+                   help="bf16 autocast for the network: auto = on for CUDA, off for CPU")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None, help="write the results to this JSON file")
+    return p
+
+
+def _scene(batch: int, image_size: tuple[int, int], gen: torch.Generator):
+    """One camera, ``batch`` objects spread over the image, 0.5 - 0.9 m away, random rotations."""
+    H, W = image_size
+    f = 572.4 * W / 640  # LINEMOD's focal length, scaled to the image width
+    K = torch.tensor([[f, 0.0, (W - 1) / 2], [0.0, f, (H - 1) / 2], [0.0, 0.0, 1.0]])
+    z = 0.5 + 0.4 * torch.rand(batch, generator=gen, dtype=torch.float64)
+    # Centres uniformly inside the middle 70% of the image.
+    u = (torch.rand(batch, generator=gen, dtype=torch.float64) - 0.5) * 0.7 * W
+    v = (torch.rand(batch, generator=gen, dtype=torch.float64) - 0.5) * 0.7 * H
+    T = torch.eye(4, dtype=torch.float64).repeat(batch, 1, 1)
+    angles = (torch.rand(batch, 3, generator=gen, dtype=torch.float64) - 0.5) * 2 * math.pi
+    T[:, :3, :3] = euler_to_rotation_matrix(angles)
+    T[:, 0, 3], T[:, 1, 3], T[:, 2, 3] = u / f * z, v / f * z, z
+    image = torch.rand(3, H, W, generator=gen)
+    return image, K, T.float()
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the benchmark; print a table and return (and optionally write) the results as a dict."""
+    args = _parser().parse_args(argv)
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: torch sees no CUDA device")
+    if args.iters < 1 or args.repeats < 1 or args.warmup < 0:
+        raise SystemExit("--iters and --repeats must be >= 1, --warmup >= 0")
+    amp = {"auto": None, "on": True, "off": False}[args.amp]
+    gen = torch.Generator().manual_seed(args.seed)
+
+    if args.mesh:
+        mesh = load_mesh(args.mesh, units=args.mesh_units)
+    else:
+        mesh = make_sphere(0.05, subdivisions=args.subdivisions, color=(0.8, 0.5, 0.3), n_points=100)
+    torch.manual_seed(args.seed)
+    cfg = NetworkConfig(width_mult=args.width_mult, input_size=args.input_size, aux_heads=False)
+    net = DeepIMNet(cfg)
+    with torch.no_grad():  # small random heads: poses move, every iteration renders a new pose
+        net.quat_head.weight.normal_(0.0, 1e-3)
+        net.trans_head.weight.normal_(0.0, 1e-3)
+    net = net.to(device).eval()
+    if device.type == "cuda":
+        net = net.to(memory_format=torch.channels_last)
+
+    dev_name = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
+    print(f"device: {device} ({dev_name}); torch {torch.__version__}, warp {wp.__version__}")
+    print(f"network: width {args.width_mult}, input {args.input_size[0]}x{args.input_size[1]}, "
+          f"{count_parameters(net) / 1e6:.2f}M parameters; image {args.image_size[0]}x{args.image_size[1]}; "
+          f"mesh {mesh.name} with {mesh.num_faces} faces; iters {args.iters}; "
+          f"amp {'bf16' if (amp if amp is not None else device.type == 'cuda') else 'off'}")
+
+    rows = []
+    for B in args.batch:
+        image, K, T0 = _scene(B, args.image_size, gen)
+        image, K, T0 = image.to(device), K.to(device), T0.to(device)
+
+        def call(profile=None, image=image, K=K, T0=T0):
+            return refine(image, K, mesh, T0, iters=args.iters, model=net, amp=amp, profile=profile)
+
+        t_first = time.perf_counter()
+        call()  # first call: warp kernel compilation / cuDNN autotuning on a fresh process
+        _sync(device)
+        first_s = time.perf_counter() - t_first
+        for _ in range(args.warmup):
+            call()
+        _sync(device)
+        times = []
+        for _ in range(args.repeats):
+            t = time.perf_counter()
+            call()
+            _sync(device)
+            times.append(time.perf_counter() - t)
+        phases: dict[str, float] = {}
+        prof_total = 0.0
+        for _ in range(args.repeats):
+            t = time.perf_counter()
+            call(profile=phases)
+            _sync(device)
+            prof_total += time.perf_counter() - t
+        phase_ms = {k: phases.get(k, 0.0) / args.repeats * 1e3 for k in PHASES}
+        prof_ms = prof_total / args.repeats * 1e3
+        phase_ms["other"] = max(0.0, prof_ms - sum(phase_ms.values()))
+        median_ms = statistics.median(times) * 1e3
+        rows.append({
+            "batch": B,
+            "iters": args.iters,
+            "latency_ms_median": median_ms,
+            "latency_ms_min": min(times) * 1e3,
+            "latency_ms_profiled": prof_ms,
+            "phases_ms": phase_ms,
+            "objects_per_s": B / (median_ms / 1e3),
+            "object_iters_per_s": B * args.iters / (median_ms / 1e3),
+            "first_call_s": first_s,
+        })
+
+    cols = ["batch", "ms/call", "min ms", *[f"{k} ms" for k in (*PHASES, "other")], "obj/s", "obj*it/s"]
+    print()
+    print("| " + " | ".join(cols) + " |")
+    print("|" + "|".join("---:" for _ in cols) + "|")
+    for r in rows:
+        ph = r["phases_ms"]
+        cells = [str(r["batch"]), f"{r['latency_ms_median']:.2f}", f"{r['latency_ms_min']:.2f}",
+                 *[f"{ph[k]:.2f}" for k in (*PHASES, "other")],
+                 f"{r['objects_per_s']:.1f}", f"{r['object_iters_per_s']:.1f}"]
+        print("| " + " | ".join(cells) + " |")
+    print("\nphase columns come from separate profiled calls (CUDA synchronised at each phase boundary); "
+          "ms/call from unprofiled calls (median of --repeats).")
+    if args.input_size == (480, 640) and args.width_mult == 1.0:
+        print(f"issue 4 targets (480x640, full width, H100): 1 object x 4 iters < {TARGET_LATENCY_MS_1x4} ms; "
+              f">= {TARGET_OBJECT_ITERS_PER_S} object-iterations/s batched.")
+
+    result = {
+        "device": str(device),
+        "device_name": dev_name,
+        "torch": torch.__version__,
+        "warp": wp.__version__,
+        "config": {
+            "width_mult": args.width_mult, "input_size": list(args.input_size),
+            "image_size": list(args.image_size), "iters": args.iters, "amp": args.amp,
+            "mesh": mesh.name, "mesh_faces": mesh.num_faces, "repeats": args.repeats, "warmup": args.warmup,
+            "parameters": count_parameters(net),
+        },
+        "rows": rows,
+    }
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=2)
+            f.write("\n")
+        print(f"wrote {args.json}")
+    return result
+
+
+if __name__ == "__main__":
+    main()

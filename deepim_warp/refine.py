@@ -1,0 +1,746 @@
+"""Iterative pose refinement: ``refine(image, K, mesh, pose0, iters=4)`` (DeepIM paper, sections 3 and 4.2).
+
+Each iteration, for every object that is still being refined:
+
+1. **Visibility pass** (phase ``"render"``). The mesh is rasterized at the current pose into the *full* image
+   (``(H, W)`` of ``image``, with ``K``): visibility only (:func:`deepim_warp.render.rasterize`: z-buffer and
+   resolve, no barycentrics, no shading), which gives the rendered mask the zoom box is computed from. This is
+   the paper's rendered mask exactly, clipped to the image like any rendering, at the cost of one z-buffer
+   pass. (A box from projected model points would not be clipped to the image, and is not the tightest box
+   of the rendered mask where the object leaves the image.)
+2. **Zoom box** (phase ``"zoom"``). :func:`deepim_warp.zoom.zoom_box` on the rendered mask only: at test time
+   there is no observed mask, and the paper uses "the tightest bounding box of the rendered mask instead"
+   (paper 4.2, "Testing Parameters"). The box keeps the aspect ratio of the network input, is centred on the
+   projection of the object origin and enlarged by lambda = 1.4 (eq. 1). Its intrinsics ``K_crop``
+   (:func:`deepim_warp.zoom.crop_intrinsics`) map the box onto the network input.
+3. **Rendering into the crop** (phase ``"render"``). The mesh is rendered straight into the network input
+   (``model.config.input_size``) with ``K_crop``: RGB, mask and (depth variant) depth, as sharp as the
+   network's resolution allows. Rendering full-size and upsampling the crop would give the same rays
+   (``tests/test_zoom.py`` checks that a crop of a render equals the render at ``K_crop``), only blurrier.
+4. **Observed crop** (phase ``"zoom"``). :func:`deepim_warp.zoom.zoom` resamples the observed image (and
+   depth) in the same box, bilinearly (depth: the zoom module's ``"depth"`` mode).
+5. **Network** (phase ``"network"``). The input stack follows :data:`deepim_warp.network.INPUT_CHANNELS`:
+   observed RGB, rendered RGB, observed mask, rendered mask (+ rendered and observed depth minus the current
+   pose's ``t_z``, 0 where there is no depth, for the depth variant). **There is no observed mask at test
+   time; the rendered mask of the current pose fills both mask channels.** This follows the paper's
+   test-time use of the rendered mask and the original implementation (mx-DeepIM's tester with
+   ``UPDATE_MASK='box_rendered'`` copies a rendered mask into the observed-mask input; it uses the previous
+   iteration's, which equals the current one at the first iteration). The network runs in eval mode, with
+   its auxiliary heads off and without gradients; on CUDA under bfloat16 autocast by default (``amp``).
+6. **Update** (phase ``"update"``). :func:`deepim_warp.geometry.delta_to_pose` applies the predicted
+   quaternion and translation (``mode="disentangled"``, paper 3.3, unless the network was trained otherwise).
+
+Objects that cannot be refined are returned unchanged and flagged (``RefineResult.outside``), never an error:
+an object whose origin is behind the camera (``t_z <= 0``), whose rendered mask is empty (it projects
+outside the image, or covers no pixel centre), or whose update produced a non-finite pose or one behind the
+camera. Such an object stops at the last valid pose and is left out of the following iterations.
+
+Timing: pass a dict as ``profile=`` and refine adds the seconds spent in each phase (``"prepare"``,
+``"render"``, ``"zoom"``, ``"network"``, ``"update"``) to it, synchronising CUDA at each phase boundary
+(only then). ``benchmarks/refine.py`` uses this.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import warnings
+from collections.abc import Sequence
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass
+from typing import Literal, get_args
+
+import numpy as np
+import torch
+
+from deepim_warp.checks import ShapeError, check_finite, check_intrinsics, check_shape
+from deepim_warp.geometry import DeltaMode, angular_distance, check_pose, delta_to_pose
+from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
+from deepim_warp.network import DeepIMNet, load_model
+from deepim_warp.render import Light, project_vertices, rasterize, render
+from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
+
+__all__ = ["PHASES", "RefineResult", "refine"]
+
+PHASES: tuple[str, ...] = ("prepare", "render", "zoom", "network", "update")
+"""Names of the phases ``refine(..., profile=dict)`` reports, in order of one iteration (``prepare`` runs
+once per call: input checks, conversion and transfer to the device)."""
+
+_NEAR, _FAR = 0.01, 100.0  # render()'s defaults: the visibility pass and the crop render must agree
+_POSE_ATOL = 1e-4  # accepted deviation of pose0's rotation blocks from orthonormal, any dtype
+_MM_HINT_M = 20.0  # a hand-held object beyond this many metres is a sign of millimetres
+
+
+@dataclass
+class RefineResult:
+    """Everything :func:`refine` knows about a call (``return_history=True``).
+
+    ``*`` below is the leading shape of ``pose0``: ``()`` for one ``(4, 4)`` pose, ``(B,)`` for a batch.
+    All tensors are on the device (and, for poses, of the dtype) of the returned pose; CPU when ``pose0`` was
+    a numpy array.
+
+    Attributes:
+        poses: ``(iters + 1, *, 4, 4)`` float, ``T_co`` in metres after each iteration; ``poses[0]`` is
+            ``pose0``, ``poses[-1]`` the result. A flagged object repeats its last valid pose.
+        rot_update_deg: ``(iters, *)`` float32, angle of each iteration's rotation update, degrees (0 for an
+            object that was not updated in that iteration).
+        trans_update_cm: ``(iters, *)`` float32, length of each iteration's translation update, centimetres.
+        outside: ``(*)`` bool, True for objects that could not be refined (behind the camera, projecting
+            outside the image, or a non-finite update) and were returned at their last valid pose.
+        iterations: ``(*)`` int64, the number of updates applied to each object (``iters`` unless flagged).
+        boxes: ``(iters, *, 4)`` float32 zoom boxes ``(x0, y0, x1, y1)`` in full-image pixels (box edges,
+            pixel centres at integers; see :mod:`deepim_warp.zoom`), NaN where an object was not refined.
+        image_layout: ``"CHW"`` or ``"HWC"``: how ``image`` was read.
+    """
+
+    poses: torch.Tensor
+    rot_update_deg: torch.Tensor
+    trans_update_cm: torch.Tensor
+    outside: torch.Tensor
+    iterations: torch.Tensor
+    boxes: torch.Tensor
+    image_layout: str
+
+    @property
+    def T_co(self) -> torch.Tensor:
+        """``(*, 4, 4)`` the refined poses, ``poses[-1]``."""
+        return self.poses[-1]
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the public entry point
+
+
+def refine(
+    image,
+    K,
+    mesh: Mesh | Sequence[Mesh],
+    pose0,
+    iters: int = 4,
+    model: DeepIMNet | str | os.PathLike | None = None,
+    device: torch.device | str | None = None,
+    *,
+    return_history: bool = False,
+    batch_size: int | None = None,
+    image_ids=None,
+    depth=None,
+    obj_idx=None,
+    layout: Literal["auto", "CHW", "HWC"] = "auto",
+    light: Light | None = None,
+    mode: DeltaMode = "disentangled",
+    amp: bool | None = None,
+    profile: dict[str, float] | None = None,
+):
+    """Refine 6D object poses with DeepIM: render, zoom, match, update, ``iters`` times.
+
+    One object in one image, several objects in one image, one object per image, or any mapping of objects
+    to images (``image_ids``). See the module docstring for what one iteration does.
+
+    Args:
+        image: the observed RGB image(s) (RGB order, not OpenCV's BGR): ``(3, H, W)`` / ``(N, 3, H, W)``
+            (CHW) or ``(H, W, 3)`` / ``(N, H, W, 3)`` (HWC), a numpy array or a torch tensor; uint8 in
+            [0, 255] or float in [0, 1]. When both layouts fit the shape (``(3, H, 3)``) pass ``layout``.
+        K: ``(3, 3)``, ``(N, 3, 3)`` (per image) or ``(B, 3, 3)`` (per object) intrinsics in pixels (OpenCV,
+            pixel centres at integer coordinates), numpy or torch.
+        mesh: a :class:`~deepim_warp.mesh.Mesh` shared by all objects, or a list of ``B`` meshes (one per
+            object; repeated meshes are rendered from one packed copy).
+        pose0: ``(4, 4)`` or ``(B, 4, 4)`` float32/float64 initial ``T_co`` (object to camera, metres),
+            numpy or torch; rotation blocks orthonormal to 1e-4 (they are re-orthonormalised inside).
+        iters: number of refinement iterations, >= 1 (the paper tests with 2 and 4).
+        model: a :class:`~deepim_warp.network.DeepIMNet`, or the path of a ``.safetensors`` file written by
+            :func:`~deepim_warp.network.save_model` (loaded with :func:`~deepim_warp.network.load_model`;
+            no pickle). Required until default weights ship.
+        device: where to compute. Default: the device of the torch inputs (``image``, ``pose0``, ``K``,
+            ``depth``) if one is not the CPU, else the model's device, else the CPU.
+        return_history: also return a :class:`RefineResult`.
+        batch_size: refine at most this many objects at once (memory); None: all at once.
+        image_ids: ``(B,)`` int, the image of each object. Default: every object in the single image when
+            ``N == 1``, object ``i`` in image ``i`` when ``N == B``.
+        depth: observed depth for a depth-variant network (``model.config.use_depth``): ``(H, W)``,
+            ``(N, H, W)`` or ``(N, 1, H, W)`` float metres, 0 where unknown. Required by such a model and
+            rejected by an RGB one.
+        obj_idx: ``(B,)`` int object index for a network with separate per-object heads.
+        layout: ``"auto"`` (tell CHW from HWC by the shape), ``"CHW"`` or ``"HWC"``.
+        light: the light used to render (default: :class:`~deepim_warp.render.Light`'s headlight).
+        mode: the delta parameterisation the network was trained with (``"disentangled"``, paper 3.3).
+        amp: run the network under bfloat16 autocast. None: on CUDA yes, on CPU no.
+        profile: a dict to which the seconds of each phase in :data:`PHASES` are added.
+
+    Returns:
+        The refined ``T_co`` with the leading shape and dtype of ``pose0``: a numpy array if ``pose0`` was
+        one, else a tensor on ``pose0``'s device. With ``return_history=True``, ``(T_co, RefineResult)``.
+
+    Raises:
+        ValueError: ``model`` is None, or an argument has a bad value (non-finite or non-rigid ``pose0``,
+            non-positive focal length in ``K``, float ``image`` outside [0, 1], ``iters < 1``, missing
+            ``depth`` for a depth model, a model on another device); the message names the argument.
+        ShapeError: a shape is wrong or the batch sizes of ``image``, ``K``, ``mesh``, ``pose0``,
+            ``image_ids``, ``depth`` or ``obj_idx`` disagree.
+        TypeError: an argument has the wrong type or dtype.
+    """
+    t_start = time.perf_counter()
+    iters = _check_iters(iters)
+    if batch_size is not None and (not _is_int(batch_size) or batch_size < 1):
+        raise ValueError(f"batch_size: expected None or an int >= 1, got {batch_size!r}")
+    if layout not in ("auto", "CHW", "HWC"):
+        raise ValueError(f"layout: expected 'auto', 'CHW' or 'HWC', got {layout!r}")
+    if mode not in get_args(DeltaMode):
+        raise ValueError(f"mode: expected one of {get_args(DeltaMode)}, got {mode!r}")
+    if light is not None and not isinstance(light, Light):
+        raise TypeError(f"light: expected None or a deepim_warp.render.Light, got {type(light).__name__}")
+    if profile is not None and not isinstance(profile, dict):
+        raise TypeError(f"profile: expected None or a dict to add phase timings to, got {type(profile).__name__}")
+    if model is None:
+        raise ValueError(
+            "model: no default weights are bundled yet (they arrive with the training issue); pass model= "
+            "a DeepIMNet or the path of a .safetensors file written by deepim_warp.save_model"
+        )
+    if not isinstance(model, (DeepIMNet, str, os.PathLike)):
+        raise TypeError(
+            f"model: expected a DeepIMNet or a path to a .safetensors file, got {type(model).__name__}"
+        )
+
+    if not isinstance(model, DeepIMNet) and not os.path.isfile(model):
+        raise FileNotFoundError(f"model: no weights file at {os.fspath(model)!r}")
+    dev = _resolve_device(device, {"image": image, "pose0": pose0, "K": K, "depth": depth}, model)
+    net = load_model(model, device=dev) if not isinstance(model, DeepIMNet) else model
+    _check_model_device(net, dev)
+    cfg = net.config
+    amp = dev.type == "cuda" if amp is None else bool(amp)
+
+    T0, pose_lead, pose_kind = _prepare_pose(pose0)
+    B = T0.shape[0]
+    imgs, img_layout = _prepare_images(image, layout, dev)
+    N, H, W = imgs.shape[0], imgs.shape[-2], imgs.shape[-1]
+    ids_img = _prepare_image_ids(image_ids, N, B, dev)
+    K_obj = _prepare_K(K, N, B, ids_img, dev)
+    mesh_set, mesh_ids = _prepare_meshes(mesh, B, dev)
+    depth_obs = _prepare_depth(depth, cfg.use_depth, N, H, W, dev)
+    obj = _prepare_obj_idx(obj_idx, B, dev)
+    T = _orthonormalise(T0.to(dev))
+    far = T[:, 2, 3] > _MM_HINT_M
+    if bool(far.any()):
+        warnings.warn(
+            f"pose0: objects {far.nonzero().flatten().tolist()} are more than {_MM_HINT_M:g} m from the "
+            f"camera (t_z up to {T[:, 2, 3].max().item():.6g}); deepim-warp works in metres: are these "
+            "translations in millimetres?",
+            stacklevel=2,
+        )
+    _sync(dev, profile)
+    _add(profile, "prepare", time.perf_counter() - t_start)
+
+    ctx = _Context(
+        net=net, images=imgs, depth=depth_obs, size=(H, W), light=light, mode=mode, amp=amp,
+        device=dev, profile=profile, mesh_set=mesh_set,
+    )
+    step = B if batch_size is None else batch_size
+    chunks = []
+    was_training = net.training
+    net.eval()
+    try:
+        with torch.no_grad():
+            for s in range(0, B, step):
+                sl = slice(s, min(B, s + step))
+                chunks.append(
+                    _refine_chunk(
+                        ctx, T[sl], K_obj[sl], mesh_ids[sl], ids_img[sl],
+                        None if obj is None else obj[sl], iters,
+                    )
+                )
+    finally:
+        net.train(was_training)
+
+    hist = {k: torch.cat([c[k] for c in chunks], dim=1) for k in chunks[0]}  # (iters[+1], B, ...)
+    out_device = T0.device if pose_kind == "torch" else torch.device("cpu")
+    # Objects never updated come back exactly as given (not as their re-orthonormalised copy).
+    untouched = (hist["iterations"][0] == 0).to(out_device)[None, :, None, None]
+    poses = torch.where(untouched, T0.to(out_device)[None], hist["poses"].to(out_device))
+    poses[0] = T0.to(out_device)
+    lead = tuple(pose_lead)
+
+    def reshape(x: torch.Tensor, it_first: bool = True) -> torch.Tensor:
+        x = x.to(out_device)
+        if it_first:
+            return x.reshape((x.shape[0], *lead, *x.shape[2:]))
+        return x.reshape((*lead, *x.shape[1:]))
+
+    poses = reshape(poses)
+    T_out = poses[-1]
+    T_ret = T_out.numpy() if pose_kind == "numpy" else T_out
+    if not return_history:
+        return T_ret
+    result = RefineResult(
+        poses=poses,
+        rot_update_deg=reshape(hist["rot_deg"]),
+        trans_update_cm=reshape(hist["trans_cm"]),
+        outside=reshape(hist["outside"][0], it_first=False),
+        iterations=reshape(hist["iterations"][0], it_first=False),
+        boxes=reshape(hist["boxes"]),
+        image_layout=img_layout,
+    )
+    return T_ret, result
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the iteration
+
+
+@dataclass
+class _Context:
+    net: DeepIMNet
+    images: torch.Tensor  # (N, 3, H, W) float32 in [0, 1]
+    depth: torch.Tensor | None  # (N, 1, H, W) float32 metres
+    size: tuple[int, int]
+    light: Light | None
+    mode: str
+    amp: bool
+    device: torch.device
+    profile: dict[str, float] | None
+    mesh_set: MeshSet
+
+
+def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor,
+                  ids_img: torch.Tensor, obj: torch.Tensor | None, iters: int) -> dict[str, torch.Tensor]:
+    """Run ``iters`` iterations on ``b`` objects; histories with the iteration first, the object second."""
+    b = T.shape[0]
+    dev = T.device
+    T = T.clone()
+    done = T[:, 2, 3] <= 0  # behind the camera: flagged before anything is rendered
+    iterations = torch.zeros(b, dtype=torch.int64, device=dev)
+    poses = [T.clone()]
+    rot_deg, trans_cm, boxes = [], [], []
+    for _ in range(iters):
+        r_it = torch.zeros(b, dtype=torch.float32, device=dev)
+        t_it = torch.zeros(b, dtype=torch.float32, device=dev)
+        box_it = torch.full((b, 4), float("nan"), dtype=torch.float32, device=dev)
+        active = (~done).nonzero().flatten()
+        if active.numel():
+            with _phase(ctx, "render"):
+                T_a = T[active].float()
+                visible = _silhouettes(ctx.mesh_set, T_a, K[active], mesh_ids[active], ctx.size)
+                seen = visible.flatten(1).any(dim=1)
+                done[active[~seen]] = True  # projects outside the image: stop here, flagged
+                keep = active[seen]
+                visible = visible[seen]
+                T_k = T_a[seen]
+            if keep.numel():
+                with _phase(ctx, "zoom"):
+                    box, K_crop = _zoom_box(ctx, visible, T_k, K[keep])
+                    obs = _observed_crops(ctx, box, ids_img[keep])
+                with _phase(ctx, "render"):
+                    rend = render(ctx.mesh_set, T_k, K_crop, ctx.net.config.input_size,
+                                  mesh_ids=mesh_ids[keep], light=ctx.light, near=_NEAR, far=_FAR)
+                with _phase(ctx, "network"):
+                    x = _network_input(ctx, obs, rend, T_k)
+                    quat, trans = _predict(ctx, x, None if obj is None else obj[keep])
+                with _phase(ctx, "update"):
+                    T_prev = T[keep]
+                    T_new = delta_to_pose(T_prev, quat.to(T.dtype), trans.to(T.dtype), mode=ctx.mode)
+                    ok = torch.isfinite(T_new).flatten(1).all(dim=1) & (T_new[:, 2, 3] > 0)
+                    T_new = torch.where(ok[:, None, None], T_new, T_prev)
+                    done[keep[~ok]] = True
+                    iterations[keep[ok]] += 1
+                    T[keep] = T_new
+                    r_it[keep] = torch.rad2deg(
+                        angular_distance(T_prev[:, :3, :3], T_new[:, :3, :3])
+                    ).float()
+                    t_it[keep] = ((T_new[:, :3, 3] - T_prev[:, :3, 3]).norm(dim=-1) * 100.0).float()
+                    box_it[keep] = box.float()
+        poses.append(T.clone())
+        rot_deg.append(r_it)
+        trans_cm.append(t_it)
+        boxes.append(box_it)
+    return {
+        "poses": torch.stack(poses),
+        "rot_deg": torch.stack(rot_deg),
+        "trans_cm": torch.stack(trans_cm),
+        "boxes": torch.stack(boxes),
+        "outside": done[None],
+        "iterations": iterations[None],
+    }
+
+
+def _silhouettes(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor,
+                 size: tuple[int, int]) -> torch.Tensor:
+    """``(b, 1, H, W)`` bool: where each object is visible in the full image (z-buffer only, no shading).
+
+    Exactly the mask :func:`render` would return at ``size`` (same projection, same rasterizer), computed in
+    a window: every covered pixel centre lies inside the bounding box of the projected vertices that are
+    within the depth range (the rasterizer culls any triangle with a vertex outside it), so only the
+    part of that box inside the image is rasterized, in one window of the batch's largest box size, and
+    pasted into the full-size mask. The vertices are shifted by whole pixels, which the rasterizer's
+    fixed-point snapping (1/4096 px) maps to exact whole-pixel shifts: the coverage is unchanged. For a
+    batch of hand-sized objects in a VGA image this rasterizes ~30x fewer pixels than the full images.
+    """
+    H, W = size
+    b = T.shape[0]
+    dev = T.device
+    _, verts_pix, ids = project_vertices(mesh_set, T, K, mesh_ids)  # (b, 1, V, 3) x px, y px, z m
+    u, v, z = verts_pix[:, 0].unbind(-1)  # (b, V)
+    count = torch.tensor([m.num_vertices for m in mesh_set.meshes], device=dev)[ids[:, 0]]
+    real = torch.arange(u.shape[1], device=dev)[None] < count[:, None]  # padding vertices are not the mesh's
+    ok = real & (z >= _NEAR) & (z <= _FAR) & torch.isfinite(u) & torch.isfinite(v)
+    inf = torch.tensor(float("inf"), device=dev)
+    u_lo = torch.where(ok, u, inf).amin(dim=1)
+    u_hi = torch.where(ok, u, -inf).amax(dim=1)
+    v_lo = torch.where(ok, v, inf).amin(dim=1)
+    v_hi = torch.where(ok, v, -inf).amax(dim=1)
+    # Integer pixel ranges (one pixel of margin for the 1/4096 px snapping), clipped to the image.
+    x0 = (u_lo.clamp(-1.0, W).floor() - 1).clamp(0, W - 1)
+    x1 = (u_hi.clamp(-1.0, W).ceil() + 1).clamp(0, W - 1)
+    y0 = (v_lo.clamp(-1.0, H).floor() - 1).clamp(0, H - 1)
+    y1 = (v_hi.clamp(-1.0, H).ceil() + 1).clamp(0, H - 1)
+    in_view = ok.any(dim=1) & (u_hi >= -1) & (u_lo <= W) & (v_hi >= -1) & (v_lo <= H)
+    mask = torch.zeros(b, 1, H, W, dtype=torch.bool, device=dev)
+    if not bool(in_view.any()):
+        return mask
+    sel = in_view.nonzero().flatten()
+    ww = int((x1 - x0)[sel].max()) + 1
+    wh = int((y1 - y0)[sel].max()) + 1
+    # One window size for the batch, moved left/up where it would leave the image (ww <= W, wh <= H).
+    ox = torch.minimum(x0[sel], torch.tensor(W - ww, device=dev, dtype=x0.dtype))
+    oy = torch.minimum(y0[sel], torch.tensor(H - wh, device=dev, dtype=y0.dtype))
+    shift = torch.stack([ox, oy, torch.zeros_like(ox)], dim=-1).to(verts_pix.dtype)  # whole pixels
+    ras = rasterize(mesh_set, verts_pix[sel] - shift[:, None, None], ids[sel], (wh, ww), near=_NEAR, far=_FAR)
+    rows = oy.long()[:, None] + torch.arange(wh, device=dev)[None]  # (s, wh)
+    cols = ox.long()[:, None] + torch.arange(ww, device=dev)[None]  # (s, ww)
+    mask[sel[:, None, None], 0, rows[:, :, None], cols[:, None, :]] = ras.slot >= 0
+    return mask
+
+
+def _zoom_box(ctx: _Context, visible: torch.Tensor, T: torch.Tensor, K: torch.Tensor):
+    """Zoom boxes from the rendered masks only (test time) and the crop intrinsics at the network size."""
+    h, w = ctx.net.config.input_size
+    box = zoom_box(visible, T, K, aspect=w / h)
+    return box, crop_intrinsics(K, box, (h, w))
+
+
+def _observed_crops(ctx: _Context, box: torch.Tensor, ids_img: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The observed image (and depth) resampled in each object's box, ``(b, C, h, w)``."""
+    inputs = {"rgb": _per_object(ctx.images, ids_img)}
+    if ctx.depth is not None:
+        inputs["depth"] = _per_object(ctx.depth, ids_img)
+    return zoom(inputs, box, out_size=ctx.net.config.input_size).crops
+
+
+def _per_object(x: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
+    """``x[ids]`` without copying a single image ``b`` times (grid_sample reads an expanded batch)."""
+    if x.shape[0] == 1:
+        return x.expand(ids.shape[0], *x.shape[1:])
+    return x.index_select(0, ids)
+
+
+def _network_input(ctx: _Context, obs: dict[str, torch.Tensor], rend, T: torch.Tensor) -> torch.Tensor:
+    """The ``(b, 8 or 10, h, w)`` stack in the order of :data:`deepim_warp.network.INPUT_CHANNELS`."""
+    mask = rend.mask.float()
+    parts = [obs["rgb"], rend.rgb.float(), mask, mask]  # no observed mask at test time: the rendered one
+    if ctx.net.config.use_depth:
+        tz = T[:, 2, 3].float()[:, None, None, None]
+        d_r, d_o = rend.depth.float(), obs["depth"]
+        parts += [torch.where(d_r > 0, d_r - tz, 0.0), torch.where(d_o > 0, d_o - tz, 0.0)]
+    x = torch.cat(parts, dim=1)
+    if ctx.net.encoder["conv1"].weight.is_contiguous(memory_format=torch.channels_last) and x.dim() == 4:
+        x = x.contiguous(memory_format=torch.channels_last)
+    return x
+
+
+def _predict(ctx: _Context, x: torch.Tensor, obj: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    amp = torch.autocast(device_type=ctx.device.type, dtype=torch.bfloat16) if ctx.amp else nullcontext()
+    with amp:
+        out = ctx.net(x, obj_idx=obj, aux=False)
+    return out["quat"].float(), out["trans"].float()
+
+
+@contextmanager
+def _phase(ctx: _Context, name: str):
+    if ctx.profile is None:
+        yield
+        return
+    t = time.perf_counter()
+    try:
+        yield
+    finally:
+        _sync(ctx.device, ctx.profile)
+        _add(ctx.profile, name, time.perf_counter() - t)
+
+
+def _sync(device: torch.device, profile: dict | None) -> None:
+    if profile is not None and device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _add(profile: dict | None, name: str, seconds: float) -> None:
+    if profile is not None:
+        profile[name] = profile.get(name, 0.0) + seconds
+
+
+# --------------------------------------------------------------------------------------------------------------
+# input checks and conversion
+
+
+def _is_int(v: object) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _check_iters(iters) -> int:
+    if not _is_int(iters):
+        raise TypeError(f"iters: expected an int >= 1, got {iters!r} ({type(iters).__name__})")
+    if iters < 1:
+        raise ValueError(f"iters: expected an int >= 1, got {iters}")
+    return int(iters)
+
+
+def _to_tensor(x, name: str) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        return x
+    if isinstance(x, np.ndarray):
+        if x.dtype == object:
+            raise TypeError(f"{name}: expected a numeric array, got a numpy array of dtype object")
+        return torch.from_numpy(np.ascontiguousarray(x))
+    if isinstance(x, (list, tuple)):
+        try:
+            return torch.as_tensor(np.asarray(x))
+        except (TypeError, ValueError) as e:
+            raise TypeError(
+                f"{name}: expected a numpy array or a torch tensor, got a {type(x).__name__} ({e})"
+            ) from None
+    raise TypeError(f"{name}: expected a numpy array or a torch tensor, got {type(x).__name__}")
+
+
+def _resolve_device(device, inputs: dict, model) -> torch.device:
+    if device is not None:
+        try:
+            dev = torch.device(device)
+        except (RuntimeError, TypeError) as e:
+            raise ValueError(f"device: expected a torch device such as 'cpu' or 'cuda', got {device!r} ({e})") from None
+    else:
+        found = {n: x.device for n, x in inputs.items() if isinstance(x, torch.Tensor) and x.device.type != "cpu"}
+        if len({str(_normalise(d)) for d in found.values()}) > 1:
+            listing = ", ".join(f"{n} on {d}" for n, d in found.items())
+            raise ValueError(f"device: the inputs are on different devices ({listing}); pass device= or move them")
+        if found:
+            dev = next(iter(found.values()))
+        elif isinstance(model, DeepIMNet):
+            dev = next(model.parameters()).device
+        else:
+            dev = torch.device("cpu")
+    dev = _normalise(dev)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device: {dev} was asked for, but torch sees no CUDA device")
+    return dev
+
+
+def _normalise(dev: torch.device) -> torch.device:
+    if dev.type == "cuda" and dev.index is None and torch.cuda.is_available():
+        return torch.device("cuda", torch.cuda.current_device())
+    return dev
+
+
+def _check_model_device(net: DeepIMNet, dev: torch.device) -> None:
+    p = next(net.parameters())
+    if _normalise(p.device) != dev:
+        raise ValueError(
+            f"model: its weights are on {p.device} but refine computes on {dev}; move it with "
+            f"model.to({str(dev)!r}) or pass device={str(p.device)!r}"
+        )
+
+
+def _prepare_pose(pose0) -> tuple[torch.Tensor, tuple[int, ...], str]:
+    kind = "numpy" if isinstance(pose0, np.ndarray) else "torch" if isinstance(pose0, torch.Tensor) else None
+    if kind is None:
+        raise TypeError(
+            f"pose0: expected a (4, 4) or (B, 4, 4) numpy array or torch tensor, got {type(pose0).__name__}"
+        )
+    T = _to_tensor(pose0, "pose0")
+    if T.dim() not in (2, 3):
+        raise ShapeError(f"pose0: expected shape (4, 4) or (B, 4, 4), got {tuple(T.shape)}")
+    check_shape(T, ("...", 4, 4), "pose0")
+    # Poses often come from float32 sources or rounded text files (BOP): accept rotation blocks that are
+    # orthonormal to 1e-4 whatever the dtype; the computation re-orthonormalises them (_orthonormalise).
+    check_pose(T, "pose0", atol=_POSE_ATOL)
+    lead = tuple(T.shape[:-2])
+    T = T.detach().reshape(-1, 4, 4)
+    if T.shape[0] == 0:
+        raise ShapeError(f"pose0: expected at least one pose, got shape {tuple(pose0.shape)}")
+    return T, lead, kind
+
+
+def _orthonormalise(T: torch.Tensor) -> torch.Tensor:
+    """Project rotation blocks that are not orthonormal to the dtype's precision onto SO(3) (SVD).
+
+    Rotations already orthonormal to the tolerance of :func:`~deepim_warp.geometry.check_pose` for their
+    dtype are left bit for bit as they are, so an unchanged pose stays unchanged.
+    """
+    R = T[:, :3, :3]
+    strict = 1e-8 if T.dtype == torch.float64 else 1e-4
+    eye = torch.eye(3, dtype=T.dtype, device=T.device)
+    off = (R @ R.transpose(-1, -2) - eye).abs().amax(dim=(-1, -2)) > strict * 0.5
+    last = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=T.dtype, device=T.device)
+    if not bool(off.any()) and not bool(((T[:, 3] - last).abs() > strict * 0.5).any()):
+        return T
+    U, _, Vh = torch.linalg.svd(R)
+    d = torch.linalg.det(U @ Vh)
+    S = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], dim=-1))
+    T = T.clone()
+    T[:, :3, :3] = torch.where(off[:, None, None], U @ S @ Vh, R)
+    T[:, 3] = last
+    return T
+
+
+def _prepare_images(image, layout: str, dev: torch.device) -> tuple[torch.Tensor, str]:
+    x = _to_tensor(image, "image")
+    if x.dim() not in (3, 4):
+        raise ShapeError(
+            f"image: expected (3, H, W), (H, W, 3), (N, 3, H, W) or (N, H, W, 3), got shape {tuple(x.shape)}"
+        )
+    if x.dim() == 3:
+        x = x[None]
+    first, last = x.shape[1], x.shape[3]
+    if layout == "auto":
+        if first == 3 and last == 3:
+            raise ShapeError(
+                f"image: shape {tuple(image.shape)} fits both CHW and HWC (3 channels first and 3 columns "
+                "last, or 3 rows); pass layout='CHW' or layout='HWC'"
+            )
+        if first == 3:
+            layout = "CHW"
+        elif last == 3:
+            layout = "HWC"
+        else:
+            raise ShapeError(
+                f"image: expected 3 colour channels first (CHW) or last (HWC), got shape {tuple(image.shape)}"
+            )
+    elif (layout == "CHW" and first != 3) or (layout == "HWC" and last != 3):
+        raise ShapeError(f"image: layout={layout!r} needs 3 channels there, got shape {tuple(image.shape)}")
+    if layout == "HWC":
+        x = x.permute(0, 3, 1, 2)
+    if x.dtype == torch.uint8:
+        x = x.to(dev).float().div_(255.0)
+    elif x.is_floating_point():
+        x = x.to(device=dev, dtype=torch.float32)
+        check_finite(x, "image")
+        lo, hi = x.min().item(), x.max().item()
+        if lo < 0.0 or hi > 1.0:
+            raise ValueError(
+                f"image: expected float values in [0, 1] (or a uint8 image in [0, 255]), got values in "
+                f"[{lo:.6g}, {hi:.6g}]"
+            )
+    else:
+        raise TypeError(f"image: expected uint8 in [0, 255] or a float dtype in [0, 1], got {x.dtype}")
+    return x.contiguous(), layout
+
+
+def _prepare_image_ids(image_ids, N: int, B: int, dev: torch.device) -> torch.Tensor:
+    if image_ids is None:
+        if N == 1:
+            return torch.zeros(B, dtype=torch.int64, device=dev)
+        if N == B:
+            return torch.arange(B, device=dev)
+        raise ShapeError(
+            f"image: got {N} images for {B} objects (pose0); pass one image, one image per object, or "
+            "image_ids (B,) giving each object's image"
+        )
+    ids = _to_tensor(image_ids, "image_ids")
+    if ids.is_floating_point() or ids.is_complex() or ids.dtype == torch.bool:
+        raise TypeError(f"image_ids: expected an integer tensor or array, got {ids.dtype}")
+    check_shape(ids, (B,), "image_ids")
+    ids = ids.to(device=dev, dtype=torch.int64)
+    if bool(((ids < 0) | (ids >= N)).any()):
+        raise ValueError(
+            f"image_ids: expected values in [0, {N}) ({N} images), got min {int(ids.min())}, max {int(ids.max())}"
+        )
+    return ids
+
+
+def _prepare_K(K, N: int, B: int, ids_img: torch.Tensor, dev: torch.device) -> torch.Tensor:
+    Kt = _to_tensor(K, "K")
+    if not Kt.is_floating_point():
+        if Kt.dtype == torch.bool or Kt.is_complex():
+            raise TypeError(f"K: expected a float (or integer) intrinsics matrix, got {Kt.dtype}")
+        Kt = Kt.float()
+    if Kt.dim() not in (2, 3):
+        raise ShapeError(f"K: expected shape (3, 3), (N, 3, 3) or (B, 3, 3), got {tuple(Kt.shape)}")
+    check_intrinsics(Kt, "K")
+    Kt = Kt.to(device=dev, dtype=torch.float32)
+    if Kt.dim() == 2 or Kt.shape[0] == 1:
+        return Kt.reshape(1, 3, 3).expand(B, 3, 3)
+    n = Kt.shape[0]
+    if n == N:
+        return Kt.index_select(0, ids_img)
+    if n == B:
+        return Kt
+    raise ShapeError(
+        f"K: expected (3, 3), one per image ({N}, 3, 3) or one per object ({B}, 3, 3), got {tuple(Kt.shape)}"
+    )
+
+
+def _prepare_meshes(mesh, B: int, dev: torch.device) -> tuple[MeshSet, torch.Tensor]:
+    if isinstance(mesh, Mesh):
+        meshes = [mesh]
+    elif isinstance(mesh, (list, tuple)):
+        meshes = list(mesh)
+        for i, m in enumerate(meshes):
+            if not isinstance(m, Mesh):
+                raise TypeError(f"mesh[{i}]: expected a deepim_warp.Mesh (see load_mesh), got {type(m).__name__}")
+        if len(meshes) not in (1, B):
+            raise ShapeError(
+                f"mesh: expected one Mesh, or a list of B = {B} meshes (one per pose in pose0), "
+                f"got a list of {len(meshes)}"
+            )
+    else:
+        raise TypeError(f"mesh: expected a deepim_warp.Mesh or a list of them, got {type(mesh).__name__}")
+    unique: list[Mesh] = []
+    index: dict[int, int] = {}
+    ids = []
+    for m in meshes:
+        if id(m) not in index:
+            index[id(m)] = len(unique)
+            unique.append(m)
+        ids.append(index[id(m)])
+    mesh_ids = torch.tensor(ids, dtype=torch.int64, device=dev)
+    if len(meshes) == 1:
+        mesh_ids = mesh_ids.expand(B)
+    return as_mesh_set(unique), mesh_ids.reshape(B, 1)
+
+
+def _prepare_depth(depth, use_depth: bool, N: int, H: int, W: int, dev: torch.device) -> torch.Tensor | None:
+    if depth is None:
+        if use_depth:
+            raise ValueError(
+                "depth: this model is a depth variant (config.use_depth=True) and needs the observed depth: "
+                "pass depth=(H, W), (N, H, W) or (N, 1, H, W) float metres, 0 where unknown"
+            )
+        return None
+    if not use_depth:
+        raise ValueError(
+            "depth: given, but this model uses no depth (config.use_depth=False); leave depth out or pass a "
+            "depth-variant model"
+        )
+    d = _to_tensor(depth, "depth")
+    if not d.is_floating_point():
+        raise TypeError(
+            f"depth: expected float metres, got {d.dtype} (convert sensor units first, e.g. BOP's "
+            "depth_scale: depth_mm * depth_scale / 1000)"
+        )
+    if d.dim() == 2:
+        d = d[None, None]
+    elif d.dim() == 3:
+        d = d[:, None]
+    elif d.dim() != 4:
+        raise ShapeError(f"depth: expected (H, W), (N, H, W) or (N, 1, H, W), got shape {tuple(d.shape)}")
+    check_shape(d, (N, 1, H, W), "depth")
+    d = d.to(device=dev, dtype=torch.float32)
+    check_finite(d, "depth")
+    if bool((d < 0).any()):
+        raise ValueError(f"depth: expected metres >= 0 (0 where unknown), got min {d.min().item():.6g}")
+    return d
+
+
+def _prepare_obj_idx(obj_idx, B: int, dev: torch.device) -> torch.Tensor | None:
+    if obj_idx is None:
+        return None
+    o = _to_tensor(obj_idx, "obj_idx")
+    if o.is_floating_point() or o.is_complex() or o.dtype == torch.bool:
+        raise TypeError(f"obj_idx: expected an integer tensor or array, got {o.dtype}")
+    check_shape(o, (B,), "obj_idx")
+    return o.to(device=dev, dtype=torch.int64)

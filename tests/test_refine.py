@@ -1,0 +1,423 @@
+"""Tests of deepim_warp.refine: the iterative render -> zoom -> network -> update loop.
+
+A tiny network (width 0.125, 64 x 64 or 64 x 96 input) and 120 x 160 images keep every test fast on CPU.
+Three kinds of network are used: untrained (heads at identity / zero: refine must return the input pose),
+hand-set heads (a known constant update: refine must apply exactly delta_to_pose, iteratively), and a
+"sensitive" one (small random head weights: the output depends on the input, so layouts, batching and
+devices can be compared).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from deepim_warp.checks import ShapeError
+from deepim_warp.geometry import delta_to_pose, euler_to_rotation_matrix
+from deepim_warp.mesh import make_box, make_sphere
+from deepim_warp.network import DeepIMNet, NetworkConfig, save_model
+from deepim_warp.refine import PHASES, RefineResult, refine
+from deepim_warp.render import render
+from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
+
+H, W = 120, 160
+ITERS = 3
+
+
+def _net(input_size=(64, 64), use_depth=False, device="cpu") -> DeepIMNet:
+    torch.manual_seed(0)
+    cfg = NetworkConfig(width_mult=0.125, input_size=input_size, aux_heads=False, use_depth=use_depth)
+    return DeepIMNet(cfg).to(device).eval()
+
+
+def _handset(net: DeepIMNet, quat=(0.995, 0.05, -0.03, 0.02), trans=(0.01, -0.005, 0.03)) -> DeepIMNet:
+    """Heads with zero weights and the given biases: a constant, known update whatever the input."""
+    with torch.no_grad():
+        net.quat_head.weight.zero_()
+        net.trans_head.weight.zero_()
+        net.quat_head.bias[:] = torch.tensor(quat)
+        net.trans_head.bias[:] = torch.tensor(trans)
+    return net
+
+
+def _sensitive(net: DeepIMNet, scale: float = 2e-3) -> DeepIMNet:
+    """Small random head weights: the update depends on the input crops."""
+    g = torch.Generator().manual_seed(7)
+    with torch.no_grad():
+        net.quat_head.weight.copy_(torch.randn(net.quat_head.weight.shape, generator=g) * scale)
+        net.trans_head.weight.copy_(torch.randn(net.trans_head.weight.shape, generator=g) * scale)
+    return net
+
+
+def _K(device="cpu", dtype=torch.float32) -> torch.Tensor:
+    return torch.tensor([[200.0, 0.0, 79.5], [0.0, 200.0, 59.5], [0.0, 0.0, 1.0]], dtype=dtype, device=device)
+
+
+def _pose(t=(0.0, 0.0, 0.5), angles=(0.3, -0.2, 0.1), device="cpu", dtype=torch.float32) -> torch.Tensor:
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3] = euler_to_rotation_matrix(torch.tensor(angles, dtype=torch.float64))
+    T[:3, 3] = torch.tensor(t, dtype=torch.float64)
+    return T.to(device=device, dtype=dtype)
+
+
+def _poses(ts, device="cpu", dtype=torch.float32) -> torch.Tensor:
+    return torch.stack([_pose(t, (0.2 * i, -0.1, 0.3), device, dtype) for i, t in enumerate(ts)])
+
+
+def _image(gen, n=None, device="cpu") -> torch.Tensor:
+    shape = (3, H, W) if n is None else (n, 3, H, W)
+    return torch.rand(shape, generator=gen).to(device)
+
+
+@pytest.fixture(scope="module")
+def box():
+    return make_box((0.08, 0.06, 0.04), color=(0.8, 0.3, 0.2), n_points=100)
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    return make_sphere(0.04, subdivisions=2, color=(0.2, 0.6, 0.9), n_points=100)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the untrained network returns the input pose
+
+
+def test_untrained_network_returns_the_input_pose(device, gen, box):
+    net = _net(device=device)
+    T0 = _pose(device=device)
+    T, res = refine(_image(gen, device=device), _K(device), box, T0, iters=ITERS, model=net, return_history=True)
+    assert T.shape == (4, 4) and T.dtype == T0.dtype and T.device == T0.device
+    torch.testing.assert_close(T, T0, rtol=0, atol=1e-6)
+    torch.testing.assert_close(res.poses, T0.expand(ITERS + 1, 4, 4), rtol=0, atol=1e-6)
+    assert bool((res.rot_update_deg < 1e-3).all()) and bool((res.trans_update_cm < 1e-4).all())
+    assert not bool(res.outside) and int(res.iterations) == ITERS
+
+
+def test_batch_of_mixed_meshes_shapes(device, gen, box, sphere):
+    net = _net(device=device)
+    T0 = _poses([(0.0, 0.0, 0.5), (0.05, 0.02, 0.6), (-0.05, -0.02, 0.45)], device)
+    T, res = refine(_image(gen, device=device), _K(device), [box, sphere, box], T0, iters=2, model=net,
+                    return_history=True)
+    assert isinstance(res, RefineResult) and res.image_layout == "CHW"
+    assert T.shape == (3, 4, 4)
+    assert res.poses.shape == (3, 3, 4, 4) and res.T_co.shape == (3, 4, 4)
+    assert res.rot_update_deg.shape == (2, 3) and res.trans_update_cm.shape == (2, 3)
+    assert res.outside.shape == (3,) and res.outside.dtype == torch.bool and not bool(res.outside.any())
+    assert res.iterations.tolist() == [2, 2, 2]
+    assert res.boxes.shape == (2, 3, 4) and bool(torch.isfinite(res.boxes).all())
+    torch.testing.assert_close(T, T0, rtol=0, atol=1e-6)
+
+
+def test_single_pose_history_shapes(gen, box):
+    T, res = refine(_image(gen), _K(), box, _pose(), iters=2, model=_net(), return_history=True)
+    assert T.shape == (4, 4)
+    assert res.poses.shape == (3, 4, 4) and res.rot_update_deg.shape == (2,) and res.boxes.shape == (2, 4)
+    assert res.outside.shape == () and res.iterations.shape == ()
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the update is exactly delta_to_pose, iterated
+
+
+def test_handset_heads_apply_delta_to_pose_iteratively(device, gen, box, sphere):
+    net = _handset(_net(device=device))
+    T0 = _poses([(0.0, 0.0, 0.5), (0.04, -0.02, 0.55)], device, dtype=torch.float64)
+    # The heads ignore the input, so any input gives the update the refine loop sees.
+    out = net(torch.zeros(1, 8, 64, 64, device=device))
+    q, t = out["quat"].double(), out["trans"].double()
+    want = [T0]
+    for _ in range(ITERS):
+        want.append(delta_to_pose(want[-1], q, t))
+    T, res = refine(_image(gen, device=device), _K(device), [box, sphere], T0, iters=ITERS, model=net,
+                    return_history=True)
+    assert T.dtype == torch.float64
+    torch.testing.assert_close(res.poses, torch.stack(want), rtol=0, atol=1e-12)
+    torch.testing.assert_close(T, want[-1], rtol=0, atol=1e-12)
+    # The update sizes: the rotation angle of q every time, the distance moved by the translation.
+    angle = math.degrees(2 * math.atan2(q[0, 1:].norm().item(), q[0, 0].item()))
+    torch.testing.assert_close(res.rot_update_deg, torch.full((ITERS, 2), angle, device=device), rtol=0, atol=1e-3)
+    moved = torch.stack([(want[i + 1][:, :3, 3] - want[i][:, :3, 3]).norm(dim=-1) * 100 for i in range(ITERS)])
+    torch.testing.assert_close(res.trans_update_cm, moved.float(), rtol=1e-5, atol=1e-5)
+    assert float(res.trans_update_cm.min()) > 0.5  # a real update, not a no-op
+
+
+# --------------------------------------------------------------------------------------------------------------
+# objects that cannot be refined
+
+
+def test_outside_and_behind_objects_are_returned_unchanged_and_flagged(device, gen, box):
+    net = _handset(_net(device=device))
+    T0 = _poses([(0.0, 0.0, 0.5), (3.0, 0.0, 0.5), (0.0, 0.0, -0.5)], device)
+    T, res = refine(_image(gen, device=device), _K(device), box, T0, iters=ITERS, model=net, return_history=True)
+    assert res.outside.tolist() == [False, True, True]
+    assert res.iterations.tolist() == [ITERS, 0, 0]
+    assert torch.equal(T[1:], T0[1:])
+    assert bool(torch.isnan(res.boxes[:, 1:]).all()) and bool(torch.isfinite(res.boxes[:, 0]).all())
+    assert float((T[0, :3, 3] - T0[0, :3, 3]).norm()) > 1e-3  # the visible object was refined
+    assert bool((res.rot_update_deg[:, 1:] == 0).all()) and bool((res.trans_update_cm[:, 1:] == 0).all())
+
+
+def test_an_object_pushed_out_of_the_image_stops_there(device, gen, box):
+    # v_x = 0.3 per iteration: centre at u = 79.5 + 200 * 0.3 k. After two updates (u = 199.5) the box
+    # (about 16 px half-width) lies right of the 160-px image: the third iteration finds an empty mask.
+    net = _handset(_net(device=device), quat=(1.0, 0.0, 0.0, 0.0), trans=(0.3, 0.0, 0.0))
+    T0 = _pose(angles=(0.0, 0.0, 0.0), device=device)
+    T, res = refine(_image(gen, device=device), _K(device), box, T0, iters=4, model=net, return_history=True)
+    assert bool(res.outside) and int(res.iterations) == 2
+    # x / z = 2 * 0.3 at z = 0.5 m.
+    torch.testing.assert_close(T[:3, 3].cpu(), torch.tensor([0.3, 0.0, 0.5]), rtol=0, atol=1e-6)
+    assert torch.equal(res.poses[2], res.poses[3]) and torch.equal(res.poses[3], res.poses[4])
+    assert bool(torch.isnan(res.boxes[2:]).all())
+
+
+def test_a_non_finite_update_keeps_the_last_pose_and_flags_it(gen, box):
+    # v_z = -100: z_tgt = z_src * e^100 overflows float32.
+    net = _handset(_net(), quat=(1.0, 0.0, 0.0, 0.0), trans=(0.0, 0.0, -100.0))
+    T0 = _pose()
+    T, res = refine(_image(gen), _K(), box, T0, iters=2, model=net, return_history=True)
+    assert bool(res.outside) and int(res.iterations) == 0
+    assert torch.equal(T, T0) and bool(torch.isfinite(res.poses).all())
+
+
+def test_millimetre_translations_warn_and_are_flagged(gen, box):
+    T0 = _pose(t=(0.0, 0.0, 500.0))
+    with pytest.warns(UserWarning, match="millimetres"):
+        T, res = refine(_image(gen), _K(), box, T0, iters=1, model=_net(), return_history=True)
+    assert bool(res.outside) and torch.equal(T, T0)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# what the network sees
+
+
+def test_network_input_is_the_documented_stack(device, gen, box):
+    net = _net(input_size=(64, 96), device=device)
+    seen = []
+    hook = net.register_forward_pre_hook(lambda module, args: seen.append(args[0].clone()))
+    img, K, T0 = _image(gen, device=device), _K(device), _pose(t=(0.02, -0.01, 0.5), device=device)
+    try:
+        _, res = refine(img, K, box, T0, iters=1, model=net, return_history=True, amp=False)
+    finally:
+        hook.remove()
+    (x,) = seen
+    assert x.shape == (1, 8, 64, 96)
+    # Box from the full-size rendered mask only (rendered at the pose with K), aspect of the network input.
+    full = render(box, T0[None], K, (H, W))
+    want_box = zoom_box(full.mask, T0[None], K, aspect=96 / 64)
+    torch.testing.assert_close(res.boxes[0][None], want_box, rtol=0, atol=1e-5)
+    # Observed crop: the image resampled in that box. Rendered crop: the mesh rendered at K_crop.
+    obs = zoom(img[None], want_box, out_size=(64, 96))["image"]
+    torch.testing.assert_close(x[:, :3], obs, rtol=0, atol=1e-6)
+    rend = render(box, T0[None], crop_intrinsics(K, want_box, (64, 96)), (64, 96))
+    torch.testing.assert_close(x[:, 3:6], rend.rgb, rtol=0, atol=1e-5)
+    # Both mask channels hold the rendered mask (no observed mask at test time).
+    assert torch.equal(x[:, 6], x[:, 7]) and torch.equal(x[:, 7:8], rend.mask)
+    assert 0.02 < float(rend.mask.mean()) < 0.6  # the object fills a good part of the crop, not all of it
+
+
+def test_zoom_boxes_come_from_the_full_image_rendered_masks(device, gen, box, sphere):
+    """The visibility pass (rasterized in a window) gives the boxes of the full-size rendered masks exactly,
+    for objects near the camera, cut by the image border, small and far, and rotated."""
+    ts = [(0.0, 0.0, 0.5), (0.19, 0.0, 0.5), (-0.05, 0.14, 0.45), (0.01, -0.01, 2.0), (0.0, 0.0, 0.12),
+          (0.03, 0.02, 0.35)]
+    meshes = [box, sphere, box, sphere, box, sphere]
+    T0 = torch.stack([_pose(t, (0.7 * i, -0.4 * i, 0.25 * i), device) for i, t in enumerate(ts)])
+    K = _K(device)
+    _, res = refine(_image(gen, device=device), K, meshes, T0, iters=1, model=_net(device=device),
+                    return_history=True)
+    assert not bool(res.outside.any())
+    full = render(meshes, T0, K, (H, W), mesh_ids=torch.arange(len(meshes), device=device)[:, None])
+    want = zoom_box(full.mask, T0, K, aspect=1.0)
+    torch.testing.assert_close(res.boxes[0], want, rtol=0, atol=1e-5)
+    # Object 1 is cut by the right border: its box is that of the visible part, reaching past the image.
+    assert float(full.mask[1, 0, :, -1].sum()) > 0 and float(want[1, 2]) > W
+
+
+# --------------------------------------------------------------------------------------------------------------
+# input forms, batching, models
+
+
+def test_numpy_hwc_uint8_matches_torch_chw_float(gen, box):
+    net = _sensitive(_net())
+    img_u8 = (torch.rand(H, W, 3, generator=gen) * 255).round().to(torch.uint8).numpy()
+    T0 = _pose().double().numpy()
+    K = _K().numpy()
+    T_np, res = refine(img_u8, K, box, T0, iters=2, model=net, return_history=True)
+    assert isinstance(T_np, np.ndarray) and T_np.shape == (4, 4) and T_np.dtype == np.float64
+    assert res.image_layout == "HWC"
+    img_t = torch.from_numpy(img_u8).permute(2, 0, 1).float() / 255
+    T_t = refine(img_t, torch.from_numpy(K), box, torch.from_numpy(T0), iters=2, model=net)
+    np.testing.assert_allclose(T_np, T_t.numpy(), rtol=0, atol=1e-6)
+    assert np.abs(T_np - T0).max() > 1e-4  # the sensitive network did move the pose
+
+
+def test_ambiguous_layout_needs_layout(box):
+    img = torch.rand(3, 40, 3)
+    with pytest.raises(ShapeError, match="layout"):
+        refine(img, _K(), box, _pose(), iters=1, model=_net())
+    _, res = refine(img, _K(), box, _pose(), iters=1, model=_net(), layout="CHW", return_history=True)
+    assert res.image_layout == "CHW"
+
+
+def test_batch_size_chunks_give_the_same_result(gen, box, sphere):
+    net = _sensitive(_net())
+    T0 = _poses([(0.0, 0.0, 0.5), (0.03, 0.01, 0.5), (-0.03, 0.0, 0.6), (0.0, 0.03, 0.55), (0.02, -0.02, 0.5)])
+    img, meshes = _image(gen), [box, sphere, box, sphere, box]
+    whole = refine(img, _K(), meshes, T0, iters=2, model=net)
+    chunked = refine(img, _K(), meshes, T0, iters=2, model=net, batch_size=2)
+    torch.testing.assert_close(chunked, whole, rtol=0, atol=1e-5)
+
+
+def test_objects_in_several_images_match_refining_each_alone(gen, box, sphere):
+    net = _sensitive(_net())
+    imgs = _image(gen, n=2)
+    K2 = torch.stack([_K(), _K() * torch.tensor([[1.1], [1.1], [1.0]])])  # two cameras, fx = fy = 220
+    T0 = _poses([(0.0, 0.0, 0.5), (0.02, 0.0, 0.5), (-0.03, 0.01, 0.5)])
+    meshes, ids = [box, sphere, sphere], [0, 1, 0]
+    T = refine(imgs, K2, meshes, T0, iters=2, model=net, image_ids=torch.tensor(ids))
+    for i in range(3):
+        alone = refine(imgs[ids[i]], K2[ids[i]], meshes[i], T0[i], iters=2, model=net)
+        torch.testing.assert_close(T[i], alone, rtol=0, atol=1e-5)
+
+
+def test_one_image_per_object_and_per_object_K(gen, box):
+    net = _sensitive(_net())
+    imgs = _image(gen, n=2)
+    T0 = _poses([(0.0, 0.0, 0.5), (0.02, 0.0, 0.5)])
+    T = refine(imgs, _K().expand(2, 3, 3), box, T0, iters=1, model=net)
+    for i in range(2):
+        torch.testing.assert_close(T[i], refine(imgs[i], _K(), box, T0[i], iters=1, model=net), rtol=0, atol=1e-5)
+
+
+def test_model_from_a_safetensors_path(tmp_path, gen, box):
+    net = _sensitive(_net())
+    path = save_model(net, tmp_path / "net.safetensors")
+    img, T0 = _image(gen), _pose()
+    torch.testing.assert_close(refine(img, _K(), box, T0, iters=1, model=str(path)),
+                               refine(img, _K(), box, T0, iters=1, model=net), rtol=0, atol=1e-6)
+
+
+def test_model_is_required_and_checked(gen, box):
+    with pytest.raises(ValueError, match="model=") as e:
+        refine(_image(gen), _K(), box, _pose())
+    assert "training" in str(e.value)
+    with pytest.raises(TypeError, match="model"):
+        refine(_image(gen), _K(), box, _pose(), model=object())
+    with pytest.raises(FileNotFoundError, match="model"):
+        refine(_image(gen), _K(), box, _pose(), model="/nonexistent/weights.safetensors")
+
+
+def test_training_mode_is_restored(gen, box):
+    net = _net().train()
+    refine(_image(gen), _K(), box, _pose(), iters=1, model=net)
+    assert net.training
+
+
+def test_depth_variant_needs_depth(gen, box):
+    net = _net(use_depth=True)
+    img, T0 = _image(gen), _pose()
+    with pytest.raises(ValueError, match="depth"):
+        refine(img, _K(), box, T0, iters=1, model=net)
+    depth = render(box, T0[None], _K(), (H, W)).depth[0, 0]
+    T = refine(img, _K(), box, T0, iters=2, model=net, depth=depth)
+    torch.testing.assert_close(T, T0, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="depth"):
+        refine(img, _K(), box, T0, iters=1, model=_net(), depth=depth)
+    with pytest.raises(TypeError, match="depth"):
+        refine(img, _K(), box, T0, iters=1, model=net, depth=(depth * 1000).to(torch.int32))
+
+
+def test_profile_collects_every_phase(gen, box):
+    prof: dict[str, float] = {}
+    refine(_image(gen), _K(), box, _pose(), iters=2, model=_net(), profile=prof)
+    assert set(prof) == set(PHASES) and all(v > 0 for v in prof.values())
+
+
+# --------------------------------------------------------------------------------------------------------------
+# bad input
+
+
+def _bad_cases():
+    ok = {"image": torch.rand(3, H, W), "K": _K(), "mesh": None, "pose0": _poses([(0, 0, 0.5)] * 3), "iters": 1}
+    K0 = _K().clone()
+    K0[0, 0] = 0.0
+    T_nan = ok["pose0"].clone()
+    T_nan[1, 0, 3] = float("nan")
+    T_skew = ok["pose0"].clone()
+    T_skew[0, :3, :3] *= 1.5
+    return [
+        ("image", {"image": torch.rand(H, W)}, ShapeError),
+        ("image", {"image": torch.rand(2, 3, H, W)}, ShapeError),  # 2 images for 3 objects
+        ("image", {"image": torch.rand(4, H, W)}, ShapeError),
+        ("image", {"image": torch.rand(3, H, W) * 2}, ValueError),
+        ("image", {"image": torch.full((3, H, W), float("nan"))}, ValueError),
+        ("image", {"image": torch.zeros(3, H, W, dtype=torch.int16)}, TypeError),
+        ("image", {"image": "image.png"}, TypeError),
+        ("K", {"K": K0}, ValueError),
+        ("K", {"K": _K()[:2]}, ShapeError),
+        ("K", {"K": _K().expand(2, 3, 3)}, ShapeError),
+        ("pose0", {"pose0": T_nan}, ValueError),
+        ("pose0", {"pose0": T_skew}, ValueError),
+        ("pose0", {"pose0": torch.eye(4)[:3]}, ShapeError),
+        ("pose0", {"pose0": torch.eye(4, dtype=torch.int64)}, TypeError),
+        ("pose0", {"pose0": [[1.0, 0, 0, 0]] * 4}, TypeError),
+        ("mesh", {"mesh": "two"}, TypeError),
+        ("mesh", {"mesh": "two boxes"}, ShapeError),  # a list of 2 meshes for 3 poses
+        ("iters", {"iters": 0}, ValueError),
+        ("iters", {"iters": 2.0}, TypeError),
+        ("batch_size", {"batch_size": 0}, ValueError),
+        ("image_ids", {"image_ids": torch.tensor([0, 1, 0])}, ValueError),
+        ("image_ids", {"image_ids": torch.tensor([0, 0])}, ShapeError),
+        ("layout", {"layout": "NCHW"}, ValueError),
+        ("obj_idx", {"obj_idx": torch.zeros(2, dtype=torch.int64)}, ShapeError),
+        ("image_ids", {"image_ids": torch.zeros(3)}, TypeError),
+        ("mode", {"mode": "euler"}, ValueError),
+        ("light", {"light": "sun"}, TypeError),
+        ("profile", {"profile": []}, TypeError),
+        ("device", {"device": "tpu"}, ValueError),
+    ], ok
+
+
+@pytest.mark.parametrize("index", range(len(_bad_cases()[0])))
+def test_bad_inputs_raise_naming_the_argument(index, box):
+    cases, ok = _bad_cases()
+    name, change, exc = cases[index]
+    kwargs = {**ok, "mesh": box, **change}
+    if isinstance(kwargs["mesh"], str) and kwargs["mesh"] == "two boxes":
+        kwargs["mesh"] = [box, box]
+    with pytest.raises(exc, match=name):
+        refine(model=_net(), **kwargs)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# CUDA
+
+
+def test_cuda_paths_agree(cuda_device, gen, box, sphere):
+    import warp as wp
+
+    img = _image(gen)
+    T0 = _poses([(0.0, 0.0, 0.5), (0.03, 0.0, 0.55)])
+    net_gpu = _sensitive(_net(device=cuda_device))
+    # CPU inputs, model on the GPU: refine computes there and returns on pose0's device.
+    got = refine(img, _K(), [box, sphere], T0, iters=2, model=net_gpu, amp=False)
+    assert got.device == T0.device
+    # CUDA inputs: the result stays on CUDA.
+    got_cuda = refine(img.to(cuda_device), _K(cuda_device), [box, sphere], T0.to(cuda_device), iters=2,
+                      model=net_gpu, amp=False)
+    assert got_cuda.device.type == "cuda"
+    torch.testing.assert_close(got_cuda.cpu(), got, rtol=0, atol=1e-6)
+    assert (got - T0).abs().max() > 1e-4
+    # bf16 autocast (the CUDA default) stays close to float32.
+    got_bf16 = refine(img.to(cuda_device), _K(cuda_device), [box, sphere], T0.to(cuda_device), iters=2,
+                      model=net_gpu)
+    torch.testing.assert_close(got_bf16.cpu(), got, rtol=0, atol=5e-3)
+    if wp.is_cpu_available():  # a CUDA-only warp build cannot run the CPU side
+        want = refine(img, _K(), [box, sphere], T0, iters=2, model=_sensitive(_net()))
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-4)
+    with pytest.raises(ValueError, match="model"):
+        refine(img, _K(), box, T0[0], iters=1, model=_net(), device=cuda_device)
