@@ -3,7 +3,7 @@
 For each batch size (objects refined together in one ``refine`` call, all in one image) the script times
 whole calls of ``refine(..., iters=N)`` and reads the per-phase seconds that refine itself reports through its
 ``profile=`` dict (CUDA is synchronised at each phase boundary only while profiling, so the phase split
-comes from separate, profiled calls and the headline latency from unprofiled ones). Phases:
+comes from profiled calls and the headline latency from unprofiled ones, the two alternating). Phases:
 
 - ``prepare``: input checks, conversion and transfer (once per call);
 - ``render``: the full-image visibility pass for the zoom box and the render into the crop;
@@ -153,21 +153,22 @@ def main(argv: list[str] | None = None) -> dict:
         for _ in range(args.warmup):
             call()
         _sync(device)
-        times = []
+        # Unprofiled and profiled calls alternate, so that a slow spell (a shared machine) hits both alike;
+        # each column is the median over the repeats.
+        times, prof_times, phase_runs = [], [], []
         for _ in range(args.repeats):
             t = time.perf_counter()
             call()
             _sync(device)
             times.append(time.perf_counter() - t)
-        phases: dict[str, float] = {}
-        prof_total = 0.0
-        for _ in range(args.repeats):
+            phases: dict[str, float] = {}
             t = time.perf_counter()
             call(profile=phases)
             _sync(device)
-            prof_total += time.perf_counter() - t
-        phase_ms = {k: phases.get(k, 0.0) / args.repeats * 1e3 for k in PHASES}
-        prof_ms = prof_total / args.repeats * 1e3
+            prof_times.append(time.perf_counter() - t)
+            phase_runs.append(phases)
+        phase_ms = {k: statistics.median(p.get(k, 0.0) for p in phase_runs) * 1e3 for k in PHASES}
+        prof_ms = statistics.median(prof_times) * 1e3
         phase_ms["other"] = max(0.0, prof_ms - sum(phase_ms.values()))
         median_ms = statistics.median(times) * 1e3
         rows.append({
@@ -192,8 +193,8 @@ def main(argv: list[str] | None = None) -> dict:
                  *[f"{ph[k]:.2f}" for k in (*PHASES, "other")],
                  f"{r['objects_per_s']:.1f}", f"{r['object_iters_per_s']:.1f}"]
         print("| " + " | ".join(cells) + " |")
-    print("\nphase columns come from separate profiled calls (CUDA synchronised at each phase boundary); "
-          "ms/call from unprofiled calls (median of --repeats).")
+    print("\nms/call: unprofiled calls; phase columns: profiled calls (CUDA synchronised at each phase "
+          "boundary), alternating with them; all medians of --repeats.")
     if args.input_size == (480, 640) and args.width_mult == 1.0:
         print(f"issue 4 targets (480x640, full width, H100): 1 object x 4 iters < {TARGET_LATENCY_MS_1x4} ms; "
               f">= {TARGET_OBJECT_ITERS_PER_S} object-iterations/s batched.")
