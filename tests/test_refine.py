@@ -72,6 +72,20 @@ def _image(gen, n=None, device="cpu") -> torch.Tensor:
     return torch.rand(shape, generator=gen).to(device)
 
 
+@pytest.fixture(autouse=True)
+def _cpu_warp_or_skip(request):
+    """Tests that take neither ``device`` nor ``cuda_device`` run refine on the CPU: skip them where warp was
+    built without CPU kernels (a CUDA-only install on a GPU host)."""
+    if not {"device", "cuda_device"} & set(request.fixturenames):
+        import warp as wp
+
+        from deepim_warp import warp_runtime  # noqa: F401  (quiet warp before it initialises)
+
+        wp.init()
+        if not wp.is_cpu_available():
+            pytest.skip("warp has no CPU kernels here (CUDA-only build)")
+
+
 @pytest.fixture(scope="module")
 def box():
     return make_box((0.08, 0.06, 0.04), color=(0.8, 0.3, 0.2), n_points=100)
