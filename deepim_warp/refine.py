@@ -6,8 +6,9 @@ Each iteration, for every object that is still being refined:
    (``(H, W)`` of ``image``, with ``K``): visibility only (:func:`deepim_warp.render.rasterize`: z-buffer and
    resolve, no barycentrics, no shading), which gives the rendered mask the zoom box is computed from. This is
    the paper's rendered mask exactly, clipped to the image like any rendering, at the cost of one z-buffer
-   pass. (A box from projected model points would not be clipped to the image, and is not the tightest box
-   of the rendered mask where the object leaves the image.)
+   pass, and only over the part of the image the projected vertices can cover (see :func:`_silhouettes`;
+   tested equal to a full-size render's mask). (A box from projected model points alone would not be
+   clipped to the image, and is not the tightest box of the rendered mask where the object leaves it.)
 2. **Zoom box** (phase ``"zoom"``). :func:`deepim_warp.zoom.zoom_box` on the rendered mask only: at test time
    there is no observed mask, and the paper uses "the tightest bounding box of the rendered mask instead"
    (paper 4.2, "Testing Parameters"). The box keeps the aspect ratio of the network input, is centred on the
