@@ -1,0 +1,283 @@
+"""Scene synthesis: masks, instances and depth agree; occlusion is real; pose noise follows the paper."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from deepim_warp.training import synth
+from deepim_warp.training.assets import load_assets
+from deepim_warp.training.synth import SynthBatch, SynthConfig, draw_euler_noise, sample_pose_noise, synthesize
+from scipy.spatial.transform import Rotation
+
+from deepim_warp.geometry import angular_distance, rotation_matrix_to_euler
+from deepim_warp.render import render
+
+SIZE = (96, 128)
+
+
+@pytest.fixture(scope="module")
+def assets():
+    return load_assets()  # the bundled demo assets: 5 train, 2 unseen YCB objects, 8 photos
+
+
+def _batch(assets, seed=0, B=6, device="cpu", **kw) -> SynthBatch:
+    cfg = SynthConfig(image_size=SIZE, **kw)
+    return synthesize(assets, cfg, B, torch.Generator().manual_seed(seed), device)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the config
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("style", "linemod"), ("split", "test"), ("image_size", (8, 8)), ("mask_dilation_max_px", 11),
+     ("elevation_deg", (40.0, 10.0)), ("elevation_deg", (-100.0, 10.0)), ("translation_std", (0.1, -0.1, 0.1)),
+     ("num_objects", (0, 3)), ("min_visible_fraction", 1.5), ("max_rotation_deg", 0.0),
+     ("translation_noise", (0.01, 0.01)), ("blur_sigma", (2.0, 1.0)), ("target_names", ["ycb/025_mug"])],
+)
+def test_config_rejects_bad_fields_by_name(field, value):
+    with pytest.raises(ValueError, match=field):
+        SynthConfig(**{field: value})
+
+
+def test_config_defaults_are_the_papers():
+    c = SynthConfig()
+    assert c.rotation_noise_deg == 15.0 and c.max_rotation_deg == 45.0
+    assert c.translation_noise == (0.01, 0.01, 0.05) and c.mask_dilation_max_px == 10
+    assert c.num_objects == (3, 8) and c.style == "ycb" and c.slots == 2
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        c.style = "occlusion"
+    docs = c.field_docs()
+    assert set(docs) == {f.name for f in dataclasses.fields(c)} and "occluder" in docs["style"]
+    K = SynthConfig(image_size=(240, 320)).intrinsics()
+    assert K[0, 0] == pytest.approx(1066.778 / 2) and K[0, 2] == pytest.approx((312.9869 + 0.5) / 2 - 0.5)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the batch
+
+
+@pytest.mark.parametrize("style", ["ycb", "occlusion"])
+def test_masks_instances_and_depth_agree(assets, style):
+    b = _batch(assets, style=style, B=6)
+    B, (H, W) = 6, SIZE
+    N = SynthConfig(style=style).slots
+    assert b.image.shape == (B, 3, H, W) and b.mask.shape == b.depth.shape == b.instance.shape == (B, 1, H, W)
+    assert b.mesh_ids.shape == (B, N) and b.poses.shape == (B, N, 4, 4) and b.K.shape == (B, 3, 3)
+    assert b.image.min() >= 0 and b.image.max() <= 1
+    fg = b.instance > 0
+    assert torch.equal(fg, b.depth > 0)  # an object wherever there is depth, and only there
+    assert torch.equal(b.mask_visible.bool(), b.instance == 1)  # the target's visible part is instance 1
+    assert torch.equal(b.target, b.mesh_ids[:, 0])
+    # every drawn instance is a filled slot, and depth at each instance lies within that object's extent
+    for i in range(B):
+        for s in b.instance[i].unique().tolist():
+            if s == 0:
+                continue
+            assert b.mesh_ids[i, s - 1] >= 0
+            z = b.depth[i][b.instance[i] == s]
+            zc, r = b.poses[i, s - 1, 2, 3], assets.meshes[b.mesh_ids[i, s - 1]].vertices.norm(dim=1).max()
+            assert z.min() >= zc - r - 1e-4 and z.max() <= zc + r + 1e-4
+    # the observed mask: the visible mask dilated by the drawn radius, never more
+    assert (b.mask >= b.mask_visible).all()
+    for i in range(B):
+        r = int(b.dilation_px[i])
+        assert 0 <= r <= 10
+        bound = F.max_pool2d(b.mask_visible[i : i + 1], 2 * r + 1, 1, r)  # square of half-side r
+        assert (b.mask[i : i + 1] <= bound).all()
+        if r == 0:
+            assert torch.equal(b.mask[i], b.mask_visible[i])
+        elif b.mask_visible[i].sum() > 0:
+            assert b.mask[i].sum() > b.mask_visible[i].sum()
+
+
+def test_visible_fraction_matches_rendering_the_target_alone(assets):
+    b = _batch(assets, style="ycb", B=6, seed=3)
+    alone = render(assets.mesh_set, b.T_gt[:, None], b.K, SIZE, mesh_ids=b.target[:, None])
+    full = alone.mask.sum((1, 2, 3))
+    torch.testing.assert_close(b.visible_fraction, b.mask_visible.sum((1, 2, 3)) / full)
+    assert (b.visible_fraction >= SynthConfig().min_visible_fraction).all()
+
+
+def test_ycb_scenes_really_occlude_the_target(assets):
+    b = _batch(assets, style="ycb", B=16, seed=1)
+    assert (b.mesh_ids[:, 0] >= 0).all() and (b.mesh_ids[:, 0] != b.mesh_ids[:, 1]).all()
+    assert (b.mesh_ids[:, 1] >= 0).float().mean() > 0.7  # occluders are dropped only when they hide too much
+    occluded = b.visible_fraction < 0.999
+    assert occluded.float().mean() > 0.5, b.visible_fraction
+    assert (b.visible_fraction > 0).all()
+    # the occluder sits in front of the target (closer to the camera)
+    assert (b.poses[:, 1, 2, 3] < b.poses[:, 0, 2, 3]).float().mean() > 0.8
+    single = _batch(assets, style="single", B=4, seed=1)
+    torch.testing.assert_close(single.visible_fraction, torch.ones(4))
+
+
+def test_occlusion_scenes_hold_three_to_eight_objects(assets):
+    b = _batch(assets, style="occlusion", B=12, seed=2, num_objects=(3, 5))
+    n = (b.mesh_ids >= 0).sum(1)
+    # scenes that hid too much of the target dropped its occluders; all others keep 3..5 objects
+    assert ((n >= 1) & (n <= 5)).all() and (n >= 3).float().mean() > 0.5
+    assert b.mesh_ids.shape[1] == 5 and (b.mesh_ids == -1).any()  # empty slots are -1
+    for row in b.mesh_ids.tolist():
+        ids = [i for i in row if i >= 0]
+        assert len(ids) == len(set(ids))  # no object twice in one scene (the split has enough)
+
+
+def test_one_render_call_per_batch(assets, monkeypatch):
+    calls = []
+    real = synth.render
+
+    def counting(*args, **kw):
+        calls.append(kw["mesh_ids"].shape)
+        return real(*args, **kw)
+
+    monkeypatch.setattr(synth, "render", counting)
+    _batch(assets, style="occlusion", B=4)
+    assert calls == [torch.Size([4, 8])]
+
+
+def test_seed_reproduces_a_batch_exactly(assets):
+    a = _batch(assets, seed=7, style="occlusion", B=4)
+    b = _batch(assets, seed=7, style="occlusion", B=4)
+    c = _batch(assets, seed=8, style="occlusion", B=4)
+    for f in dataclasses.fields(SynthBatch):
+        assert torch.equal(getattr(a, f.name), getattr(b, f.name)), f.name
+    assert not torch.equal(a.image, c.image) and not torch.equal(a.T_gt, c.T_gt)
+
+
+def test_training_split_never_draws_an_unseen_object(assets):
+    unseen = set(assets.indices("unseen").tolist())
+    assert unseen
+    g = torch.Generator().manual_seed(0)
+    cfg = SynthConfig(style="occlusion", image_size=(32, 32))
+    seen_ids = set()
+    for _ in range(6):
+        ids = synthesize(assets, cfg, 8, g).mesh_ids
+        seen_ids |= set(ids[ids >= 0].tolist())
+    assert seen_ids and not seen_ids & unseen
+    assert seen_ids == set(assets.indices("train").tolist())  # and every training object does appear
+    ids = synthesize(assets, dataclasses.replace(cfg, split="unseen", style="ycb"), 8, g).mesh_ids
+    assert set(ids[ids >= 0].tolist()) <= unseen
+
+
+def test_target_names_restrict_the_targets(assets):
+    b = _batch(assets, B=5, target_names=("ycb/025_mug",))
+    assert (b.target == assets.index("025_mug")).all()
+    with pytest.raises(ValueError, match="target_names"):
+        _batch(assets, B=2, target_names=("ycb/013_apple",))  # unseen, not in the train split
+
+
+def test_rotations_respect_the_elevation_range(assets):
+    cfg = SynthConfig(style="single", image_size=(32, 32), elevation_deg=(30.0, 60.0))
+    b = synthesize(assets, cfg, 32, torch.Generator().manual_seed(4))
+    R, t = b.T_gt[:, :3, :3].double(), b.T_gt[:, :3, 3].double()
+    d_obj = (R.transpose(1, 2) @ (-t / t.norm(dim=1, keepdim=True))[..., None])[..., 0]
+    elevation = torch.rad2deg(torch.asin(d_obj[:, 2]))
+    assert elevation.min() >= 30 - 1e-3 and elevation.max() <= 60 + 1e-3
+    assert elevation.max() - elevation.min() > 15  # spread over the band, not one value
+    # translations: centres project inside the image margin
+    uv = (b.K @ b.T_gt[:, :3, 3:])[..., 0]
+    u, v = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
+    assert (u >= 0.1 * 32 - 0.5 - 1e-3).all() and (u <= 0.9 * 32 - 0.5 + 1e-3).all()
+    assert (v >= 0.1 * 32 - 0.5 - 1e-3).all() and (v <= 0.9 * 32 - 0.5 + 1e-3).all()
+
+
+def test_backgrounds_photo_and_procedural(assets):
+    photo = _batch(assets, B=4, photo_background_prob=1.0, style="single")
+    proc = _batch(assets, B=8, photo_background_prob=0.0, style="single", seed=5)
+    assert (photo.background_kind == -1).all() and (proc.background_kind >= 0).all()
+    assert len(proc.background_kind.unique()) > 1
+    for b in (photo, proc):
+        bg = (b.instance == 0).expand(-1, 3, -1, -1)
+        for i in range(b.image.shape[0]):
+            assert b.image[i][bg[i]].std() > 0.02  # textured, not a flat fill
+
+
+def test_bad_arguments_name_themselves(assets):
+    cfg = SynthConfig(image_size=SIZE)
+    with pytest.raises(TypeError, match="generator"):
+        synthesize(assets, cfg, 2, None)
+    with pytest.raises(ValueError, match="batch_size"):
+        synthesize(assets, cfg, 0, torch.Generator())
+    with pytest.raises(TypeError, match="config"):
+        synthesize(assets, {"style": "ycb"}, 2, torch.Generator())
+    with pytest.raises(TypeError, match="assets"):
+        synthesize([], cfg, 2, torch.Generator())
+
+
+# --------------------------------------------------------------------------------------------------------------
+# pose noise (paper 4.1)
+
+
+def test_euler_noise_before_rejection_has_std_15_degrees():
+    n = 5000
+    noise = torch.rad2deg(draw_euler_noise(n, 15.0, torch.Generator().manual_seed(0)))
+    # the standard error of a standard deviation is sigma / sqrt(2 n): 1 % here; allow 4 of them
+    torch.testing.assert_close(noise.std(0), torch.full((3,), 15.0, dtype=torch.float64), rtol=0.04, atol=0)
+    assert noise.mean(0).abs().max() < 4 * 15 / math.sqrt(n)
+
+
+def _random_poses(n, seed):
+    T = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
+    T[:, :3, :3] = torch.from_numpy(Rotation.random(n, random_state=seed).as_matrix())
+    T[:, :3, 3] = torch.tensor([0.05, -0.02, 0.8], dtype=torch.float64)
+    return T.float()
+
+
+def test_pose_noise_statistics():
+    n, cfg = 5000, SynthConfig()
+    T_gt = _random_poses(n, 0)
+    T = sample_pose_noise(T_gt, cfg, torch.Generator().manual_seed(1))
+    assert T.shape == (n, 4, 4) and T.dtype == torch.float32
+    ang = torch.rad2deg(angular_distance(T[:, :3, :3], T_gt[:, :3, :3]).double())
+    assert ang.max() <= 45.0 + 1e-3
+    assert ang.mean() > 15  # noise, not a copy of the ground truth
+    dt = (T[:, :3, 3] - T_gt[:, :3, 3]).double()
+    torch.testing.assert_close(dt.std(0), torch.tensor([0.01, 0.01, 0.05], dtype=torch.float64), rtol=0.05, atol=0)
+    assert (dt.mean(0).abs() < 4 * torch.tensor([0.01, 0.01, 0.05]) / math.sqrt(n)).all()
+
+
+def test_pose_noise_matches_an_independent_rejection_sampler():
+    """Around the identity the accepted Euler noise is the Euler angles of the initial rotation; compare its
+    per-angle spread with scipy's rotations under the same rejection rule."""
+    n = 6000
+    T = sample_pose_noise(torch.eye(4).repeat(n, 1, 1), SynthConfig(), torch.Generator().manual_seed(2))
+    ours = torch.rad2deg(rotation_matrix_to_euler(T[:, :3, :3]).double()).numpy()
+    rng = np.random.default_rng(0)
+    draws = rng.normal(0, 15, (4 * n, 3))
+    keep = Rotation.from_euler("xyz", draws, degrees=True).magnitude() <= math.radians(45)
+    ref = draws[keep][:n]
+    assert 0.9 < keep.mean() < 0.99  # the rejection is real (about 3 % are redrawn)
+    np.testing.assert_allclose(ours.std(0), ref.std(0), rtol=0.06)
+    assert np.abs(ours).max() <= 45.0 + 1e-3
+
+
+def test_pose_noise_redraw_bound_and_errors():
+    cfg = SynthConfig(rotation_noise_deg=30.0, max_rotation_deg=20.0)
+    T_gt = _random_poses(500, 3)
+    T = sample_pose_noise(T_gt, cfg, torch.Generator().manual_seed(0))
+    ang = torch.rad2deg(angular_distance(T[:, :3, :3], T_gt[:, :3, :3]).double())
+    assert ang.max() <= 20.0 + 1e-3
+    with pytest.raises(RuntimeError, match="max_rotation_deg"):
+        sample_pose_noise(T_gt, SynthConfig(rotation_noise_deg=90.0, max_rotation_deg=0.01),
+                          torch.Generator().manual_seed(0), max_rounds=3)
+    with pytest.raises(ValueError, match="T_gt"):
+        sample_pose_noise(torch.ones(2, 4, 4), cfg, torch.Generator())
+    with pytest.raises(ValueError, match="T_gt"):
+        sample_pose_noise(torch.eye(3)[None], cfg, torch.Generator())
+    with pytest.raises(TypeError, match="config"):
+        sample_pose_noise(T_gt, None, torch.Generator())
+
+
+def test_pose_noise_is_device_independent_for_a_seed(device):
+    T_gt = _random_poses(64, 5)
+    a = sample_pose_noise(T_gt, SynthConfig(), torch.Generator().manual_seed(3))
+    b = sample_pose_noise(T_gt.to(device), SynthConfig(), torch.Generator().manual_seed(3))
+    assert b.device.type == device.type
+    torch.testing.assert_close(a, b.cpu(), rtol=0, atol=0)
