@@ -1,0 +1,158 @@
+"""torch.distributed for the training loop: one process per GPU under ``torchrun``, or a single process.
+
+``torchrun --nproc_per_node=N`` sets ``RANK``, ``LOCAL_RANK``, ``WORLD_SIZE``, ``MASTER_ADDR`` and
+``MASTER_PORT``; :func:`init_distributed` reads them, picks the backend (NCCL on CUDA, gloo on CPU) and
+binds each process to ``cuda:LOCAL_RANK``. Without those variables it returns a single-process context and
+no process group is created, so ``deepim-warp train`` and ``torchrun ... -m deepim_warp.cli train`` run the
+same code.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import torch
+import torch.distributed as dist
+
+__all__ = ["DistContext", "init_distributed", "shutdown_distributed"]
+
+
+@dataclass(frozen=True)
+class DistContext:
+    """Where this process sits in the job.
+
+    Attributes:
+        rank: global rank, 0 .. world_size - 1.
+        local_rank: rank on this host (the GPU index under torchrun).
+        world_size: number of processes.
+        device: the device this process trains on.
+        initialized: True when a process group was created here (and must be destroyed).
+    """
+
+    rank: int = 0
+    local_rank: int = 0
+    world_size: int = 1
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+    initialized: bool = False
+
+    @property
+    def is_main(self) -> bool:
+        """Rank 0: the only process that logs, prints and writes files."""
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        """More than one process takes part."""
+        return self.world_size > 1
+
+    def all_reduce_mean(self, values: torch.Tensor) -> torch.Tensor:
+        """The mean of ``values`` over all ranks (the tensor itself when single-process)."""
+        if not self.distributed:
+            return values
+        out = values.detach().clone().to(self.device)
+        dist.all_reduce(out, op=dist.ReduceOp.SUM)
+        return out / self.world_size
+
+    def any(self, flag: bool) -> bool:
+        """True on every rank if ``flag`` is True on any rank (so all ranks take the same branch)."""
+        if not self.distributed:
+            return bool(flag)
+        t = torch.tensor([1.0 if flag else 0.0], device=self.device)
+        dist.all_reduce(t, op=dist.ReduceOp.MAX)
+        return bool(t.item() > 0)
+
+    def max(self, value: float) -> float:
+        """The largest ``value`` over all ranks (``value`` itself when single-process)."""
+        if not self.distributed:
+            return float(value)
+        t = torch.tensor([float(value)], dtype=torch.float64, device=self.device)
+        dist.all_reduce(t, op=dist.ReduceOp.MAX)
+        return float(t.item())
+
+    def gather_objects(self, obj) -> list:
+        """Every rank's ``obj`` (picklable), in rank order, on every rank."""
+        if not self.distributed:
+            return [obj]
+        out: list = [None] * self.world_size
+        dist.all_gather_object(out, obj)
+        return out
+
+    def barrier(self) -> None:
+        """Wait for all ranks."""
+        if self.distributed:
+            if self.device.type == "cuda":
+                dist.barrier(device_ids=[self.device.index])
+            else:
+                dist.barrier()
+
+
+def _env_int(name: str) -> int | None:
+    value = os.environ.get(name)
+    if value is None or value == "":
+        return None
+    try:
+        return int(value)
+    except ValueError:
+        raise ValueError(f"{name}: expected an integer environment variable (set by torchrun), got {value!r}") from None
+
+
+def init_distributed(device: str | torch.device = "auto") -> DistContext:
+    """Join the torchrun job described by the environment, or run as a single process.
+
+    Args:
+        device: ``"auto"`` (CUDA when available, else CPU), ``"cpu"``, ``"cuda"`` or ``"cuda:N"``. Under
+            torchrun with CUDA, each process takes ``cuda:LOCAL_RANK`` (an explicit index is ignored there,
+            one process per GPU); NCCL is the backend on CUDA, gloo on CPU.
+
+    Returns:
+        A :class:`DistContext`. Call :func:`shutdown_distributed` with it at the end.
+
+    Raises:
+        ValueError: ``device`` names CUDA but none is available, or LOCAL_RANK exceeds the GPU count.
+    """
+    name = str(device)
+    if name == "auto":
+        dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    else:
+        try:
+            dev = torch.device(name)
+        except (RuntimeError, TypeError) as e:
+            raise ValueError(f"device: expected 'auto', 'cpu', 'cuda' or 'cuda:N', got {device!r} ({e})") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device: {name} was asked for, but torch sees no CUDA device")
+
+    world = _env_int("WORLD_SIZE")
+    rank = _env_int("RANK")
+    local = _env_int("LOCAL_RANK")
+    if world is None or world <= 1 or rank is None:
+        if dev.type == "cuda" and dev.index is None:
+            dev = torch.device("cuda", torch.cuda.current_device())
+        return DistContext(device=dev)
+
+    local = rank if local is None else local
+    if dev.type == "cuda":
+        if local >= torch.cuda.device_count():
+            raise ValueError(
+                f"LOCAL_RANK: {local} but only {torch.cuda.device_count()} CUDA devices are visible "
+                "(one process per GPU: --nproc_per_node must not exceed the GPU count)"
+            )
+        dev = torch.device("cuda", local)
+        torch.cuda.set_device(dev)
+        backend = "nccl"
+    else:
+        backend = "gloo"
+    initialized = False
+    if not dist.is_initialized():
+        if dev.type == "cuda":
+            dist.init_process_group(backend=backend, rank=rank, world_size=world, device_id=dev)
+        else:
+            dist.init_process_group(backend=backend, rank=rank, world_size=world)
+        initialized = True
+    return DistContext(rank=rank, local_rank=local, world_size=world, device=dev, initialized=initialized)
+
+
+def shutdown_distributed(ctx: DistContext) -> None:
+    """Destroy the process group :func:`init_distributed` created (nothing for a single process)."""
+    if ctx.initialized and dist.is_initialized():
+        dist.destroy_process_group()

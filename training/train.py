@@ -1,0 +1,834 @@
+"""The unrolled iterative training loop of DeepIM (paper sections 3.5 and 4.1), single GPU or DDP.
+
+One **step** synthesises a batch of scenes on the training device
+(:func:`deepim_warp.training.synth.synthesize`: the observed image, the target's visible mask and its
+randomly dilated copy, the scene depth, the ground-truth pose and an initial pose drawn with the paper's
+noise) and then runs ``train_iter`` **iterations** on it. Iteration ``i``:
+
+1. *render* (no gradient): the visibility pass of the current pose in the full image (the rendered mask), as
+   :func:`deepim_warp.refine.refine` does at test time;
+2. *zoom*: the zoom box of paper eq. 1 from the rendered **and** the observed (visible) mask, as training
+   has both; its crop intrinsics ``K_crop``; the observed image, mask and depth resampled in the box;
+3. *render*: the mesh rendered straight into the crop at the network size with ``K_crop`` (RGB, mask, depth)
+   under the default headlight, the light refine() renders with;
+4. targets: the flow from the rendered crop to the observed one (:func:`deepim_warp.flow.flow_target`, from
+   the rendered depth and the relative pose, occlusion-checked against the observed scene depth) and the
+   observed visible mask;
+5. *forward*: the 8-channel stack (observed RGB, rendered RGB, observed-mask channel, rendered mask; the
+   observed-mask channel is set by :attr:`TrainConfig.observed_mask_input`: by default the rendered mask, as
+   refine() feeds at test time), the network with its auxiliary heads under bf16 autocast on CUDA, the
+   update applied to the current pose (:func:`deepim_warp.geometry.delta_to_pose`), and
+   :func:`deepim_warp.losses.deepim_loss`: point matching on the mesh's sampled points (against the closest
+   symmetric target where the bundle gives symmetries), flow EPE, mask BCE against the visible mask;
+6. *backward* and an Adam update;
+7. the predicted pose, detached, becomes the pose rendered in iteration ``i + 1`` (a prediction that is not
+   finite or not in front of the camera keeps the previous pose).
+
+**Each iteration is one optimizer update.** The paper treats the pose after each iteration as "another
+training example", and when it compares train_iter = 1, 2, 4 it trains 32, 16 and 8 epochs "to keep the
+total number of updates the same": updates = epochs x train_iter, so every iteration updates the weights.
+This also bounds the memory to one iteration. The next iteration's pose comes from the weights before that
+update, as in an unrolled graph. An update whose loss or network output is not finite is never applied:
+:class:`NonFiniteLossError` is raised (on every rank) with the step and the iteration, and nothing is
+written, so the last checkpoint stays the last good state.
+
+Logging (rank 0 only): ``log.csv`` gets a row every ``log_interval`` steps with every loss term (averaged
+over the interval, the iterations and the ranks), the pose loss of each iteration (``pose_it0`` ...), the
+learning rate, samples/s (scenes, all ranks) and sample-iterations/s over the interval, and the share of the
+step spent in each phase of :data:`PHASES` (synthesis, rendering, zoom and targets, forward with the loss,
+backward, optimizer). The share comes from the step that closes the interval, which is timed with a CUDA
+synchronisation at each phase boundary (``profiled_step_ms``); the other steps run unsynchronised. A tqdm
+bar shows the step, the losses, samples/s and the rendering share.
+
+Checkpoints (rank 0 writes, atomically: temporary file, then ``os.replace``) hold the model, the optimizer,
+the step, every rank's random-generator states and the resolved config; ``resume=True`` continues from
+``out_dir/checkpoint.pt`` to the same step, so the next step's losses are those of an uninterrupted run (on
+CPU bit for bit; on CUDA up to the nondeterminism of cuDNN). ``max_minutes`` (and SIGTERM / SIGINT)
+checkpoint and stop cleanly after the current step, so a run can be spread over several commands of a few
+minutes each. Beside every checkpoint goes a portable **snapshot** (:data:`SNAPSHOT_NAME`,
+:data:`SNAPSHOT_AUX_NAME`: all weights in bfloat16, with the step and the config, about 20 MB for
+``h100_20min`` against the checkpoint's 127 MB), for moving a run where the checkpoint does not fit (a
+fresh machine reached through a 64 MiB transfer): resuming from it alone is a warm restart (the weights
+continue, the optimizer state restarts with a re-warmed learning rate), not an exact one. At the end the
+weights are exported with :func:`deepim_warp.network.save_model` (auxiliary heads dropped; bfloat16 when
+float32 would exceed the size budget).
+
+The training program seeds torch's global generator (``seed``, then ``seed`` and the rank) and turns
+``torch.backends.cudnn.benchmark`` on for the duration of :func:`train` on CUDA (restored on return).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import signal
+import threading
+import time
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from deepim_warp.training.assets import load_assets
+from deepim_warp.training.config import TrainConfig, config_from_dict
+from deepim_warp.training.distributed import DistContext, init_distributed, shutdown_distributed
+from deepim_warp.training.synth import synthesize
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
+
+from deepim_warp.flow import flow_target
+from deepim_warp.geometry import delta_to_pose
+from deepim_warp.losses import deepim_loss
+from deepim_warp.mesh import MeshSet
+from deepim_warp.network import DeepIMNet, count_parameters, load_model, save_model
+from deepim_warp.refine import _silhouettes as rendered_masks
+from deepim_warp.render import render
+from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
+
+__all__ = [
+    "CHECKPOINT_NAME",
+    "LOG_NAME",
+    "MODEL_NAME",
+    "PHASES",
+    "SNAPSHOT_AUX_NAME",
+    "SNAPSHOT_NAME",
+    "NonFiniteLossError",
+    "TrainResult",
+    "export_weights",
+    "load_checkpoint",
+    "load_snapshot",
+    "saved_config",
+    "train",
+]
+
+CHECKPOINT_NAME = "checkpoint.pt"
+"""File name of the (latest) checkpoint inside ``out_dir``."""
+
+LOG_NAME = "log.csv"
+"""File name of the CSV log inside ``out_dir``."""
+
+MODEL_NAME = "model.safetensors"
+"""File name of the exported weights inside ``out_dir`` (the config goes beside it as ``model.json``)."""
+
+SNAPSHOT_NAME = "snapshot.safetensors"
+"""The portable snapshot's pose network inside ``out_dir``: the export format (no aux heads, bfloat16), so
+it is also a weights file refine() loads. Written with every checkpoint."""
+
+SNAPSHOT_AUX_NAME = "snapshot_aux.safetensors"
+"""The portable snapshot's auxiliary heads (bfloat16), with the step and the run's config in its metadata."""
+
+PHASES: tuple[str, ...] = ("synth", "render", "zoom", "forward", "backward", "optim")
+"""Timed phases of a step: scene synthesis, rendering (visibility pass + crop render), zoom and targets,
+network forward + loss, backward, optimizer update."""
+
+_CKPT_FORMAT = "deepim-warp-train-checkpoint"
+_SNAPSHOT_FORMAT = "deepim-warp-train-snapshot"
+_CKPT_VERSION = 1
+_NEAR, _FAR = 0.01, 100.0  # render()'s depth range, shared with refine()
+_MIN_Z = 0.05  # a predicted pose closer than this (metres) is not rendered next; the previous one is kept
+
+
+class NonFiniteLossError(FloatingPointError):
+    """A loss term or a network output was NaN or infinite; the update was not applied.
+
+    Attributes:
+        step: the 1-based step at which it happened.
+        iteration: the unrolled iteration (0-based) within that step.
+        terms: the offending values by name (loss terms, or which network output).
+    """
+
+    def __init__(self, step: int, iteration: int, terms: dict[str, float]):
+        self.step, self.iteration, self.terms = step, iteration, dict(terms)
+        shown = ", ".join(f"{k}={v:.6g}" for k, v in terms.items())
+        super().__init__(
+            f"non-finite loss at step {step}, iteration {iteration}: {shown}; the update was not applied and "
+            "no checkpoint was written (resume from the last checkpoint, e.g. with a lower lr or grad_clip)"
+        )
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns (on every rank).
+
+    Attributes:
+        step: steps completed (the run's position).
+        finished: the run reached ``total_steps`` (or spent ``time_budget_minutes``).
+        stop_reason: None when finished, else ``"max_minutes"``, ``"max_steps"`` or ``"signal"``.
+        model: this rank's network (unwrapped from DDP), in train mode, on the training device.
+        rows: the CSV rows logged by this call (dicts; rank 0 only, empty elsewhere).
+        export_path: the exported weights file when the run finished and rank 0 exported it.
+        checkpoint_path: the checkpoint written last (rank 0), or None.
+    """
+
+    step: int
+    finished: bool
+    stop_reason: str | None
+    model: DeepIMNet
+    rows: list[dict] = field(default_factory=list)
+    export_path: Path | None = None
+    checkpoint_path: Path | None = None
+
+
+# --------------------------------------------------------------------------------------------------------------
+# timing
+
+
+class _Timer:
+    """Seconds per phase of the profiled steps; on CUDA it synchronises at each phase boundary so the split
+    is real. Unprofiled steps run without these synchronisations (``active=False``)."""
+
+    def __init__(self, device: torch.device):
+        self.device = device
+        self.seconds = dict.fromkeys(PHASES, 0.0)
+        self.active = True
+        self.steps = 0
+
+    @contextmanager
+    def __call__(self, phase: str) -> Iterator[None]:
+        if not self.active:
+            yield
+            return
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            if self.device.type == "cuda":
+                torch.cuda.synchronize(self.device)
+            self.seconds[phase] += time.perf_counter() - t
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the objects
+
+
+@dataclass
+class _Objects:
+    """Per-mesh tensors on the device: model points (M, N, 3) and symmetry sets (M, S, 4, 4)."""
+
+    mesh_set: MeshSet
+    points: torch.Tensor
+    symmetries: torch.Tensor | None
+
+
+def _objects(assets, device: torch.device) -> _Objects:
+    """The bundle's points (the first N of each mesh, N the smallest count) and symmetries on ``device``.
+
+    Rendering uses the bundle's packed mesh set (padded buffers built once, not per call). The bundle's
+    ``symmetries`` (one ``(S, 4, 4)`` set or None per mesh), where it has them, are padded with identities.
+    """
+    meshes = assets.meshes
+    n = min(int(m.points.shape[0]) for m in meshes)
+    points = torch.stack([m.points[:n].to(torch.float32) for m in meshes]).to(device)
+    symmetries = getattr(assets, "symmetries", None)
+    syms = None
+    if symmetries is not None and any(s is not None and s.shape[0] > 1 for s in symmetries):
+        S = max(1 if s is None else int(s.shape[0]) for s in symmetries)
+        syms = torch.eye(4).repeat(len(meshes), S, 1, 1)
+        for i, s in enumerate(symmetries):
+            if s is not None:
+                syms[i, : s.shape[0]] = s.to(torch.float32)
+        syms = syms.to(device)
+    return _Objects(assets.mesh_set, points, syms)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# one step
+
+
+@dataclass
+class _State:
+    config: TrainConfig
+    ctx: DistContext
+    model: DeepIMNet  # unwrapped
+    net: torch.nn.Module  # DDP wrapper or the model itself
+    optimizer: torch.optim.Optimizer
+    assets: object
+    objects: _Objects
+    generator: torch.Generator
+    amp: bool
+
+
+def _autocast(state: _State):
+    if not state.amp:
+        return nullcontext()
+    return torch.autocast(device_type=state.ctx.device.type, dtype=torch.bfloat16)
+
+
+def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
+    """Synthesise a batch and run ``train_iter`` iterations, each with one update; returns the loss terms."""
+    cfg = state.config
+    dev = state.ctx.device
+    h, w = cfg.network.input_size
+    with timer("synth"):
+        batch = synthesize(state.assets, cfg.synth, cfg.batch_size, state.generator, dev)
+    image, depth_obs = batch.image, batch.depth
+    mask_obs, mask_dilated = batch.mask_visible, batch.mask
+    K, T_gt = batch.K.float(), batch.T_gt.float()
+    mesh_idx = batch.target.long()
+    mesh_ids = mesh_idx[:, None]
+    H, W = image.shape[-2:]
+    points = state.objects.points[mesh_idx]  # (B, N, 3)
+    syms = None if state.objects.symmetries is None else state.objects.symmetries[mesh_idx]
+    T = batch.T_init.float()
+
+    sums = {"loss": 0.0, "pose": 0.0, "flow": 0.0, "mask": 0.0}
+    for it in range(cfg.train_iter):
+        with timer("render"), torch.no_grad():
+            # refine()'s own visibility pass (windowed around the projected mesh): the same rendered
+            # mask at test time and here.
+            visible = rendered_masks(state.objects.mesh_set, T, K, mesh_ids, (H, W))
+        with timer("zoom"), torch.no_grad():
+            box = zoom_box(visible, T, K, mask_obs=mask_obs, lam=cfg.zoom_lambda, aspect=w / h,
+                           fallback_points=points)
+            K_crop = crop_intrinsics(K, box, (h, w))
+            crops = {"rgb": image, "mask": mask_obs, "depth": depth_obs}
+            if cfg.observed_mask_input == "observed":
+                crops["mask_dilated"] = mask_dilated
+            obs = zoom(crops, box, out_size=(h, w)).crops
+        with timer("render"), torch.no_grad():
+            rend = render(state.objects.mesh_set, T, K_crop, (h, w), mesh_ids=mesh_ids, near=_NEAR, far=_FAR)
+        with timer("zoom"), torch.no_grad():
+            flow_tgt, flow_valid = flow_target(rend.depth, K_crop, T, T_gt, depth_obs_crop=obs["depth"])
+            mask_tgt = (obs["mask"] > 0.5).float()
+            mask_in = rend.mask if cfg.observed_mask_input == "rendered" else obs["mask_dilated"]
+            x = torch.cat([obs["rgb"], rend.rgb, mask_in, rend.mask], dim=1)
+            if cfg.channels_last:
+                x = x.contiguous(memory_format=torch.channels_last)
+
+        with timer("forward"):
+            with _autocast(state):
+                out = state.net(x, aux=cfg.network.aux_heads)
+            quat, trans = out["quat"].float(), out["trans"].float()
+            bad_out = ~(torch.isfinite(quat).all() & torch.isfinite(trans).all())
+            if state.ctx.any(bool(bad_out)):
+                raise NonFiniteLossError(step, it, {
+                    "quat_nonfinite": float((~torch.isfinite(quat)).sum()),
+                    "trans_nonfinite": float((~torch.isfinite(trans)).sum()),
+                })
+            T_pred = delta_to_pose(T, quat, trans, mode=cfg.delta_mode)
+            aux = {}
+            if cfg.network.aux_heads:
+                aux = dict(flow_pred=out["flow"].float(), flow_tgt=flow_tgt, flow_valid=flow_valid,
+                           mask_logits=out["mask_logits"].float(), mask_tgt=mask_tgt)
+            losses = deepim_loss(T_pred, T_gt, points, symmetries=syms, config=cfg.loss, **aux)
+            values = torch.stack([losses["total"], losses["pose"], losses["flow"], losses["mask"]]).detach()
+            finite = bool(torch.isfinite(values).all())
+            if state.ctx.any(not finite):
+                names = ("loss", "pose", "flow", "mask")
+                raise NonFiniteLossError(step, it, dict(zip(names, values.tolist(), strict=True)))
+
+        with timer("backward"):
+            state.optimizer.zero_grad(set_to_none=True)
+            losses["total"].backward()
+            if cfg.grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(state.model.parameters(), cfg.grad_clip)
+        with timer("optim"):
+            state.optimizer.step()
+
+        values = state.ctx.all_reduce_mean(values).tolist()
+        for k, v in zip(("loss", "pose", "flow", "mask"), values, strict=True):
+            sums[k] += v / cfg.train_iter
+        sums[f"pose_it{it}"] = values[1]
+        T = _next_pose(T, T_pred.detach())
+    return sums
+
+
+def _next_pose(T: torch.Tensor, T_pred: torch.Tensor) -> torch.Tensor:
+    """The predicted poses, except where one is not finite or not in front of the camera (keep ``T``)."""
+    ok = torch.isfinite(T_pred).flatten(1).all(dim=1) & (T_pred[:, 2, 3] > _MIN_Z) & (T_pred[:, 2, 3] < _FAR / 2)
+    return torch.where(ok[:, None, None], T_pred, T)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# checkpoints
+
+
+def _atomic_torch_save(obj, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _rng_state(state: _State) -> dict:
+    dev = state.ctx.device
+    return {
+        "synth": state.generator.get_state(),
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state(dev) if dev.type == "cuda" else None,
+    }
+
+
+def _set_rng_state(state: _State, rng: dict) -> None:
+    state.generator.set_state(rng["synth"])
+    torch.set_rng_state(rng["torch"])
+    if rng.get("cuda") is not None and state.ctx.device.type == "cuda":
+        torch.cuda.set_rng_state(rng["cuda"], state.ctx.device)
+
+
+def _save_checkpoint(state: _State, step: int, elapsed: float, path: Path) -> None:
+    """Gather every rank's RNG state; rank 0 writes the checkpoint atomically."""
+    rngs = state.ctx.gather_objects({k: (v.cpu() if v is not None else None) for k, v in _rng_state(state).items()})
+    if state.ctx.is_main:
+        _atomic_torch_save(
+            {
+                "format": _CKPT_FORMAT,
+                "version": _CKPT_VERSION,
+                "step": step,
+                "config": state.config.to_dict(),
+                "model": state.model.state_dict(),
+                "optimizer": state.optimizer.state_dict(),
+                "rng": rngs,
+                "world_size": state.ctx.world_size,
+                "train_seconds": elapsed,
+            },
+            path,
+        )
+        _write_snapshot(state.model, state.config, step, elapsed, path.parent)
+    state.ctx.barrier()
+
+
+def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict:
+    """Read a training checkpoint written by :func:`train` (no arbitrary pickle: ``weights_only=True``).
+
+    Returns:
+        A dict with ``step``, ``config`` (a :class:`TrainConfig`), ``model`` and ``optimizer`` state dicts,
+        ``rng`` (one entry per rank), ``world_size`` and ``train_seconds``.
+
+    Raises:
+        FileNotFoundError: no file at ``path``. ValueError: not a deepim-warp training checkpoint.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"path: no checkpoint at {path}")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # torch raises many types for a foreign or truncated file
+        raise ValueError(f"path: {path} is not a readable torch checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != _CKPT_FORMAT:
+        raise ValueError(f"path: {path} is not a deepim-warp training checkpoint (format {_CKPT_FORMAT!r})")
+    ckpt = dict(ckpt)
+    ckpt["config"] = config_from_dict(TrainConfig, ckpt["config"])
+    return ckpt
+
+
+def _write_snapshot(model: DeepIMNet, config: TrainConfig, step: int, train_seconds: float, out_dir: Path) -> None:
+    """The portable snapshot: all weights in bfloat16 in two files of about 14 and 6 MiB (h100_20min), small
+    enough to travel where the full checkpoint (weights, Adam moments: ~125 MB) cannot."""
+    net_cfg = dataclasses.replace(model.config, aux_heads=False)
+    main = DeepIMNet(net_cfg)
+    state = model.state_dict()
+    main.load_state_dict({k: v for k, v in state.items() if not k.startswith("aux.")}, strict=True)
+    save_model(main, out_dir / SNAPSHOT_NAME, dtype=torch.bfloat16)
+    aux = {k: v.detach().to("cpu", torch.bfloat16).contiguous() for k, v in state.items() if k.startswith("aux.")}
+    meta = {"format": _SNAPSHOT_FORMAT, "step": str(step), "train_seconds": repr(float(train_seconds)),
+            "config": json.dumps(config.to_dict(), sort_keys=True)}
+    path = out_dir / SNAPSHOT_AUX_NAME
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        save_file(aux, str(tmp), metadata=meta)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def load_snapshot(out_dir: str | os.PathLike) -> dict:
+    """Read the portable snapshot of a run folder (both files).
+
+    Returns:
+        ``{"step": int, "train_seconds": float, "config": TrainConfig, "model": state dict (float32, aux
+        heads included)}``.
+
+    Raises:
+        FileNotFoundError: a snapshot file is missing. ValueError: not a deepim-warp snapshot.
+    """
+    out_dir = Path(out_dir)
+    main_path, aux_path = out_dir / SNAPSHOT_NAME, out_dir / SNAPSHOT_AUX_NAME
+    for p in (main_path, aux_path):
+        if not p.is_file():
+            raise FileNotFoundError(f"out_dir: no snapshot file {p}")
+    with safe_open(str(aux_path), framework="pt") as f:
+        meta = f.metadata() or {}
+    if meta.get("format") != _SNAPSHOT_FORMAT:
+        raise ValueError(f"out_dir: {aux_path} is not a deepim-warp training snapshot")
+    state = {k: v.float() for k, v in load_model(main_path).state_dict().items()}
+    state.update({k: v.float() for k, v in load_file(str(aux_path)).items()})
+    config = config_from_dict(TrainConfig, json.loads(meta["config"]))
+    return {"step": int(meta["step"]), "train_seconds": float(meta.get("train_seconds", 0.0)), "config": config,
+            "model": state}
+
+
+def saved_config(out_dir: str | os.PathLike) -> TrainConfig | None:
+    """The config of the run in ``out_dir``: its checkpoint's, else its snapshot's, else None."""
+    out_dir = Path(out_dir)
+    if (out_dir / CHECKPOINT_NAME).is_file():
+        return load_checkpoint(out_dir / CHECKPOINT_NAME)["config"]
+    if (out_dir / SNAPSHOT_AUX_NAME).is_file() and (out_dir / SNAPSHOT_NAME).is_file():
+        return load_snapshot(out_dir)["config"]
+    return None
+
+
+def export_weights(model: DeepIMNet, config: TrainConfig, path: str | os.PathLike) -> Path:
+    """Export a trained network for refine(): auxiliary heads dropped, dtype chosen by the size budget.
+
+    With ``config.export_dtype == "auto"`` the weights are stored in float32 if that fits
+    ``config.max_export_mb``, else in bfloat16 (:func:`deepim_warp.network.save_model` converts back to a
+    float32 model on load).
+
+    Raises:
+        ValueError: the written file exceeds ``config.max_export_mb`` (the message gives both sizes).
+    """
+    net_cfg = dataclasses.replace(model.config, aux_heads=False)
+    export = DeepIMNet(net_cfg)
+    state = {k: v for k, v in model.state_dict().items() if not k.startswith("aux.")}
+    export.load_state_dict(state, strict=True)
+    n = count_parameters(export)
+    budget = config.max_export_mb * 1e6
+    if config.export_dtype == "float32":
+        dtype = torch.float32
+    elif config.export_dtype == "bfloat16":
+        dtype = torch.bfloat16
+    else:
+        dtype = torch.float32 if 4 * n + 65536 <= budget else torch.bfloat16
+    path = save_model(export, path, dtype=dtype)
+    size = path.stat().st_size
+    if size > budget:
+        raise ValueError(
+            f"max_export_mb: the exported weights {path} are {size / 1e6:.1f} MB ({n:,} parameters in "
+            f"{str(dtype).removeprefix('torch.')}), over the budget of {config.max_export_mb:g} MB; choose a "
+            "smaller network (width_mult, reduce_channels) or raise max_export_mb"
+        )
+    return path
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the CSV log
+
+
+def _log_columns(cfg: TrainConfig) -> list[str]:
+    return (
+        ["step", "lr", "loss", "pose", "flow", "mask"]
+        + [f"pose_it{i}" for i in range(cfg.train_iter)]
+        + ["samples_per_s", "sample_iters_per_s", "step_ms", "profiled_step_ms"]
+        + [f"share_{p}" for p in PHASES]
+        + ["train_seconds"]
+    )
+
+
+def _prepare_log(path: Path, columns: list[str], keep_until: int) -> None:
+    """Start the CSV, or on resume keep only the rows up to the checkpoint's step (rewritten atomically)."""
+    rows = []
+    if path.is_file() and keep_until > 0:
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            if reader.fieldnames == columns:
+                rows = [r for r in reader if int(r["step"]) <= keep_until]
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, path)
+
+
+def _append_log(path: Path, columns: list[str], row: dict) -> None:
+    with open(path, "a", newline="") as f:
+        csv.DictWriter(f, fieldnames=columns).writerow({k: row.get(k, "") for k in columns})
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the run
+
+
+class _StopSignal:
+    """SIGTERM / SIGINT set a flag checked after each step (installed only in the main thread)."""
+
+    def __init__(self):
+        self.fired = False
+        self._old: dict = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        if self.fired:  # a second signal: give up at once
+            raise KeyboardInterrupt
+        self.fired = True
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        return False
+
+
+def _resolve_amp(cfg: TrainConfig, device: torch.device) -> bool:
+    return cfg.amp == "bf16" or (cfg.amp == "auto" and device.type == "cuda")
+
+
+def _rank_seed(seed: int, rank: int) -> int:
+    return seed * 100_003 + rank + 1
+
+
+def train(
+    config: TrainConfig,
+    *,
+    device: str | torch.device = "auto",
+    resume: bool = False,
+    max_minutes: float | None = None,
+    max_steps: int | None = None,
+    assets_path: str | os.PathLike | None = None,
+    progress: bool = True,
+    export: bool = True,
+    export_path: str | os.PathLike | None = None,
+) -> TrainResult:
+    """Train a DeepIM network with on-the-fly synthetic scenes (see the module docstring).
+
+    Under ``torchrun`` every process calls this; they form one DDP job (gloo on CPU, NCCL on CUDA), each
+    synthesising its own scenes from ``seed`` and its rank; only rank 0 logs and writes.
+
+    Args:
+        config: the run (see :class:`~deepim_warp.training.config.TrainConfig`); its ``out_dir`` receives
+            ``config.json``, ``log.csv``, ``checkpoint.pt`` and, at the end, ``model.safetensors``.
+        device: ``"auto"`` (CUDA when present), ``"cpu"``, ``"cuda"``; under torchrun each process takes
+            ``cuda:LOCAL_RANK``.
+        resume: continue the run in ``out_dir``: exactly from ``checkpoint.pt`` when it is there; else, as a
+            warm restart, from the portable snapshot (``snapshot.safetensors`` + ``snapshot_aux.safetensors``:
+            the weights in bfloat16, no optimizer state) when that is there; else start the run, so the same
+            command can be repeated chunk after chunk. Without it, an existing run is an error.
+        max_minutes: wall-clock budget of this call; the run checkpoints and returns before it would be
+            exceeded (``stop_reason="max_minutes"``).
+        max_steps: stop (with a checkpoint) once the run reaches this step, before ``total_steps``.
+        assets_path: the asset bundle to train on (``deepim-warp assets pack``); None: the bundled default.
+        progress: show a tqdm progress bar (rank 0).
+        export: export the weights (:func:`export_weights`) when the run finishes.
+        export_path: where to export them; None: ``out_dir/model.safetensors``.
+
+    Returns:
+        A :class:`TrainResult`.
+
+    Raises:
+        NonFiniteLossError: a loss or network output was not finite (nothing was written for that step).
+        FileExistsError: ``out_dir`` holds a checkpoint or a snapshot and ``resume`` is False.
+        ValueError: a bad argument (named), or a checkpoint whose network differs from ``config.network``.
+    """
+    if not isinstance(config, TrainConfig):
+        raise TypeError(f"config: expected a TrainConfig, got {type(config).__name__}")
+    if max_minutes is not None and not (isinstance(max_minutes, (int, float)) and max_minutes > 0):
+        raise ValueError(f"max_minutes: expected None or a number > 0, got {max_minutes!r}")
+    if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 0):
+        raise ValueError(f"max_steps: expected None or an int >= 0, got {max_steps!r}")
+    t_start = time.perf_counter()
+    out_dir = Path(config.out_dir)
+    ckpt_path = out_dir / CHECKPOINT_NAME
+    ctx = init_distributed(device)
+    # Fixed input shapes: let cuDNN pick the fastest convolution algorithms, for this call only.
+    cudnn_benchmark = torch.backends.cudnn.benchmark
+    torch.backends.cudnn.benchmark = ctx.device.type == "cuda"
+    try:
+        export_to = Path(export_path) if export_path is not None else (out_dir / MODEL_NAME if export else None)
+        return _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, export_to, t_start,
+                    out_dir, ckpt_path)
+    finally:
+        torch.backends.cudnn.benchmark = cudnn_benchmark
+        shutdown_distributed(ctx)
+
+
+def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, export_to, t_start, out_dir, ckpt_path):
+    dev = ctx.device
+    ckpt, snap = None, None
+    has_snapshot = (out_dir / SNAPSHOT_NAME).is_file() and (out_dir / SNAPSHOT_AUX_NAME).is_file()
+    if (ckpt_path.is_file() or has_snapshot) and not resume:
+        raise FileExistsError(
+            f"resume: {out_dir} holds a run ({CHECKPOINT_NAME} or {SNAPSHOT_NAME}); pass resume=True (--resume) "
+            "to continue it, or choose another out_dir"
+        )
+    if resume and ckpt_path.is_file():
+        ckpt = load_checkpoint(ckpt_path, map_location="cpu")
+        saved = ckpt["config"]
+    elif resume and has_snapshot:
+        snap = load_snapshot(out_dir)
+        saved = snap["config"]
+    if ckpt is not None or snap is not None:
+        if saved.network != config.network:
+            raise ValueError(
+                f"config.network: the run in {out_dir} was trained with {saved.network}, not {config.network}"
+            )
+        if saved != config and ctx.is_main:
+            old, new = saved.to_dict(), config.to_dict()
+            changed = sorted(k for k in new if old.get(k) != new[k])
+            warnings.warn(f"config: resuming {out_dir} with changed fields {changed}; the new values apply",
+                          stacklevel=3)
+
+    torch.manual_seed(config.seed)  # the same initial weights on every rank (DDP also broadcasts them)
+    model = DeepIMNet(config.network).to(dev)
+    if config.channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    model.train()
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, fused=dev.type == "cuda")
+    net: torch.nn.Module = model
+    if ctx.distributed:
+        net = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None,
+                                      gradient_as_bucket_view=True)
+
+    assets = load_assets(assets_path, dev)
+    objects = _objects(assets, dev)
+    generator = torch.Generator().manual_seed(_rank_seed(config.seed, ctx.rank))
+    torch.manual_seed(_rank_seed(config.seed, ctx.rank))
+    state = _State(config, ctx, model, net, optimizer, assets, objects, generator, _resolve_amp(config, dev))
+
+    start_step, train_seconds, restart_step = 0, 0.0, None
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        start_step, train_seconds = int(ckpt["step"]), float(ckpt["train_seconds"])
+        rngs = ckpt["rng"]
+        if ctx.rank < len(rngs):
+            _set_rng_state(state, rngs[ctx.rank])
+        else:  # more ranks than when saved: a fresh stream for the new ones
+            warnings.warn(f"rng: checkpoint has {len(rngs)} ranks' states, rank {ctx.rank} starts fresh",
+                          stacklevel=3)
+        del ckpt
+    elif snap is not None:
+        # A warm restart (no checkpoint here, e.g. a fresh machine): the weights continue (rounded to
+        # bfloat16), Adam's moments start again, each rank's scenes are drawn from a stream of the step.
+        model.load_state_dict(snap["model"], strict=True)
+        start_step = restart_step = snap["step"]
+        train_seconds = snap["train_seconds"]
+        generator.manual_seed(_rank_seed(config.seed, ctx.rank) + 7919 * start_step)
+        torch.manual_seed(_rank_seed(config.seed, ctx.rank) + 7919 * start_step)
+        if ctx.is_main:
+            warnings.warn(f"resume: no {CHECKPOINT_NAME} in {out_dir}; warm restart from the snapshot of step "
+                          f"{start_step} (bfloat16 weights, fresh optimizer state, learning rate re-warmed over "
+                          f"{max(config.warmup_steps, 1)} steps): not bit-identical to an uninterrupted run",
+                          stacklevel=3)
+        del snap
+
+    columns = _log_columns(config)
+    log_path = out_dir / LOG_NAME
+    if ctx.is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        config.to_json(out_dir / "config.json")
+        _prepare_log(log_path, columns, start_step)
+    ctx.barrier()
+
+    done = lambda: config.progress(step, train_seconds) >= 1.0
+    step = start_step
+    result = TrainResult(step=start_step, finished=done(), stop_reason=None, model=model)
+    bar = None
+    if progress and ctx.is_main:
+        bar = tqdm(total=config.total_steps, initial=start_step, unit="step", dynamic_ncols=True,
+                   desc=f"train x{ctx.world_size}")
+    interval: dict[str, float] = {}
+    timer = _Timer(dev)
+    t_interval = time.perf_counter()
+    steps_in_interval = 0
+    step_times: list[float] = []
+    try:
+        with _StopSignal() as stop:
+            while not done():
+                if max_steps is not None and step >= max_steps:
+                    result.stop_reason = "max_steps"
+                    break
+                t_step = time.perf_counter()
+                lr = config.lr_at(step, train_seconds)
+                if restart_step is not None and step - restart_step < config.warmup_steps:
+                    lr *= (step - restart_step + 1) / config.warmup_steps
+                for group in optimizer.param_groups:
+                    group["lr"] = lr
+                # The step that closes a log interval is profiled (synchronised phase timings); the others
+                # run unsynchronised, so samples/s is measured on the real, overlapped pipeline.
+                timer.active = (step + 1) % config.log_interval == 0
+                timer.steps += int(timer.active)
+                sums = _step(state, step + 1, timer)
+                step += 1
+                steps_in_interval += 1
+                dt = time.perf_counter() - t_step
+                if config.time_budget_minutes is not None:
+                    dt = ctx.max(dt)  # every rank counts the same time, so all stop at the same step
+                step_times.append(dt)
+                train_seconds += dt
+                for k, v in sums.items():
+                    interval[k] = interval.get(k, 0.0) + v
+
+                if step % config.log_interval == 0 or done():
+                    wall = time.perf_counter() - t_interval
+                    scenes = steps_in_interval * config.batch_size * ctx.world_size
+                    row = {"step": step, "lr": lr}
+                    row.update({k: v / steps_in_interval for k, v in interval.items()})
+                    total_phase = sum(timer.seconds.values())
+                    profiled = timer.steps > 0 and total_phase > 0  # the run may end between profiled steps
+                    row.update({
+                        "samples_per_s": scenes / wall,
+                        "sample_iters_per_s": scenes * config.train_iter / wall,
+                        "step_ms": 1000.0 * wall / steps_in_interval,
+                        "profiled_step_ms": 1000.0 * total_phase / timer.steps if profiled else None,
+                        **{f"share_{p}": timer.seconds[p] / total_phase if profiled else None for p in PHASES},
+                        "train_seconds": train_seconds,
+                    })
+                    if ctx.is_main:
+                        _append_log(log_path, columns, row)
+                        result.rows.append(row)
+                        if bar is not None:
+                            bar.set_postfix(loss=f"{row['loss']:.4f}", pose=f"{row['pose']:.4f}",
+                                            samples_s=f"{row['samples_per_s']:.0f}",
+                                            render=f"{row['share_render'] or 0:.0%}")
+                        else:  # no bar (a log file, a remote command): one line per log row
+                            shares = " ".join(f"{p} {row[f'share_{p}']:.0%}" for p in PHASES
+                                              if row[f"share_{p}"] is not None)
+                            print(f"step {step}/{config.total_steps} loss {row['loss']:.4f} pose "
+                                  f"{row['pose']:.4f} flow {row['flow']:.3f} mask {row['mask']:.3f} lr {lr:.2g} | "
+                                  f"{row['samples_per_s']:.0f} samples/s, {row['sample_iters_per_s']:.0f} "
+                                  f"sample-iters/s | {shares} | {train_seconds / 60:.1f} min", flush=True)
+                    interval.clear()
+                    timer = _Timer(dev)
+                    steps_in_interval = 0
+                    t_interval = time.perf_counter()
+                if bar is not None:
+                    bar.update(1)
+
+                if step % config.checkpoint_interval == 0 and not done():
+                    _save_checkpoint(state, step, train_seconds, ckpt_path)
+                    result.checkpoint_path = ckpt_path if ctx.is_main else None
+                if ctx.any(stop.fired):
+                    result.stop_reason = "signal"
+                    break
+                if max_minutes is not None:
+                    # One more step and the checkpoint, with slack; the median ignores the first steps'
+                    # kernel compilation.
+                    recent = sorted(step_times[-20:])
+                    need = 3.0 * recent[len(recent) // 2] + 15.0
+                    if ctx.any(time.perf_counter() - t_start + need > 60.0 * max_minutes):
+                        result.stop_reason = "max_minutes"
+                        break
+    finally:
+        if bar is not None:
+            bar.close()
+
+    result.step = step
+    result.finished = done()
+    if step > start_step or not ckpt_path.is_file():
+        _save_checkpoint(state, step, train_seconds, ckpt_path)  # with the snapshot
+        result.checkpoint_path = ckpt_path if ctx.is_main else None
+    if result.finished and export_to is not None and ctx.is_main:
+        result.export_path = export_weights(model, config, export_to)
+    ctx.barrier()
+    if ctx.is_main:
+        where = f"finished; weights: {result.export_path}" if result.finished else f"stopped ({result.stop_reason})"
+        print(f"step {step}/{config.total_steps} {where}; checkpoint: {ckpt_path}", flush=True)
+    return result
