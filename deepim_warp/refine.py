@@ -55,7 +55,7 @@ import numpy as np
 import torch
 
 from deepim_warp.checks import ShapeError, check_finite, check_intrinsics, check_shape
-from deepim_warp.geometry import DeltaMode, angular_distance, check_pose, delta_to_pose
+from deepim_warp.geometry import DeltaMode, check_pose, delta_to_pose
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.network import DeepIMNet, load_model
 from deepim_warp.render import Light, project_vertices, rasterize, render
@@ -232,7 +232,7 @@ def refine(
 
     ctx = _Context(
         net=net, images=imgs, depth=depth_obs, size=(H, W), light=light, mode=mode, amp=amp,
-        device=dev, profile=profile, mesh_set=mesh_set,
+        device=dev, profile=profile, mesh_set=mesh_set, vertex_count=_vertex_count(mesh_set, dev),
     )
     step = B if batch_size is None else batch_size
     chunks = []
@@ -298,6 +298,7 @@ class _Context:
     device: torch.device
     profile: dict[str, float] | None
     mesh_set: MeshSet
+    vertex_count: torch.Tensor  # (M,) int64 on device
 
 
 def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor,
@@ -318,12 +319,13 @@ def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: tor
         if active.numel():
             with _phase(ctx, "render"):
                 T_a = T[active].float()
-                visible = _silhouettes(ctx.mesh_set, T_a, K[active], mesh_ids[active], ctx.size)
+                visible = _silhouettes(ctx.mesh_set, T_a, K[active], mesh_ids[active], ctx.size, ctx.vertex_count)
                 seen = visible.flatten(1).any(dim=1)
-                done[active[~seen]] = True  # projects outside the image: stop here, flagged
-                keep = active[seen]
-                visible = visible[seen]
-                T_k = T_a[seen]
+                done[active] = ~seen  # projects outside the image: stop here, flagged
+                idx = seen.nonzero().flatten()  # the one host sync of this step
+                keep = active[idx]
+                visible = visible[idx]
+                T_k = T_a[idx]
             if keep.numel():
                 with _phase(ctx, "zoom"):
                     box, K_crop = _zoom_box(ctx, visible, T_k, K[keep])
@@ -339,12 +341,14 @@ def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: tor
                     T_new = delta_to_pose(T_prev, quat.to(T.dtype), trans.to(T.dtype), mode=ctx.mode)
                     ok = torch.isfinite(T_new).flatten(1).all(dim=1) & (T_new[:, 2, 3] > 0)
                     T_new = torch.where(ok[:, None, None], T_new, T_prev)
-                    done[keep[~ok]] = True
-                    iterations[keep[ok]] += 1
+                    done[keep] = ~ok  # (index tensors, not boolean masks: no host sync)
+                    iterations[keep] += ok.long()
                     T[keep] = T_new
-                    r_it[keep] = torch.rad2deg(
-                        angular_distance(T_prev[:, :3, :3], T_new[:, :3, :3])
-                    ).float()
+                    # The angle between R_prev and R_new is that of R_d (R_new = R_d R_prev, or R_prev R_d in
+                    # the "model" mode): 2 atan2(|v|, |w|) of its quaternion, no rotation-matrix checks.
+                    qn = quat / quat.norm(dim=-1, keepdim=True)
+                    angle = 2 * torch.atan2(qn[:, 1:].norm(dim=-1), qn[:, 0].abs())
+                    r_it[keep] = torch.where(ok, torch.rad2deg(angle), 0.0)
                     t_it[keep] = ((T_new[:, :3, 3] - T_prev[:, :3, 3]).norm(dim=-1) * 100.0).float()
                     box_it[keep] = box.float()
         poses.append(T.clone())
@@ -362,7 +366,7 @@ def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: tor
 
 
 def _silhouettes(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor,
-                 size: tuple[int, int]) -> torch.Tensor:
+                 size: tuple[int, int], vertex_count: torch.Tensor | None = None) -> torch.Tensor:
     """``(b, 1, H, W)`` bool: where each object is visible in the full image (z-buffer only, no shading).
 
     Exactly the mask :func:`render` would return at ``size`` (same projection, same rasterizer), computed in
@@ -376,12 +380,14 @@ def _silhouettes(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids: 
     H, W = size
     b = T.shape[0]
     dev = T.device
+    if vertex_count is None:
+        vertex_count = _vertex_count(mesh_set, dev)
     _, verts_pix, ids = project_vertices(mesh_set, T, K, mesh_ids)  # (b, 1, V, 3) x px, y px, z m
     u, v, z = verts_pix[:, 0].unbind(-1)  # (b, V)
-    count = torch.tensor([m.num_vertices for m in mesh_set.meshes], device=dev)[ids[:, 0]]
+    count = vertex_count[ids[:, 0]]
     real = torch.arange(u.shape[1], device=dev)[None] < count[:, None]  # padding vertices are not the mesh's
     ok = real & (z >= _NEAR) & (z <= _FAR) & torch.isfinite(u) & torch.isfinite(v)
-    inf = torch.tensor(float("inf"), device=dev)
+    inf = float("inf")
     u_lo = torch.where(ok, u, inf).amin(dim=1)
     u_hi = torch.where(ok, u, -inf).amax(dim=1)
     v_lo = torch.where(ok, v, inf).amin(dim=1)
@@ -393,20 +399,24 @@ def _silhouettes(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids: 
     y1 = (v_hi.clamp(-1.0, H).ceil() + 1).clamp(0, H - 1)
     in_view = ok.any(dim=1) & (u_hi >= -1) & (u_lo <= W) & (v_hi >= -1) & (v_lo <= H)
     mask = torch.zeros(b, 1, H, W, dtype=torch.bool, device=dev)
-    if not bool(in_view.any()):
-        return mask
     sel = in_view.nonzero().flatten()
-    ww = int((x1 - x0)[sel].max()) + 1
-    wh = int((y1 - y0)[sel].max()) + 1
+    if sel.numel() == 0:
+        return mask
+    ww, wh = (int(v) + 1 for v in torch.stack([(x1 - x0)[sel].amax(), (y1 - y0)[sel].amax()]).tolist())
     # One window size for the batch, moved left/up where it would leave the image (ww <= W, wh <= H).
-    ox = torch.minimum(x0[sel], torch.tensor(W - ww, device=dev, dtype=x0.dtype))
-    oy = torch.minimum(y0[sel], torch.tensor(H - wh, device=dev, dtype=y0.dtype))
+    ox = x0[sel].clamp(max=W - ww)
+    oy = y0[sel].clamp(max=H - wh)
     shift = torch.stack([ox, oy, torch.zeros_like(ox)], dim=-1).to(verts_pix.dtype)  # whole pixels
     ras = rasterize(mesh_set, verts_pix[sel] - shift[:, None, None], ids[sel], (wh, ww), near=_NEAR, far=_FAR)
     rows = oy.long()[:, None] + torch.arange(wh, device=dev)[None]  # (s, wh)
     cols = ox.long()[:, None] + torch.arange(ww, device=dev)[None]  # (s, ww)
     mask[sel[:, None, None], 0, rows[:, :, None], cols[:, None, :]] = ras.slot >= 0
     return mask
+
+
+def _vertex_count(mesh_set: MeshSet, device: torch.device) -> torch.Tensor:
+    """``(M,)`` int64 number of vertices of each mesh (the rest of ``MeshSet.padded`` is padding)."""
+    return torch.tensor([m.num_vertices for m in mesh_set.meshes], device=device)
 
 
 def _zoom_box(ctx: _Context, visible: torch.Tensor, T: torch.Tensor, K: torch.Tensor):

@@ -147,7 +147,7 @@ def test_handset_heads_apply_delta_to_pose_iteratively(device, gen, box, sphere)
     for _ in range(ITERS):
         want.append(delta_to_pose(want[-1], q, t))
     T, res = refine(_image(gen, device=device), _K(device), [box, sphere], T0, iters=ITERS, model=net,
-                    return_history=True)
+                    return_history=True, amp=False)  # bf16 autocast (the CUDA default) would round the biases
     assert T.dtype == torch.float64
     torch.testing.assert_close(res.poses, torch.stack(want), rtol=0, atol=1e-12)
     torch.testing.assert_close(T, want[-1], rtol=0, atol=1e-12)
@@ -180,7 +180,8 @@ def test_an_object_pushed_out_of_the_image_stops_there(device, gen, box):
     # (about 16 px half-width) lies right of the 160-px image: the third iteration finds an empty mask.
     net = _handset(_net(device=device), quat=(1.0, 0.0, 0.0, 0.0), trans=(0.3, 0.0, 0.0))
     T0 = _pose(angles=(0.0, 0.0, 0.0), device=device)
-    T, res = refine(_image(gen, device=device), _K(device), box, T0, iters=4, model=net, return_history=True)
+    T, res = refine(_image(gen, device=device), _K(device), box, T0, iters=4, model=net, return_history=True,
+                    amp=False)
     assert bool(res.outside) and int(res.iterations) == 2
     # x / z = 2 * 0.3 at z = 0.5 m.
     torch.testing.assert_close(T[:3, 3].cpu(), torch.tensor([0.3, 0.0, 0.5]), rtol=0, atol=1e-6)
