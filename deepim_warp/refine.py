@@ -33,8 +33,9 @@ Each iteration, for every object that is still being refined:
 
 Objects that cannot be refined are returned unchanged and flagged (``RefineResult.outside``), never an error:
 an object whose origin is behind the camera (``t_z <= 0``), whose rendered mask is empty (it projects
-outside the image, or covers no pixel centre), or whose update produced a non-finite pose or one behind the
-camera. Such an object stops at the last valid pose and is left out of the following iterations.
+outside the image, or covers no pixel centre), or whose update was non-finite (a non-finite network output,
+or a pose that overflows) or would put it behind the camera. Such an object stops at its last valid pose and
+is left out of the following iterations.
 
 Timing: pass a dict as ``profile=`` and refine adds the seconds spent in each phase (``"prepare"``,
 ``"render"``, ``"zoom"``, ``"network"``, ``"update"``) to it, synchronising CUDA at each phase boundary
@@ -338,8 +339,13 @@ def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: tor
                     quat, trans = _predict(ctx, x, None if obj is None else obj[keep])
                 with _phase(ctx, "update"):
                     T_prev = T[keep]
+                    # A non-finite or zero prediction (a broken model) flags its object instead of raising.
+                    sane = (torch.isfinite(quat).all(-1) & torch.isfinite(trans).all(-1)
+                            & (quat.norm(dim=-1) > 1e-12))
+                    quat = torch.where(sane[:, None], quat, quat.new_tensor([1.0, 0.0, 0.0, 0.0]))
+                    trans = torch.where(sane[:, None], trans, 0.0)
                     T_new = delta_to_pose(T_prev, quat.to(T.dtype), trans.to(T.dtype), mode=ctx.mode)
-                    ok = torch.isfinite(T_new).flatten(1).all(dim=1) & (T_new[:, 2, 3] > 0)
+                    ok = sane & torch.isfinite(T_new).flatten(1).all(dim=1) & (T_new[:, 2, 3] > 0)
                     T_new = torch.where(ok[:, None, None], T_new, T_prev)
                     done[keep] = ~ok  # (index tensors, not boolean masks: no host sync)
                     iterations[keep] += ok.long()

@@ -198,6 +198,14 @@ def test_a_non_finite_update_keeps_the_last_pose_and_flags_it(gen, box):
     assert torch.equal(T, T0) and bool(torch.isfinite(res.poses).all())
 
 
+def test_a_nan_network_output_flags_instead_of_raising(gen, box):
+    net = _handset(_net(), quat=(1.0, 0.0, 0.0, 0.0), trans=(float("nan"), 0.0, 0.0))
+    T0 = _poses([(0.0, 0.0, 0.5), (0.02, 0.0, 0.5)])
+    T, res = refine(_image(gen), _K(), box, T0, iters=2, model=net, return_history=True)
+    assert res.outside.tolist() == [True, True] and res.iterations.tolist() == [0, 0]
+    assert torch.equal(T, T0)
+
+
 def test_millimetre_translations_warn_and_are_flagged(gen, box):
     T0 = _pose(t=(0.0, 0.0, 500.0))
     with pytest.warns(UserWarning, match="millimetres"):
