@@ -8,13 +8,33 @@ images ``(B, 3, H, W)`` in [0, 1], masks and depth ``(B, 1, H, W)``, depth 0 whe
 from deepim_warp import geometry, metrics, symmetry
 from deepim_warp.bop import BopDataset, BopResult, read_bop_results, write_bop_results
 from deepim_warp.checks import ShapeError
+from deepim_warp.mesh import Mesh, load_mesh
 from deepim_warp.network import DeepIMNet, NetworkConfig, load_model, save_model
 from deepim_warp.refine import RefineResult, refine
+from deepim_warp.render import Light, RenderOutput, random_lights, render
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "BopDataset", "BopResult", "DeepIMNet", "NetworkConfig", "RefineResult", "ShapeError", "__version__",
-    "load_model", "read_bop_results", "refine", "save_model", "write_bop_results",
-    "geometry", "metrics", "symmetry",
+    "BopDataset",
+    "BopResult",
+    "DeepIMNet",
+    "Light",
+    "Mesh",
+    "NetworkConfig",
+    "RefineResult",
+    "RenderOutput",
+    "ShapeError",
+    "__version__",
+    "geometry",
+    "load_mesh",
+    "load_model",
+    "metrics",
+    "random_lights",
+    "read_bop_results",
+    "refine",
+    "render",
+    "save_model",
+    "symmetry",
+    "write_bop_results",
 ]

@@ -9,7 +9,7 @@ Layout read and written (``root`` is a dataset folder such as ``lm/``)::
     root/models/models_info.json                       per obj id: diameter, min_x.., size_x.. (mm), symmetries
     root/models/obj_{obj_id:06d}.ply                   model in mm
     root/{split}/{scene_id:06d}/scene_camera.json      per im id: cam_K (row-major 9), depth_scale
-    root/{split}/{scene_id:06d}/scene_gt.json          per im id: list of cam_R_m2c (row-major 9), cam_t_m2c (mm), obj_id
+    root/{split}/{scene_id:06d}/scene_gt.json          per im id: list of cam_R_m2c (row-major), cam_t_m2c (mm), obj_id
     root/{split}/{scene_id:06d}/scene_gt_info.json     per im id: list of bbox_obj, bbox_visib, px_count_*, visib_fract
     root/{split}/{scene_id:06d}/rgb/{im_id:06d}.png    (or .jpg; gray/ where there is no rgb/)
     root/{split}/{scene_id:06d}/depth/{im_id:06d}.png  uint16, depth in mm = value * depth_scale
@@ -113,7 +113,7 @@ def read_models_info(path: PathLike) -> dict[int, dict[str, Any]]:
     raw = _read_json(path)
     if not isinstance(raw, dict):
         # A malformed file, not a wrongly typed argument: ValueError like every other format error here.
-        raise ValueError(f"{path}: expected a JSON object keyed by object id, got {type(raw).__name__}")  # noqa: TRY004
+        raise ValueError(f"{path}: expected a JSON object keyed by object id, got {type(raw).__name__}")
     out: dict[int, dict[str, Any]] = {}
     for key, info in raw.items():
         where = f"{path} (obj_id {key})"
@@ -386,7 +386,9 @@ def _read_rgb(scene_dir: Path, im_id: int) -> torch.Tensor:
 
 def _check_size(x: torch.Tensor, size: tuple[int, int], path: Path) -> None:
     if tuple(x.shape[-2:]) != tuple(size):
-        raise ValueError(f"{path}: expected an image of (H, W) = {tuple(size)} like the RGB image, got {tuple(x.shape[-2:])}")
+        raise ValueError(
+            f"{path}: expected an image of (H, W) = {tuple(size)} like the RGB image, got {tuple(x.shape[-2:])}"
+        )
 
 
 # ------------------------------------------------------------------------------------------------ results

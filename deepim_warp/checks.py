@@ -13,12 +13,12 @@ import torch
 
 __all__ = [
     "ShapeError",
-    "check_shape",
     "check_finite",
     "check_float",
-    "check_same_device",
     "check_intrinsics",
     "check_rotation",
+    "check_same_device",
+    "check_shape",
 ]
 
 

@@ -288,7 +288,8 @@ def test_export_reads_back_consistently(exported):
 
     root, meshes = exported
     ds = BopDataset(root)
-    gt_count = sum(len(v) for s in (1, 2) for v in json.loads((root / f"test/{s:06d}/scene_gt.json").read_text()).values())
+    gts = [json.loads((root / f"test/{s:06d}/scene_gt.json").read_text()) for s in (1, 2)]
+    gt_count = sum(len(v) for g in gts for v in g.values())
     assert len(ds) == gt_count >= 12
     cam = json.loads((root / "camera.json").read_text())
     seen_occlusion = False
