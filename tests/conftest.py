@@ -31,6 +31,21 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip)
 
 
+@pytest.fixture(scope="session")
+def cpu_warp() -> None:
+    """Skips the test where warp has no CPU kernels (a CUDA-only build, as on some GPU hosts)."""
+    if "cpu" not in _DEVICES:
+        pytest.skip("warp has no CPU kernels here (CUDA-only build)")
+
+
+@pytest.fixture(scope="session")
+def bundle(cpu_warp) -> str:
+    """Path of the small asset bundle that ships inside the package (its tests render on the CPU)."""
+    from deepim_warp.training.assets import demo_assets_path
+
+    return str(demo_assets_path())
+
+
 @pytest.fixture(params=_DEVICES)
 def device(request) -> torch.device:
     """Each test that takes ``device`` runs on CPU and, when a GPU is present, on CUDA."""
