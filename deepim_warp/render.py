@@ -248,19 +248,19 @@ def _zbuffer(
     w_zbuf = wp.from_torch(zbuf)
     w_queue = wp.from_torch(queue, dtype=wp.vec3i)
     w_qcount = wp.from_torch(queue_count)
-    cull = int(bool(cull_backfaces))
+    rp = _raster.RasterParams()
+    rp.faces_per_slot, rp.width, rp.height = fmax, W, H
+    rp.near, rp.far, rp.cull_back = float(near), float(far), int(bool(cull_backfaces))
     wp.launch(
         _raster.raster_triangles_kernel,
         dim=(B, N, fmax),
-        inputs=[w_verts, w_faces, wp.from_torch(face_count), w_slot, fmax, W, H, float(near), float(far), cull,
-                w_zbuf, w_queue, w_qcount],
+        inputs=[w_verts, w_faces, wp.from_torch(face_count), w_slot, rp, w_zbuf, w_queue, w_qcount],
         **common,
     )
     wp.launch(
         _raster.raster_large_kernel,
         dim=(queue_cap, spread),
-        inputs=[w_verts, w_faces, w_slot, fmax, W, H, float(near), float(far), cull,
-                w_queue, w_qcount, spread, w_zbuf],
+        inputs=[w_verts, w_faces, w_slot, rp, w_queue, w_qcount, spread, w_zbuf],
         **common,
     )
     return zbuf

@@ -52,6 +52,18 @@ _ID_MASK = wp.constant(wp.int64(0xFFFFFFFF))
 
 
 @wp.struct
+class RasterParams:
+    """What every rasterization kernel needs to know of the launch: output size, depth range, culling."""
+
+    faces_per_slot: int  # Fmax: triangle id = slot * faces_per_slot + face
+    width: int
+    height: int
+    near: float
+    far: float
+    cull_back: int
+
+
+@wp.struct
 class TriSetup:
     """A triangle snapped to fixed point, oriented counter-clockwise (positive area), with its pixel box."""
 
@@ -79,13 +91,11 @@ def snap(c: float) -> wp.int64:
 
 
 @wp.func
-def setup_triangle(
-    p0: wp.vec3, p1: wp.vec3, p2: wp.vec3, width: int, height: int, near: float, far: float, cull_back: int
-) -> TriSetup:
+def setup_triangle(p0: wp.vec3, p1: wp.vec3, p2: wp.vec3, rp: RasterParams) -> TriSetup:
     """Snap, orient and bound one projected triangle; ``valid`` is 0 when it covers nothing."""
     t = TriSetup()
     t.valid = 0
-    if wp.min(wp.min(p0[2], p1[2]), p2[2]) < near or wp.max(wp.max(p0[2], p1[2]), p2[2]) > far:
+    if wp.min(wp.min(p0[2], p1[2]), p2[2]) < rp.near or wp.max(wp.max(p0[2], p1[2]), p2[2]) > rp.far:
         return t
     lim = wp.max(
         wp.max(wp.max(wp.abs(p0[0]), wp.abs(p1[0])), wp.abs(p2[0])),
@@ -116,7 +126,7 @@ def setup_triangle(
         z1 = p2[2]
         z2 = p1[2]
         area = -area
-    elif cull_back != 0:
+    elif rp.cull_back != 0:
         return t
     xmin = wp.min(wp.min(x0, x1), x2)
     xmax = wp.max(wp.max(x0, x1), x2)
@@ -130,8 +140,8 @@ def setup_triangle(
     vmin = 0
     if ymin > wp.int64(0):
         vmin = int((ymin + _SUB - wp.int64(1)) // _SUB)
-    umax = wp.min(int(xmax // _SUB), width - 1)
-    vmax = wp.min(int(ymax // _SUB), height - 1)
+    umax = wp.min(int(xmax // _SUB), rp.width - 1)
+    vmax = wp.min(int(ymax // _SUB), rp.height - 1)
     if umin > umax or vmin > vmax:
         return t
     t.valid = 1
@@ -214,17 +224,11 @@ def load_triangle(
     s: int,
     m: int,
     f: int,
-    width: int,
-    height: int,
-    near: float,
-    far: float,
-    cull_back: int,
+    rp: RasterParams,
 ) -> TriSetup:
     """Fetch face ``f`` of mesh ``m`` as seen in view ``b``, slot ``s``, and set it up."""
     tri = faces[m, f]
-    return setup_triangle(
-        verts[b, s, tri[0]], verts[b, s, tri[1]], verts[b, s, tri[2]], width, height, near, far, cull_back
-    )
+    return setup_triangle(verts[b, s, tri[0]], verts[b, s, tri[1]], verts[b, s, tri[2]], rp)
 
 
 @wp.kernel
@@ -233,12 +237,7 @@ def raster_triangles_kernel(
     faces: wp.array2d(dtype=wp.vec3i),
     face_count: wp.array(dtype=wp.int32),
     slot_mesh: wp.array2d(dtype=wp.int32),
-    faces_per_slot: int,
-    width: int,
-    height: int,
-    near: float,
-    far: float,
-    cull_back: int,
+    rp: RasterParams,
     zbuf: wp.array3d(dtype=wp.int64),
     queue: wp.array(dtype=wp.vec3i),
     queue_count: wp.array(dtype=wp.int32),
@@ -256,10 +255,10 @@ def raster_triangles_kernel(
         return
     if f >= face_count[m]:
         return
-    t = load_triangle(verts, faces, b, s, m, f, width, height, near, far, cull_back)
+    t = load_triangle(verts, faces, b, s, m, f, rp)
     if t.valid == 0:
         return
-    tri_id = wp.int64(s * faces_per_slot + f)
+    tri_id = wp.int64(s * rp.faces_per_slot + f)
     npix = (t.umax - t.umin + 1) * (t.vmax - t.vmin + 1)
     if npix > _LARGE:
         slot = wp.atomic_add(queue_count, 0, 1)
@@ -274,12 +273,7 @@ def raster_large_kernel(
     verts: wp.array3d(dtype=wp.vec3),
     faces: wp.array2d(dtype=wp.vec3i),
     slot_mesh: wp.array2d(dtype=wp.int32),
-    faces_per_slot: int,
-    width: int,
-    height: int,
-    near: float,
-    far: float,
-    cull_back: int,
+    rp: RasterParams,
     queue: wp.array(dtype=wp.vec3i),
     queue_count: wp.array(dtype=wp.int32),
     spread: int,
@@ -293,8 +287,8 @@ def raster_large_kernel(
     b = item[0]
     s = item[1]
     f = item[2]
-    t = load_triangle(verts, faces, b, s, slot_mesh[b, s], f, width, height, near, far, cull_back)
-    tri_id = wp.int64(s * faces_per_slot + f)
+    t = load_triangle(verts, faces, b, s, slot_mesh[b, s], f, rp)
+    tri_id = wp.int64(s * rp.faces_per_slot + f)
     ntx = (t.umax - t.umin) // _TILE + 1
     nty = (t.vmax - t.vmin) // _TILE + 1
     for tile in range(k, ntx * nty, spread):
