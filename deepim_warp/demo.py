@@ -27,13 +27,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from deepim_warp.evaluate import GREEN, RED, _rigid64, contours
+from deepim_warp.evaluate import GREEN, RED, contours, rigid_float64
 from deepim_warp.geometry import angular_distance
 from deepim_warp.mesh import as_mesh_set
 from deepim_warp.metrics import Evaluator
 from deepim_warp.network import load_model
-from deepim_warp.refine import _silhouettes as rendered_masks
-from deepim_warp.refine import refine
+from deepim_warp.refine import refine, rendered_masks
 from deepim_warp.render import random_lights, render
 from deepim_warp.scenes import default_intrinsics
 
@@ -232,11 +231,11 @@ def run_demo(
     _, hist = refine(scene.image, scene.K.to(dev), scene.meshes, scene.T_init.to(dev), iters=iters, model=model,
                      device=dev, return_history=True)
     seconds = time.perf_counter() - t
-    poses = _rigid64(hist.poses)
+    poses = rigid_float64(hist.poses)
 
     ev = Evaluator()
     K = scene.K.double()
-    T_gt = _rigid64(scene.T_gt)
+    T_gt = rigid_float64(scene.T_gt)
     for i, (mesh, name) in enumerate(zip(scene.meshes, scene.names, strict=True)):
         ev.register_object(i, mesh.points.double(), float(mesh.diameter), name=name)
         for it in range(poses.shape[0]):

@@ -39,8 +39,7 @@ import torch.nn.functional as F
 from deepim_warp.mesh import Mesh, as_mesh_set
 from deepim_warp.metrics import Evaluator
 from deepim_warp.network import DeepIMNet, load_model
-from deepim_warp.refine import _silhouettes as rendered_masks
-from deepim_warp.refine import refine
+from deepim_warp.refine import refine, rendered_masks
 
 __all__ = [
     "SPLITS",
@@ -53,6 +52,7 @@ __all__ = [
     "evaluate_source",
     "overlay_grid",
     "render_overlays",
+    "rigid_float64",
     "run_evaluation",
     "synthetic_source",
 ]
@@ -439,8 +439,8 @@ def evaluate_source(
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         seconds += time.perf_counter() - t
-        poses = _rigid64(hist.poses)  # (iters + 1, n, 4, 4)
-        T_gt = _rigid64(chunk.T_gt)
+        poses = rigid_float64(hist.poses)  # (iters + 1, n, 4, 4)
+        T_gt = rigid_float64(chunk.T_gt)
         K = chunk.K.detach().cpu().double()
         for i in obj.unique().tolist():
             if i not in registered:
@@ -465,7 +465,7 @@ def evaluate_source(
                       outside=n_outside, seconds=seconds, info=dict(source.info))
 
 
-def _rigid64(T: torch.Tensor) -> torch.Tensor:
+def rigid_float64(T: torch.Tensor) -> torch.Tensor:
     """Poses in float64 on the CPU with their rotations projected onto SO(3) (SVD): float32 rotations are
     orthonormal to float32 precision only, and the metrics check float64 poses at float64 precision."""
     T = T.detach().cpu().double().clone()

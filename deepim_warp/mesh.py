@@ -20,7 +20,7 @@ import numpy as np
 import torch
 import trimesh
 
-__all__ = ["MILLIMETRE_DIAMETER_M", "Mesh", "MeshSet", "load_mesh", "make_box", "make_sphere"]
+__all__ = ["MILLIMETRE_DIAMETER_M", "Mesh", "MeshSet", "corner_normals", "load_mesh", "make_box", "make_sphere"]
 
 MILLIMETRE_DIAMETER_M = 5.0
 """A hand-held object's diameter is under this many metres; a larger one suggests millimetres."""
@@ -205,7 +205,7 @@ def mesh_from_trimesh(
         vc = np.asarray(visual.vertex_colors, dtype=np.float32)[:, :3] / 255.0
         vertex_colors = torch.as_tensor(vc)
 
-    normals = _corner_normals(vertices, faces, Mesh.CREASE_DEG)
+    normals = corner_normals(vertices, faces, Mesh.CREASE_DEG)
     rng = np.random.default_rng(seed)
     points = _sample_surface(vertices, faces, n_points, rng)
     return Mesh(
@@ -252,7 +252,7 @@ def _diameter(vertices: np.ndarray) -> float:
     return best
 
 
-def _corner_normals(vertices: np.ndarray, faces: np.ndarray, crease_deg: float) -> np.ndarray:
+def corner_normals(vertices: np.ndarray, faces: np.ndarray, crease_deg: float) -> np.ndarray:
     """(F, 3, 3) corner normals: at each corner, the area-weighted mean normal of the faces around that
     vertex that meet this face at less than ``crease_deg`` (so creases stay sharp, curved parts smooth).
 

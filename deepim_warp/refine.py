@@ -6,7 +6,7 @@ Each iteration, for every object that is still being refined:
    (``(H, W)`` of ``image``, with ``K``): visibility only (:func:`deepim_warp.render.rasterize`: z-buffer and
    resolve, no barycentrics, no shading), which gives the rendered mask the zoom box is computed from. This is
    the paper's rendered mask exactly, clipped to the image like any rendering, at the cost of one z-buffer
-   pass, and only over the part of the image the projected vertices can cover (see :func:`_silhouettes`;
+   pass, and only over the part of the image the projected vertices can cover (see :func:`rendered_masks`;
    tested equal to a full-size render's mask). (A box from projected model points alone would not be
    clipped to the image, and is not the tightest box of the rendered mask where the object leaves it.)
 2. **Zoom box** (phase ``"zoom"``). :func:`deepim_warp.zoom.zoom_box` on the rendered mask only: at test time
@@ -62,7 +62,7 @@ from deepim_warp.network import DeepIMNet, load_model
 from deepim_warp.render import Light, project_vertices, rasterize, render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
-__all__ = ["PHASES", "RefineResult", "refine"]
+__all__ = ["PHASES", "RefineResult", "refine", "rendered_masks"]
 
 PHASES: tuple[str, ...] = ("prepare", "render", "zoom", "network", "update")
 """Names of the phases ``refine(..., profile=dict)`` reports, in order of one iteration (``prepare`` runs
@@ -320,7 +320,7 @@ def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: tor
         if active.numel():
             with _phase(ctx, "render"):
                 T_a = T[active].float()
-                visible = _silhouettes(ctx.mesh_set, T_a, K[active], mesh_ids[active], ctx.size, ctx.vertex_count)
+                visible = rendered_masks(ctx.mesh_set, T_a, K[active], mesh_ids[active], ctx.size, ctx.vertex_count)
                 seen = visible.flatten(1).any(dim=1)
                 done[active] = ~seen  # projects outside the image: stop here, flagged
                 idx = seen.nonzero().flatten()  # the one host sync of this step
@@ -371,7 +371,7 @@ def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: tor
     }
 
 
-def _silhouettes(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor,
+def rendered_masks(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor,
                  size: tuple[int, int], vertex_count: torch.Tensor | None = None) -> torch.Tensor:
     """``(b, 1, H, W)`` bool: where each object is visible in the full image (z-buffer only, no shading).
 

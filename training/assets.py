@@ -49,7 +49,7 @@ import torch
 import trimesh
 from PIL import Image
 
-from deepim_warp.mesh import Mesh, MeshSet, _corner_normals, mesh_from_trimesh
+from deepim_warp.mesh import Mesh, MeshSet, corner_normals, mesh_from_trimesh
 
 __all__ = [
     "BUNDLE_FORMAT",
@@ -946,7 +946,7 @@ def load_assets(
         meshes.append(Mesh(
             vertices=torch.from_numpy(v.copy()),
             faces=torch.from_numpy(f),
-            normals=torch.from_numpy(_corner_normals(v.astype(np.float64), f, Mesh.CREASE_DEG).astype(np.float32)),
+            normals=torch.from_numpy(corner_normals(v.astype(np.float64), f, Mesh.CREASE_DEG).astype(np.float32)),
             vertex_colors=torch.from_numpy(a["mesh_colors"][vo[i]:vo[i + 1]].astype(np.float32) / 255.0),
             uvs=None,
             texture=None,

@@ -87,7 +87,7 @@ from deepim_warp.geometry import delta_to_pose
 from deepim_warp.losses import deepim_loss
 from deepim_warp.mesh import MeshSet
 from deepim_warp.network import DeepIMNet, count_parameters, load_model, save_model
-from deepim_warp.refine import _silhouettes as rendered_masks
+from deepim_warp.refine import rendered_masks
 from deepim_warp.render import render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
