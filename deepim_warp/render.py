@@ -435,14 +435,14 @@ def render(
     pos = interp_slot(X_cam)
     albedo = interp_mesh(mesh_set.padded("albedo", device, dtype))
     textures = mesh_set.textures(device)
-    uvs = mesh_set.padded("uvs", device, dtype) if any(t is not None for t in textures) else None
+    # Per-pixel UVs, interpolated once for all textured meshes.
+    uv_px = interp_mesh(mesh_set.padded("uvs", device, dtype)) if any(t is not None for t in textures) else None
     for m, tex in enumerate(textures):
         if tex is None:
             continue
         sel = mesh == m
         if bool(sel.any()):
-            uv = interp_mesh(uvs)[sel]
-            uv = torch.remainder(uv, 1.0)  # textures repeat outside [0, 1]; inside, edges clamp
+            uv = torch.remainder(uv_px[sel], 1.0)  # textures repeat outside [0, 1]; inside, edges clamp
             grid = torch.stack([uv[:, 0] * 2 - 1, 1 - uv[:, 1] * 2], dim=-1)[None, None]  # v up -> row down
             sampled = F.grid_sample(
                 tex.to(dtype)[None], grid, mode="bilinear", padding_mode="border", align_corners=False
