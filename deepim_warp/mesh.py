@@ -324,9 +324,11 @@ class MeshSet:
     """Several meshes packed for one rendering launch.
 
     Faces are packed once per device into ``faces (M, Fmax, 3) int32`` (padding: face 0) with
-    ``face_count (M,) int32`` (:meth:`face_buffers`). Per-vertex tensors are padded to ``(M, Vmax, C)`` on
-    each call by :meth:`padded` from the meshes' cached device copies, so gradients reach a mesh's own
-    ``vertices``, ``vertex_colors``, ``color`` or ``texture`` tensors when they require grad.
+    ``face_count (M,) int32`` (:meth:`face_buffers`). Per-vertex tensors are padded to ``(M, Vmax, C)`` by
+    :meth:`padded` from the meshes' cached device copies. A padded buffer is kept and reused while the
+    meshes' tensors it came from stay the same objects and none of them requires grad; when one does, it is
+    re-padded on every call so that gradients reach the mesh's own ``vertices``, ``vertex_colors``,
+    ``color`` or ``texture`` tensor.
     """
 
     def __init__(self, meshes: Sequence[Mesh]):
@@ -339,6 +341,19 @@ class MeshSet:
         self.max_vertices = max(m.num_vertices for m in meshes)
         self.max_faces = max(m.num_faces for m in meshes)
         self._faces: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._buffers: dict[tuple, tuple[tuple, object]] = {}
+
+    def _cached(self, key: tuple, fields: Sequence[str], build, detached: bool = False):
+        """``build()``, reused while every mesh's ``fields`` are the same tensors and none requires grad
+        (``detached``: the result carries no gradient anyway, so reuse it regardless)."""
+        sources = tuple(getattr(m, f) for m in self.meshes for f in fields)
+        if not detached and any(t is not None and t.requires_grad for t in sources):
+            return build()  # gradients must reach the meshes' own tensors: no stale, detached copy
+        hit = self._buffers.get(key)
+        if hit is None or any(a is not b for a, b in zip(hit[0], sources, strict=True)):
+            hit = (sources, build())  # keeping the sources also keeps their ids from being reused
+            self._buffers[key] = hit
+        return hit[1]
 
     def __len__(self) -> int:
         return len(self.meshes)
@@ -356,8 +371,12 @@ class MeshSet:
 
     def padded_normals(self, device, dtype) -> torch.Tensor:
         """(M, Fmax, 3, 3) corner normals of every mesh, zero-padded, on ``device`` in ``dtype``."""
-        rows = [m.to(device)["normals"].to(dtype) for m in self.meshes]
-        return torch.stack([torch.nn.functional.pad(r, (0, 0, 0, 0, 0, self.max_faces - len(r))) for r in rows])
+
+        def build():
+            rows = [m.to(device)["normals"].to(dtype) for m in self.meshes]
+            return torch.stack([torch.nn.functional.pad(r, (0, 0, 0, 0, 0, self.max_faces - len(r))) for r in rows])
+
+        return self._cached(("normals", str(torch.device(device)), dtype), ("normals",), build)
 
     def padded(self, name: Literal["vertices", "albedo", "uvs"], device, dtype) -> torch.Tensor:
         """(M, Vmax, C) per-vertex tensor ``name`` of every mesh, zero-padded, on ``device`` in ``dtype``.
@@ -365,6 +384,11 @@ class MeshSet:
         ``albedo`` is the vertex colours, the uniform colour repeated, or white for textured meshes.
         ``uvs`` is zero for meshes without a texture.
         """
+        fields = {"albedo": ("vertex_colors", "texture", "color"), "uvs": ("uvs",)}.get(name, (name,))
+        return self._cached((name, str(torch.device(device)), dtype), fields,
+                            lambda: self._pad_vertices(name, device, dtype))
+
+    def _pad_vertices(self, name: str, device, dtype) -> torch.Tensor:
         rows = []
         for m in self.meshes:
             d = m.to(device)
@@ -385,9 +409,10 @@ class MeshSet:
     def texture_atlas(self, device) -> tuple[torch.Tensor, torch.Tensor]:
         """All textures packed for the fused shading kernel: ``atlas (T, 3) float32`` texels (row-major,
         row 0 = top of each image) and ``tex_info (M, 3) int32`` = (offset, width, height), width 0 for
-        meshes without a texture. Rebuilt only when a mesh's texture tensor is replaced."""
-        key = (str(torch.device(device)), tuple(id(m.texture) for m in self.meshes))
-        if getattr(self, "_atlas_key", None) != key:
+        meshes without a texture. Rebuilt only when a mesh's texture tensor is replaced (the atlas is a
+        detached copy: the fused kernel that reads it carries no gradient)."""
+
+        def build():
             chunks, info, offset = [], [], 0
             for m in self.meshes:
                 t = m.to(device)["texture"]
@@ -399,9 +424,9 @@ class MeshSet:
                 info.append((offset, w, h))
                 offset += h * w
             atlas = torch.cat(chunks) if chunks else torch.zeros(1, 3, device=device)
-            self._atlas = (atlas.contiguous(), torch.tensor(info, dtype=torch.int32, device=device))
-            self._atlas_key = key
-        return self._atlas
+            return atlas.contiguous(), torch.tensor(info, dtype=torch.int32, device=device)
+
+        return self._cached(("atlas", str(torch.device(device))), ("texture",), build, detached=True)
 
     def textures(self, device) -> list[torch.Tensor | None]:
         """Each mesh's (3, Ht, Wt) texture on ``device``, or None."""

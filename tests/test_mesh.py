@@ -107,6 +107,20 @@ def test_device_copies_are_cached(device):
     ms = MeshSet([mesh, make_box()])
     assert ms.face_buffers(device)[0] is ms.face_buffers(device)[0]
     assert torch.equal(faces_a.cpu(), ms.face_buffers(device)[0].cpu())
+    # Padded buffers are reused while their source tensors stay the same and need no gradient...
+    albedo = ms.padded("albedo", device, torch.float32)
+    assert ms.padded("albedo", device, torch.float32) is albedo
+    assert ms.padded_normals(device, torch.float32) is ms.padded_normals(device, torch.float32)
+    # ...rebuilt when one is replaced...
+    mesh.color = torch.tensor([0.1, 0.2, 0.3])
+    fresh = ms.padded("albedo", device, torch.float32)
+    assert fresh is not albedo and torch.allclose(fresh[0, 0].cpu(), torch.tensor([0.1, 0.2, 0.3]))
+    # ...and never reused while a source requires grad, so the gradient reaches the mesh's own tensor.
+    mesh.color = torch.tensor([0.5, 0.5, 0.5], requires_grad=True)
+    a, b = ms.padded("albedo", device, torch.float32), ms.padded("albedo", device, torch.float32)
+    assert a is not b and a.requires_grad
+    a[0, 0, 0].backward()
+    assert mesh.color.grad is not None and float(mesh.color.grad[0]) == 1.0
 
 
 def test_ycb_scan_loads_in_metres():

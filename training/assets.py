@@ -63,7 +63,6 @@ __all__ = [
     "Assets",
     "BackgroundRecord",
     "ObjectRecord",
-    "PackedMeshSet",
     "decimate",
     "demo_assets_path",
     "load_assets",
@@ -814,41 +813,6 @@ def _record_mesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, na
     return mesh_from_trimesh(tm, "m", n_points, torch.tensor([0.7, 0.7, 0.7]), name, seed, 1.0)
 
 
-class PackedMeshSet(MeshSet):
-    """A :class:`~deepim_warp.mesh.MeshSet` for fixed meshes: padded buffers are built once per device/dtype.
-
-    ``MeshSet.padded`` re-pads every mesh on each render call, so that gradients reach mesh tensors; a
-    bundle's meshes never take gradients, and with hundreds of them that per-call Python loop would cost
-    more than the rasterization. This set caches ``padded``, ``padded_normals`` and ``textures``. Replace
-    the set (not the meshes' tensors) if a mesh changes.
-    """
-
-    def __init__(self, meshes: Sequence[Mesh]):
-        super().__init__(meshes)
-        self._cache: dict[tuple, object] = {}
-
-    def padded(self, name, device, dtype) -> torch.Tensor:
-        """Cached :meth:`MeshSet.padded`."""
-        key = ("padded", name, str(torch.device(device)), dtype)
-        if key not in self._cache:
-            self._cache[key] = super().padded(name, device, dtype).detach()
-        return self._cache[key]
-
-    def padded_normals(self, device, dtype) -> torch.Tensor:
-        """Cached :meth:`MeshSet.padded_normals`."""
-        key = ("normals", str(torch.device(device)), dtype)
-        if key not in self._cache:
-            self._cache[key] = super().padded_normals(device, dtype).detach()
-        return self._cache[key]
-
-    def textures(self, device) -> list[torch.Tensor | None]:
-        """Cached :meth:`MeshSet.textures`."""
-        key = ("textures", str(torch.device(device)))
-        if key not in self._cache:
-            self._cache[key] = super().textures(device)
-        return self._cache[key]
-
-
 @dataclass(eq=False)
 class Assets:
     """A loaded bundle: meshes with their split and source, background photos, and the manifest.
@@ -875,16 +839,17 @@ class Assets:
     background_sources: list[str]
     manifest: dict
     path: str = ""
-    _mesh_set: PackedMeshSet | None = field(default=None, repr=False)
+    _mesh_set: MeshSet | None = field(default=None, repr=False)
 
     def __len__(self) -> int:
         return len(self.meshes)
 
     @property
-    def mesh_set(self) -> PackedMeshSet:
-        """All meshes as one :class:`PackedMeshSet` (index = position in :attr:`meshes`), built once."""
+    def mesh_set(self) -> MeshSet:
+        """All meshes as one :class:`~deepim_warp.mesh.MeshSet` (index = position in :attr:`meshes`), built
+        once; its padded buffers are built once per device and dtype (the meshes never take gradients)."""
         if self._mesh_set is None:
-            self._mesh_set = PackedMeshSet(self.meshes)
+            self._mesh_set = MeshSet(self.meshes)
         return self._mesh_set
 
     def indices(self, split: Literal["train", "unseen", "all"] = "train") -> torch.Tensor:
