@@ -46,6 +46,20 @@ def bundle(cpu_warp) -> str:
     return str(demo_assets_path())
 
 
+@pytest.fixture(scope="session")
+def weights(tmp_path_factory) -> str:
+    """A tiny randomly initialised network file whose pose heads are perturbed, so refinement moves the
+    poses (untrained: the tests that use it check plumbing, never accuracy)."""
+    from deepim_warp.network import DeepIMNet, NetworkConfig, save_model
+
+    torch.manual_seed(0)
+    net = DeepIMNet(NetworkConfig(width_mult=0.125, input_size=(64, 64), aux_heads=False))
+    with torch.no_grad():
+        net.quat_head.weight.normal_(0, 1e-3)
+        net.trans_head.weight.normal_(0, 1e-3)
+    return str(save_model(net, tmp_path_factory.mktemp("weights") / "tiny.safetensors"))
+
+
 @pytest.fixture(params=_DEVICES)
 def device(request) -> torch.device:
     """Each test that takes ``device`` runs on CPU and, when a GPU is present, on CUDA."""

@@ -12,18 +12,6 @@ from PIL import Image
 
 from deepim_warp.cli import main
 from deepim_warp.demo import WEIGHTS_ENV, MissingWeightsError, demo_scene, run_demo
-from deepim_warp.network import DeepIMNet, NetworkConfig, save_model
-
-
-@pytest.fixture
-def weights(tmp_path) -> str:
-    """A tiny randomly initialised network (untrained: the test checks plumbing, never accuracy)."""
-    torch.manual_seed(0)
-    net = DeepIMNet(NetworkConfig(width_mult=0.125, input_size=(64, 64), aux_heads=False))
-    with torch.no_grad():
-        net.quat_head.weight.normal_(0, 1e-3)
-        net.trans_head.weight.normal_(0, 1e-3)
-    return str(save_model(net, tmp_path / "tiny.safetensors"))
 
 
 def test_demo_scene_is_fixed_by_its_seed(bundle):

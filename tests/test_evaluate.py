@@ -22,23 +22,9 @@ from deepim_warp.evaluate import (
     overlay_grid,
     synthetic_source,
 )
-from deepim_warp.network import DeepIMNet, NetworkConfig, save_model
 from deepim_warp.scenes import builtin_meshes
 
 SMALL = SynthConfig(image_size=(96, 128))
-
-
-@pytest.fixture(scope="session")
-def weights(tmp_path_factory) -> str:
-    """A tiny randomly initialised network whose pose heads are perturbed, so refinement moves the poses."""
-    torch.manual_seed(0)
-    net = DeepIMNet(NetworkConfig(width_mult=0.125, input_size=(64, 64), aux_heads=False))
-    with torch.no_grad():
-        net.quat_head.weight.normal_(0, 1e-3)
-        net.trans_head.weight.normal_(0, 1e-3)
-    path = tmp_path_factory.mktemp("weights") / "tiny.safetensors"
-    save_model(net, path)
-    return str(path)
 
 
 def test_contours_of_a_square():
