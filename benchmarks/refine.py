@@ -81,6 +81,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="bf16 autocast for the network: auto = on for CUDA, off for CPU")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="write the results to this JSON file")
+    p.add_argument("--cprofile", default=None,
+                   help="also write a Python profile (cProfile, by cumulative and by own time) of one call at "
+                        "the smallest batch to this text file: where host-side overhead goes")
     return p
 
 
@@ -99,6 +102,25 @@ def _scene(batch: int, image_size: tuple[int, int], gen: torch.Generator):
     T[:, 0, 3], T[:, 1, 3], T[:, 2, 3] = u / f * z, v / f * z, z
     image = torch.rand(3, H, W, generator=gen)
     return image, K, T.float()
+
+
+def _write_cprofile(call, device: torch.device, path: str) -> None:
+    """Profile one (warm) call with cProfile and write the top functions by cumulative and by own time."""
+    import cProfile
+    import io
+    import pstats
+
+    prof = cProfile.Profile()
+    prof.enable()
+    call()
+    _sync(device)
+    prof.disable()
+    buf = io.StringIO()
+    for key in ("cumulative", "tottime"):
+        pstats.Stats(prof, stream=buf).sort_stats(key).print_stats(45)
+    with open(path, "w") as f:
+        f.write(buf.getvalue())
+    print(f"wrote {path}")
 
 
 def _sync(device: torch.device) -> None:
@@ -167,6 +189,8 @@ def main(argv: list[str] | None = None) -> dict:
             _sync(device)
             prof_times.append(time.perf_counter() - t)
             phase_runs.append(phases)
+        if args.cprofile and B == min(args.batch):
+            _write_cprofile(call, device, args.cprofile)
         phase_ms = {k: statistics.median(p.get(k, 0.0) for p in phase_runs) * 1e3 for k in PHASES}
         prof_ms = statistics.median(prof_times) * 1e3
         phase_ms["other"] = max(0.0, prof_ms - sum(phase_ms.values()))

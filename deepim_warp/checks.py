@@ -3,11 +3,18 @@
 Every public function checks its tensor arguments with these helpers, so that a bad input fails with an
 error that names the argument, what was expected and what came. They raise (never ``assert``), so the
 checks survive ``python -O``.
+
+Checks of tensor *values* (finite, focal lengths, rotation matrices, index ranges) read a result back to the
+host: on CUDA each one waits for the GPU to finish all queued work. Internal loops that feed the library's
+own, already checked, outputs back into it (``refine``'s iterations, the training step) run inside
+:func:`trusted`, which turns those value checks off; shape, dtype and device checks always run.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextvars
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 
 import torch
 
@@ -19,11 +26,34 @@ __all__ = [
     "check_rotation",
     "check_same_device",
     "check_shape",
+    "checking_values",
+    "trusted",
 ]
 
 
 class ShapeError(ValueError):
     """A tensor argument has the wrong shape (number of dimensions or size of one)."""
+
+
+_TRUSTED = contextvars.ContextVar("deepim_warp_trusted", default=False)
+
+
+@contextmanager
+def trusted() -> Iterator[None]:
+    """Within this block, skip the value checks that synchronise with the device (see the module docstring).
+
+    For internal code paths whose inputs were checked once at the public boundary; never around user input.
+    """
+    token = _TRUSTED.set(True)
+    try:
+        yield
+    finally:
+        _TRUSTED.reset(token)
+
+
+def checking_values() -> bool:
+    """False inside :func:`trusted`: value checks that read tensors back to the host are skipped."""
+    return not _TRUSTED.get()
 
 
 def check_shape(x: torch.Tensor, spec: Sequence[str | int], name: str) -> dict[str, int]:
@@ -73,6 +103,8 @@ def check_float(x: torch.Tensor, name: str) -> None:
 
 def check_finite(x: torch.Tensor, name: str) -> None:
     """Raise ``ValueError`` if ``x`` holds NaN or infinity, naming how many entries and the first one."""
+    if _TRUSTED.get():
+        return
     bad = ~torch.isfinite(x)
     if bool(bad.any()):
         first = tuple(int(i) for i in bad.nonzero()[0])
@@ -98,6 +130,8 @@ def check_intrinsics(K: torch.Tensor, name: str = "K") -> None:
     """Check a pinhole intrinsics tensor ``(..., 3, 3)``: finite, positive focal lengths, last row 0 0 1."""
     check_shape(K, ("...", 3, 3), name)
     check_float(K, name)
+    if _TRUSTED.get():
+        return
     check_finite(K, name)
     fx, fy = K[..., 0, 0], K[..., 1, 1]
     if bool((fx <= 0).any()) or bool((fy <= 0).any()):
@@ -117,6 +151,8 @@ def check_rotation(R: torch.Tensor, name: str, atol: float | None = None) -> Non
     The default tolerance is 1e-4 for float32 and 1e-8 for float64.
     """
     check_shape(R, ("...", 3, 3), name)
+    if _TRUSTED.get():
+        return
     if atol is None:
         atol = 1e-8 if R.dtype == torch.float64 else 1e-4
     eye = torch.eye(3, dtype=R.dtype, device=R.device)

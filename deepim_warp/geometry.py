@@ -42,6 +42,7 @@ from deepim_warp.checks import (
     check_rotation,
     check_same_device,
     check_shape,
+    checking_values,
 )
 
 __all__ = [
@@ -117,6 +118,8 @@ def check_pose(T: torch.Tensor, name: str, atol: float | None = None) -> None:
     if atol is None:
         atol = 1e-8 if T.dtype == torch.float64 else 1e-4
     check_rotation(T[..., :3, :3], name, atol=atol)
+    if not checking_values():
+        return
     last = T[..., 3, :]
     want = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=T.dtype, device=T.device)
     err = (last - want).abs()
@@ -276,7 +279,7 @@ def quaternion_to_rotation_matrix(quaternion: torch.Tensor) -> torch.Tensor:
     _check_real(quaternion, "quaternion")
     check_finite(quaternion, "quaternion")
     norm = quaternion.norm(dim=-1)
-    if norm.numel() and bool((norm < 1e-12).any()):
+    if checking_values() and norm.numel() and bool((norm < 1e-12).any()):
         raise ValueError(f"quaternion: expected a non-zero quaternion, got norm {norm.min().item():.3g}")
     return _quaternion_to_rotation_matrix(quaternion)
 
@@ -431,7 +434,7 @@ def _check_mode(mode: str) -> None:
 
 def _check_positive_depth(T: torch.Tensor, name: str) -> None:
     z = T[..., 2, 3]
-    if z.numel() and bool((z <= 0).any()):
+    if checking_values() and z.numel() and bool((z <= 0).any()):
         raise ValueError(
             f"{name}: the disentangled mode needs the object in front of the camera (t_z > 0), "
             f"got t_z min {z.min().item():.6g} m"
@@ -536,7 +539,7 @@ def delta_to_pose(
     check_finite(quat, "quat")
     check_finite(trans, "trans")
     norm = quat.norm(dim=-1)
-    if norm.numel() and bool((norm < 1e-12).any()):
+    if checking_values() and norm.numel() and bool((norm < 1e-12).any()):
         raise ValueError(f"quat: expected a non-zero quaternion, got norm {norm.min().item():.3g}")
     lead = _broadcast_leading({"T_src": T_src.shape[:-2], "quat": quat.shape[:-1], "trans": trans.shape[:-1]})
     if mode == "disentangled":

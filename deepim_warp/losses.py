@@ -1,6 +1,15 @@
 """DeepIM's training losses (paper sections 3.4 and 4.1): point matching, flow, mask, and their sum.
 
-``L = alpha * L_pose + beta * L_flow + gamma * L_mask`` with alpha = 0.1, beta = 0.25, gamma = 0.03.
+``L = alpha * L_pose / pose_scale + beta * L_flow / flow_scale + gamma * L_mask`` with alpha = 0.1,
+beta = 0.25, gamma = 0.03, pose_scale = 0.1 m and flow_scale = 20 px.
+
+The paper gives the weights but not the units they were tuned in. Taken literally in metres and pixels
+(a pose error of a few centimetres is ~0.05, a flow error of a few pixels is ~5) the flow term outweighs the
+pose term about 300 to 1, and two CPU runs trained that way (benchmarks/RESULTS.md) learned flow but not pose.
+So each term is made dimensionless first: the pose loss in units of ``pose_scale`` (the normaliser
+theta = 0.1 m = 10 cm that the paper's source keeps beside its point matching loss) and the flow in units of
+``flow_scale`` (FlowNet, which DeepIM's flow branch follows, trains on flow divided by 20). With both
+scales 1 the sum is the literal formula. The returned terms stay in metres and pixels.
 
 - ``L_pose``, the point matching loss (paper eq. 4): for each sample the mean over the model points of the
   L1 norm of the 3-vector between the point under the target pose and under the predicted pose
@@ -48,6 +57,12 @@ class LossConfig:
     gamma: float = 0.03
     """Weight of the observed-mask loss (sigmoid cross-entropy); 0 trains without the mask head."""
 
+    pose_scale: float = 0.1
+    """The pose loss enters the sum divided by this (metres for point matching; the paper's theta)."""
+
+    flow_scale: float = 20.0
+    """The flow end-point error enters the sum divided by this (pixels; FlowNet's flow divisor)."""
+
     pose_loss: Literal["point_matching", "dist"] = "point_matching"
     """``"point_matching"``: the paper's point matching loss (PM); ``"dist"``: angular distance of rotation
     plus L2 distance of translation (the "Dist" row of the paper's Table 2 ablation)."""
@@ -57,6 +72,10 @@ class LossConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
+        for name in ("pose_scale", "flow_scale"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
         if self.pose_loss not in ("point_matching", "dist"):
             raise ValueError(f"pose_loss: expected 'point_matching' or 'dist', got {self.pose_loss!r}")
 
@@ -185,7 +204,7 @@ def deepim_loss(
     symmetries: torch.Tensor | None = None,
     config: LossConfig | None = None,
 ) -> dict[str, torch.Tensor]:
-    """DeepIM's training loss ``alpha * L_pose + beta * L_flow + gamma * L_mask``.
+    """DeepIM's training loss ``alpha * L_pose / pose_scale + beta * L_flow / flow_scale + gamma * L_mask``.
 
     ``T_pred`` is the pose after applying the network's (decoded) update, with gradient to the network.
     An auxiliary term is computed when its prediction is given (its targets are then required). A term
@@ -201,8 +220,8 @@ def deepim_loss(
         config: weights and pose-loss choice; None: ``LossConfig()``.
 
     Returns:
-        dict with the unweighted terms ``"pose"``, ``"flow"``, ``"mask"`` (0 when not computed) and the
-        weighted sum ``"total"``, all scalars.
+        dict with the unweighted terms ``"pose"`` (metres, or radians + metres for "dist"), ``"flow"``
+        (pixels), ``"mask"`` (0 when not computed) and the scaled, weighted sum ``"total"``, all scalars.
     """
     if config is None:
         config = LossConfig()
@@ -237,7 +256,7 @@ def deepim_loss(
             "the mask head), got None"
         )
 
-    total = config.alpha * pose + config.beta * flow + config.gamma * mask
+    total = config.alpha * pose / config.pose_scale + config.beta * flow / config.flow_scale + config.gamma * mask
     return {"pose": pose, "flow": flow, "mask": mask, "total": total}
 
 

@@ -95,7 +95,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from deepim_warp.checks import ShapeError, check_float, check_shape
+from deepim_warp.checks import ShapeError, check_float, check_shape, checking_values
 
 __all__ = [
     "INPUT_CHANNELS",
@@ -412,7 +412,7 @@ class DeepIMNet(nn.Module):
         check_shape(obj_idx, (B,), "obj_idx")
         if obj_idx.is_floating_point() or obj_idx.is_complex() or obj_idx.dtype == torch.bool:
             raise TypeError(f"obj_idx: expected an integer tensor, got {obj_idx.dtype}")
-        if B and (int(obj_idx.min()) < 0 or int(obj_idx.max()) >= cfg.num_objects):
+        if checking_values() and B and (int(obj_idx.min()) < 0 or int(obj_idx.max()) >= cfg.num_objects):
             raise ValueError(
                 f"obj_idx: expected values in [0, {cfg.num_objects}), got min {int(obj_idx.min())}, "
                 f"max {int(obj_idx.max())}"

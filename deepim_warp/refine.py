@@ -55,7 +55,7 @@ from typing import Literal, get_args
 import numpy as np
 import torch
 
-from deepim_warp.checks import ShapeError, check_finite, check_intrinsics, check_shape
+from deepim_warp.checks import ShapeError, check_finite, check_intrinsics, check_shape, trusted
 from deepim_warp.geometry import DeltaMode, check_pose, delta_to_pose
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.network import DeepIMNet, load_model
@@ -240,7 +240,9 @@ def refine(
     was_training = net.training
     net.eval()
     try:
-        with torch.no_grad():
+        # Inputs were checked above; the loop feeds refine's own outputs back in, so the value checks that
+        # synchronise with the GPU are skipped there (trusted()); shape and dtype checks still run.
+        with torch.no_grad(), trusted():
             for s in range(0, B, step):
                 sl = slice(s, min(B, s + step))
                 chunks.append(

@@ -24,7 +24,15 @@ import torch
 import torch.nn.functional as F
 import warp as wp
 
-from deepim_warp.checks import ShapeError, check_finite, check_float, check_intrinsics, check_same_device, check_shape
+from deepim_warp.checks import (
+    ShapeError,
+    check_finite,
+    check_float,
+    check_intrinsics,
+    check_same_device,
+    check_shape,
+    checking_values,
+)
 from deepim_warp.kernels import raster as _raster
 from deepim_warp.kernels import shade as _shade
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
@@ -157,7 +165,7 @@ def _broadcast_inputs(
         if mesh_ids.dim() == 1:
             mesh_ids = mesh_ids[:, None]
         check_shape(mesh_ids, (B, N), "mesh_ids")
-        if bool(((mesh_ids < -1) | (mesh_ids >= len(mesh_set))).any()):
+        if checking_values() and bool(((mesh_ids < -1) | (mesh_ids >= len(mesh_set))).any()):
             raise ValueError(
                 f"mesh_ids: expected values in [-1, {len(mesh_set) - 1}] (-1 = empty slot), "
                 f"got min {int(mesh_ids.min())}, max {int(mesh_ids.max())}"

@@ -35,6 +35,7 @@ from deepim_warp.checks import (
     check_intrinsics,
     check_same_device,
     check_shape,
+    checking_values,
 )
 
 __all__ = ["ResampleMode", "ZoomResult", "crop_intrinsics", "zoom", "zoom_box"]
@@ -140,7 +141,7 @@ def zoom_box(
     K = K.to(dtype=dtype, device=device)
 
     t = T_co[:, :3, 3]
-    if bool((t[:, 2] <= 0).any()):
+    if checking_values() and bool((t[:, 2] <= 0).any()):
         bad = (t[:, 2] <= 0).nonzero().flatten().tolist()
         raise ValueError(
             f"T_co: expected the object origin in front of the camera (t_z > 0), got t_z <= 0 for samples {bad}"
@@ -149,7 +150,8 @@ def zoom_box(
     xc, yc = p[:, 0] / p[:, 2], p[:, 1] / p[:, 2]
 
     bounds, nonempty = _mask_bounds(mask_rend, dtype)  # (B, 4) l, t, r, b
-    if not bool(nonempty.all()):
+    # Inside trusted() without fallback points, the caller guarantees non-empty masks (no host sync).
+    if (fallback_points is not None or checking_values()) and not bool(nonempty.all()):
         empty = (~nonempty).nonzero().flatten().tolist()
         if fallback_points is None:
             raise ValueError(
@@ -371,7 +373,7 @@ def _check_boxes(boxes: torch.Tensor) -> int:
     check_float(boxes, "boxes")
     check_finite(boxes, "boxes")
     bad = (boxes[:, 2] <= boxes[:, 0]) | (boxes[:, 3] <= boxes[:, 1])
-    if bool(bad.any()):
+    if checking_values() and bool(bad.any()):
         first = int(bad.nonzero()[0])
         raise ValueError(
             f"boxes: expected x1 > x0 and y1 > y0, got {boxes[first].tolist()} for sample {first}"

@@ -234,13 +234,19 @@ def test_mask_loss_matches_bce_with_logits(gen):
 
 
 def test_loss_config_validation():
-    assert LossConfig() == LossConfig(alpha=0.1, beta=0.25, gamma=0.03, pose_loss="point_matching")
+    assert LossConfig() == LossConfig(alpha=0.1, beta=0.25, gamma=0.03, pose_scale=0.1, flow_scale=20.0,
+                                      pose_loss="point_matching")
     with pytest.raises(ValueError, match="alpha"):
         LossConfig(alpha=-1.0)
     with pytest.raises(ValueError, match="gamma"):
         LossConfig(gamma=float("nan"))
     with pytest.raises(ValueError, match="pose_loss"):
         LossConfig(pose_loss="pm")
+    for bad in (0.0, -0.1, float("inf")):
+        with pytest.raises(ValueError, match="pose_scale"):
+            LossConfig(pose_scale=bad)
+        with pytest.raises(ValueError, match="flow_scale"):
+            LossConfig(flow_scale=bad)
 
 
 def test_deepim_loss_combines_terms(gen):
@@ -259,12 +265,16 @@ def test_deepim_loss_combines_terms(gen):
     assert out["pose"].item() == pytest.approx(0.01, rel=1e-4)
     assert out["flow"].item() == pytest.approx(5.0)
     assert out["mask"].item() == pytest.approx(math.log(2.0), rel=1e-6)
-    assert out["total"].item() == pytest.approx(0.1 * 0.01 + 0.25 * 5.0 + 0.03 * math.log(2.0), rel=1e-5)
+    # Defaults: pose in units of 0.1 m, flow in units of 20 px.
+    assert out["total"].item() == pytest.approx(0.1 * 0.1 + 0.25 * 0.25 + 0.03 * math.log(2.0), rel=1e-5)
+    literal = deepim_loss(T_pred, T_tgt, pts, flow_pred=flow_pred, flow_tgt=flow_tgt, flow_valid=valid,
+                          mask_logits=logits, mask_tgt=mask_tgt, config=LossConfig(pose_scale=1.0, flow_scale=1.0))
+    assert literal["total"].item() == pytest.approx(0.1 * 0.01 + 0.25 * 5.0 + 0.03 * math.log(2.0), rel=1e-5)
 
     dist = deepim_loss(T_pred, T_tgt, pts, config=LossConfig(pose_loss="dist", beta=0.0, gamma=0.0))
     assert dist["pose"].item() == pytest.approx(0.01, rel=1e-3)
     assert dist["flow"].item() == 0.0 and dist["mask"].item() == 0.0
-    assert dist["total"].item() == pytest.approx(0.1 * dist["pose"].item())
+    assert dist["total"].item() == pytest.approx(0.1 * dist["pose"].item() / 0.1)
 
 
 def test_deepim_loss_missing_terms_raise(gen):

@@ -270,11 +270,11 @@ def test_every_config_field_has_a_docstring():
 
 def test_h100_preset_exports_under_25_mb(tmp_path):
     cfg = h100_20min()
-    assert cfg.network.input_size == (480, 640) and cfg.batch_size == 64
+    assert cfg.network.input_size == (192, 256) and cfg.batch_size == 64 and cfg.time_budget_minutes == 20.0
     path = export_weights(DeepIMNet(cfg.network), cfg, tmp_path / "w.safetensors")
     assert path.stat().st_size < 25e6
     meta = json.loads(path.with_suffix(".json").read_text())
-    assert meta["dtype"] == "bfloat16" and meta["num_parameters"] == 7_433_127  # as the preset's docstring says
+    assert meta["dtype"] == "bfloat16" and meta["num_parameters"] == 6_319_015  # as the preset's docstring says
     assert path.stat().st_size < 16 * 2**20  # one file the GPU host can send back
     assert not load_model(path).config.aux_heads
 

@@ -262,28 +262,27 @@ def tiny() -> TrainConfig:
 def h100_20min() -> TrainConfig:
     """What one H100 trains in about 20 minutes (in resumable chunks), shipping weights under 25 MB.
 
-    - Input 480x640, the paper's resolution: the zoom's fine alignment is what refinement is for, and the
-      issue's throughput target is stated there.
-    - width_mult 0.5 (FlowNetS widths 32 ... 512): a quarter of the paper encoder's FLOPs, so batch 64 with
-      4 unrolled iterations and the aux heads keeps the GPU busy while scenes are synthesised in the step.
-    - reduce_channels 64: the first FC layer would otherwise hold 512 x 8 x 10 x 256 = 10.5M weights; the
-      1x1 reduction cuts it to 1.3M. The exported network (aux heads dropped) has 7,433,127 parameters:
-      29.7 MB in float32, 14.9 MB (14.2 MiB) in bfloat16, so it ships in bfloat16 (export_dtype "auto"),
-      and the file also fits the GPU host's 16 MiB limit per returned file. With the aux heads the
-      training network has 10,580,394 parameters (checkpoint with Adam's moments: about 127 MB; portable
-      bfloat16 snapshot: 14.2 + 6.0 MiB).
+    - Network input 192x256 (the zoomed crop; observed images stay 480x640). The zoom box is 1.4 times the
+      object's extent, so a hand-sized object at 0.5 - 1 m (100 - 250 px wide in the VGA image) keeps about
+      its own resolution in a 256-px-wide crop; the paper's 480x640 upsamples it 2 - 5 times, costs 6.25
+      times the pixels, and in a budget of minutes buys fewer updates. The issue's throughput target is
+      stated at 480x640; ``benchmarks/train_throughput.py`` measures both.
+    - width_mult 0.5 (FlowNetS widths 32 ... 512): a quarter of the paper encoder's FLOPs.
+    - reduce_channels 64: a 1x1 conv to 64 channels before the first FC layer. The exported network (aux
+      heads dropped) has 6,319,015 parameters: 25.3 MB in float32, 12.6 MB in bfloat16, so it ships in
+      bfloat16 (export_dtype "auto"). With the aux heads the training network has 9,466,282 parameters.
     - Batch 64 per GPU with lr 2e-4: the paper's 1e-4 at batch 16, scaled by sqrt(64 / 16) for Adam;
       500 warm-up steps because the network starts from scratch (no pretrained FlowNet).
-    - 9,000 steps: at the target of 2,000 sample-iterations/s a step (64 scenes x 4 iterations) takes
-      about 0.13 s, so 9,000 steps are about 19 minutes of GPU time. Measure samples/s in the first chunk
-      and pass --total-steps to match the budget before the first milestone (half the run) is reached.
+    - A 20-minute time budget (``time_budget_minutes``): the learning-rate milestones fall at 10 and 15
+      minutes of training time, however many steps that is; ``total_steps`` only caps the run.
     """
     return TrainConfig(
-        network=NetworkConfig(width_mult=0.5, input_size=(480, 640), reduce_channels=64),
+        network=NetworkConfig(width_mult=0.5, input_size=(192, 256), reduce_channels=64),
         synth=SynthConfig(),
         batch_size=64,
         train_iter=4,
-        total_steps=9000,
+        total_steps=1_000_000,
+        time_budget_minutes=20.0,
         lr=2e-4,
         warmup_steps=500,
         log_interval=50,

@@ -47,7 +47,7 @@ CPU bit for bit; on CUDA up to the nondeterminism of cuDNN). ``max_minutes`` (an
 checkpoint and stop cleanly after the current step, so a run can be spread over several commands of a few
 minutes each. Beside every checkpoint goes a portable **snapshot** (:data:`SNAPSHOT_NAME`,
 :data:`SNAPSHOT_AUX_NAME`: all weights in bfloat16, with the step and the config, about 20 MB for
-``h100_20min`` against the checkpoint's 127 MB), for moving a run where the checkpoint does not fit (a
+``h100_20min`` against the checkpoint's 115 MB), for moving a run where the checkpoint does not fit (a
 fresh machine reached through a 64 MiB transfer): resuming from it alone is a warm restart (the weights
 continue, the optimizer state restarts with a re-warmed learning rate), not an exact one. At the end the
 weights are exported with :func:`deepim_warp.network.save_model` (auxiliary heads dropped; bfloat16 when
@@ -82,6 +82,7 @@ from safetensors.torch import load_file, save_file
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
+from deepim_warp.checks import trusted
 from deepim_warp.flow import flow_target
 from deepim_warp.geometry import delta_to_pose
 from deepim_warp.losses import deepim_loss
@@ -280,6 +281,7 @@ def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
     T = batch.T_init.float()
 
     sums = {"loss": 0.0, "pose": 0.0, "flow": 0.0, "mask": 0.0}
+    per_iter = []
     for it in range(cfg.train_iter):
         with timer("render"), torch.no_grad():
             # refine()'s own visibility pass (windowed around the projected mesh): the same rendered
@@ -307,23 +309,23 @@ def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
             with _autocast(state):
                 out = state.net(x, aux=cfg.network.aux_heads)
             quat, trans = out["quat"].float(), out["trans"].float()
-            bad_out = ~(torch.isfinite(quat).all() & torch.isfinite(trans).all())
-            if state.ctx.any(bool(bad_out)):
-                raise NonFiniteLossError(step, it, {
-                    "quat_nonfinite": float((~torch.isfinite(quat)).sum()),
-                    "trans_nonfinite": float((~torch.isfinite(trans)).sum()),
-                })
-            T_pred = delta_to_pose(T, quat, trans, mode=cfg.delta_mode)
+            out_ok = torch.isfinite(quat).all() & torch.isfinite(trans).all()
+            # A non-finite output gives a quaternion of norm 0 or NaN: keep delta_to_pose away from it (its
+            # value checks are off in the step) and report it below, with the loss, in one host sync.
+            T_pred = delta_to_pose(T, torch.where(out_ok, quat, quat.new_tensor([1.0, 0, 0, 0])),
+                                   torch.where(out_ok, trans, 0.0), mode=cfg.delta_mode)
             aux = {}
             if cfg.network.aux_heads:
                 aux = dict(flow_pred=out["flow"].float(), flow_tgt=flow_tgt, flow_valid=flow_valid,
                            mask_logits=out["mask_logits"].float(), mask_tgt=mask_tgt)
             losses = deepim_loss(T_pred, T_gt, points, symmetries=syms, config=cfg.loss, **aux)
             values = torch.stack([losses["total"], losses["pose"], losses["flow"], losses["mask"]]).detach()
-            finite = bool(torch.isfinite(values).all())
+            finite = bool(torch.isfinite(values).all() & out_ok)  # the step's one host sync per iteration
             if state.ctx.any(not finite):
-                names = ("loss", "pose", "flow", "mask")
-                raise NonFiniteLossError(step, it, dict(zip(names, values.tolist(), strict=True)))
+                detail = dict(zip(("loss", "pose", "flow", "mask"), values.tolist(), strict=True))
+                detail["quat_nonfinite"] = float((~torch.isfinite(quat)).sum())
+                detail["trans_nonfinite"] = float((~torch.isfinite(trans)).sum())
+                raise NonFiniteLossError(step, it, detail)
 
         with timer("backward"):
             state.optimizer.zero_grad(set_to_none=True)
@@ -333,11 +335,13 @@ def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
         with timer("optim"):
             state.optimizer.step()
 
-        values = state.ctx.all_reduce_mean(values).tolist()
-        for k, v in zip(("loss", "pose", "flow", "mask"), values, strict=True):
-            sums[k] += v / cfg.train_iter
-        sums[f"pose_it{it}"] = values[1]
+        per_iter.append(state.ctx.all_reduce_mean(values))
         T = _next_pose(T, T_pred.detach())
+    values = torch.stack(per_iter).tolist()  # (train_iter, 4), read back once per step
+    for it, row in enumerate(values):
+        for k, v in zip(("loss", "pose", "flow", "mask"), row, strict=True):
+            sums[k] += v / cfg.train_iter
+        sums[f"pose_it{it}"] = row[1]
     return sums
 
 
@@ -425,8 +429,8 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
 
 
 def _write_snapshot(model: DeepIMNet, config: TrainConfig, step: int, train_seconds: float, out_dir: Path) -> None:
-    """The portable snapshot: all weights in bfloat16 in two files of about 14 and 6 MiB (h100_20min), small
-    enough to travel where the full checkpoint (weights, Adam moments: ~125 MB) cannot."""
+    """The portable snapshot: all weights in bfloat16 in two files of about 12 and 6 MiB (h100_20min), small
+    enough to travel where the full checkpoint (weights, Adam moments: ~115 MB) cannot."""
     net_cfg = dataclasses.replace(model.config, aux_heads=False)
     main = DeepIMNet(net_cfg)
     state = model.state_dict()
@@ -755,7 +759,8 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
                 # run unsynchronised, so samples/s is measured on the real, overlapped pipeline.
                 timer.active = (step + 1) % config.log_interval == 0
                 timer.steps += int(timer.active)
-                sums = _step(state, step + 1, timer)
+                with trusted():  # the step checks its own outputs; no value checks that sync per call
+                    sums = _step(state, step + 1, timer)
                 step += 1
                 steps_in_interval += 1
                 dt = time.perf_counter() - t_step

@@ -1,0 +1,102 @@
+"""Training throughput: samples/s, sample-iterations/s and the share of each phase of the step.
+
+Runs ``deepim-warp train``'s loop (:func:`deepim_warp.training.train.train`) for a few dozen steps per
+network input size on the asset bundle, in a temporary folder (nothing is exported), and reads its CSV log:
+the first logged interval (cuDNN autotuning, warp's kernel loads) is dropped, the rest give medians.
+The phase shares come from the one CUDA-synchronised step that closes each log interval. Prints a table and
+writes JSON. Example (the issue's target is stated at 480x640, batch 64, auxiliary heads on)::
+
+    python benchmarks/train_throughput.py --assets out/assets.npz --input-sizes 480x640 192x256 \\
+        --json out/train_throughput.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import os
+import statistics
+import tempfile
+
+import torch
+from deepim_warp.training.config import PRESETS, replace_path
+from deepim_warp.training.train import LOG_NAME, PHASES, train
+
+from deepim_warp.bench import machine
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW such as 480x640, got {text!r}") from None
+    return h, w
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="h100_20min", choices=sorted(PRESETS))
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--assets", default=None, help="asset bundle (deepim-warp assets pack); default: bundled")
+    ap.add_argument("--input-sizes", type=_size, nargs="+", default=[(480, 640)], help="network input HxW")
+    ap.add_argument("--batch-size", type=int, default=None, help="default: the preset's")
+    ap.add_argument("--steps", type=int, default=60, help="steps per input size (one step = train_iter updates)")
+    ap.add_argument("--log-interval", type=int, default=10)
+    ap.add_argument("--json", default=None, help="write the rows here")
+    args = ap.parse_args()
+    if args.steps < 2 * args.log_interval:
+        ap.error(f"--steps: expected at least 2 x --log-interval = {2 * args.log_interval}, got {args.steps}")
+
+    device = torch.device(args.device)
+    rows = []
+    for h, w in args.input_sizes:
+        cfg = PRESETS[args.preset]()
+        cfg = replace_path(cfg, "network.input_size", (h, w))
+        if args.batch_size is not None:
+            cfg = replace_path(cfg, "batch_size", args.batch_size)
+        with tempfile.TemporaryDirectory() as tmp:
+            cfg = dataclasses.replace(cfg, out_dir=tmp, log_interval=args.log_interval,
+                                      checkpoint_interval=10**9, time_budget_minutes=None,
+                                      total_steps=max(cfg.total_steps, args.steps))
+            train(cfg, device=device, max_steps=args.steps, assets_path=args.assets, progress=False,
+                  export=False)
+            with open(os.path.join(tmp, LOG_NAME), newline="") as f:
+                log = list(csv.DictReader(f))[1:]  # the first interval holds the warm-up
+        med = lambda key, log=log: statistics.median(float(r[key]) for r in log)
+        rows.append({
+            "input_size": [h, w],
+            "batch_size": cfg.batch_size,
+            "train_iter": cfg.train_iter,
+            "width_mult": cfg.network.width_mult,
+            "aux_heads": cfg.network.aux_heads,
+            "image_size": list(cfg.synth.image_size),
+            "intervals": len(log),
+            "samples_per_s": med("samples_per_s"),
+            "sample_iters_per_s": med("sample_iters_per_s"),
+            "step_ms": med("step_ms"),
+            "profiled_step_ms": med("profiled_step_ms"),
+            "shares": {p: med(f"share_{p}") for p in PHASES},
+        })
+
+    print(f"machine: {machine(device)}; preset {args.preset}; {args.steps} steps per row, medians of "
+          f"{args.log_interval}-step intervals after the first")
+    head = ["input", "batch", "iters", "width", "samples/s", "sample-iters/s", "step ms"] + [f"{p} %" for p in PHASES]
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---:|" * len(head))
+    for r in rows:
+        cells = [f"{r['input_size'][0]}x{r['input_size'][1]}", r["batch_size"], r["train_iter"], r["width_mult"],
+                 f"{r['samples_per_s']:.1f}", f"{r['sample_iters_per_s']:.1f}", f"{r['step_ms']:.1f}"]
+        cells += [f"{100 * r['shares'][p]:.1f}" for p in PHASES]
+        print("| " + " | ".join(str(c) for c in cells) + " |")
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump({"machine": machine(device), "preset": args.preset, "steps": args.steps, "rows": rows}, f,
+                      indent=1)
+        print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()

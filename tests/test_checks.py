@@ -1,0 +1,42 @@
+"""The input-check helpers, and trusted(): value checks off inside it, on again after it (also on error)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from deepim_warp.checks import ShapeError, check_finite, check_intrinsics, check_rotation, checking_values, trusted
+from deepim_warp.geometry import delta_to_pose
+
+
+def test_value_checks_raise_outside_trusted():
+    assert checking_values()
+    with pytest.raises(ValueError, match="x: expected finite values, got 1 non-finite"):
+        check_finite(torch.tensor([0.0, float("nan")]), "x")
+    with pytest.raises(ValueError, match="K: expected positive focal lengths"):
+        check_intrinsics(torch.tensor([[-1.0, 0, 0], [0, 1, 0], [0, 0, 1]]), "K")
+    with pytest.raises(ValueError, match="R: expected rotation matrices"):
+        check_rotation(2 * torch.eye(3), "R")
+
+
+def test_trusted_skips_value_checks_but_not_shapes_and_restores():
+    nan = torch.tensor([0.0, float("nan")])
+    with trusted():
+        assert not checking_values()
+        check_finite(nan, "x")
+        check_rotation(2 * torch.eye(3), "R")
+        check_intrinsics(torch.tensor([[-1.0, 0, 0], [0, 1, 0], [0, 0, 1]]), "K")
+        with pytest.raises(ShapeError, match="K"):
+            check_intrinsics(torch.eye(4), "K")  # shapes are still checked
+        # delta_to_pose on a pose with t_z < 0 is not rejected inside trusted() ...
+        T = torch.eye(4)
+        T[2, 3] = -1.0
+        delta_to_pose(T, torch.tensor([1.0, 0, 0, 0]), torch.zeros(3))
+    # ... and is again outside it.
+    with pytest.raises(ValueError, match="T_src"):
+        delta_to_pose(T, torch.tensor([1.0, 0, 0, 0]), torch.zeros(3))
+    with pytest.raises(RuntimeError), trusted():
+        raise RuntimeError("boom")
+    assert checking_values()
+    with pytest.raises(ValueError, match="x"):
+        check_finite(nan, "x")
