@@ -211,11 +211,14 @@ def run_demo(
 
     Raises:
         MissingWeightsError: the weights file does not exist (nothing is computed).
+        ValueError: ``out`` does not end in ``.png`` (nothing is computed).
     """
     from PIL import Image
 
     from deepim_warp.training.assets import load_assets
 
+    if Path(out).suffix.lower() != ".png":
+        raise ValueError(f"out: expected a path ending in .png for the overlay picture, got {str(out)!r}")
     path = Path(weights) if weights is not None else default_weights_path()
     if not path.is_file():
         raise MissingWeightsError(

@@ -370,23 +370,28 @@ def _check_diameter(diameter: float) -> float:
     return float(diameter)
 
 
-def auc(distances: torch.Tensor, max_threshold: float = 0.1) -> torch.Tensor:
+def auc(distances: torch.Tensor, max_threshold: float = 0.1, method: str = "vocap") -> torch.Tensor:
     """Area under the accuracy-threshold curve (YCB-Video protocol of PoseCNN), in percent.
 
     The accuracy at threshold ``s`` is the fraction of samples with distance ``<= s``; the curve is
     integrated over ``s`` from 0 to ``max_threshold`` (0.1 m) and divided by ``max_threshold``, so a result
-    of 100 means every distance is 0 and 0 that none is within the range. The integration is PoseCNN's
+    of 100 means every distance is 0 and 0 that none is within the range.
+
+    ``method="exact"`` integrates that step function exactly. ``method="vocap"`` (the default) is PoseCNN's
     ``VOCap`` exactly (YCB_Video_toolbox ``evaluate_poses_keyframe.m``): distances above ``max_threshold``
     are dropped, the remaining ``d_1 <= ... <= d_m`` are sorted, the accuracy ``k / n`` is attached to
     ``d_k`` (``n`` counts all samples) and the step function is summed as
     ``sum_k (d_k - d_(k-1)) k/n + (max_threshold - d_m) m/n`` with ``d_0 = 0``. Note that ``VOCap`` credits
     the interval ``(d_(k-1), d_k]`` with the accuracy reached at its right end, so it exceeds the exact area
     under the step curve by ``sum_k (d_k - d_(k-1)) / n <= max_threshold / n``, at most ``100 / n`` percent
-    (two samples at 3 cm give 85, not 70). It is kept as is so that numbers compare with the published ones.
+    (two samples at 3 cm give 85, not 70; one sample at 6 cm gives 100, not 40). It is the default so that
+    numbers compare with the published ones, where ``n`` is in the thousands and the two agree; on small
+    sets use ``"exact"`` (as :class:`Evaluator` does by default).
 
     Args:
         distances: ``(B,)`` float ADD / ADD-S distances in metres (``+inf`` allowed: a failure).
         max_threshold: upper end of the threshold range, metres (0.1 m in the protocol).
+        method: ``"vocap"`` or ``"exact"``.
 
     Returns:
         A 0-dim tensor (dtype and device of ``distances``) with the AUC in percent, ``[0, 100]``; ``nan``
@@ -399,6 +404,8 @@ def auc(distances: torch.Tensor, max_threshold: float = 0.1) -> torch.Tensor:
     if isinstance(max_threshold, bool) or not isinstance(max_threshold, (int, float)) \
             or not math.isfinite(max_threshold) or max_threshold <= 0:
         raise ValueError(f"max_threshold: expected a positive finite number of metres, got {max_threshold!r}")
+    if method not in ("vocap", "exact"):
+        raise ValueError(f"method: expected 'vocap' or 'exact', got {method!r}")
     n = distances.shape[0]
     if n == 0:
         return torch.tensor(math.nan, dtype=distances.dtype, device=distances.device)
@@ -410,6 +417,8 @@ def auc(distances: torch.Tensor, max_threshold: float = 0.1) -> torch.Tensor:
     acc = torch.arange(1, m + 1, dtype=distances.dtype, device=distances.device) / n
     prev = torch.cat([d.new_zeros(1), d[:-1]])
     area = ((d - prev) * acc).sum() + (max_threshold - d[-1]) * acc[-1]
+    if method == "exact":  # the interval (d_(k-1), d_k] has accuracy (k - 1) / n, not k / n
+        area = area - d[-1] / n
     return 100.0 * area / max_threshold
 
 
@@ -512,11 +521,17 @@ class Evaluator:
     Args:
         auc_max_threshold: upper end of the AUC thresholds in metres (0.1 in the YCB-Video protocol).
         max_elements: memory bound of the chunked ADD-S and symmetry computations.
+        auc_method: ``"exact"`` (default) or ``"vocap"`` (PoseCNN's integration, which reads up to 100 / n
+            percent high: on an object with one sample any error under 10 cm scores 100); see :func:`auc`.
     """
 
-    def __init__(self, auc_max_threshold: float = 0.1, max_elements: int = _DEFAULT_MAX_ELEMENTS):
+    def __init__(self, auc_max_threshold: float = 0.1, max_elements: int = _DEFAULT_MAX_ELEMENTS,
+                 auc_method: str = "exact"):
         if not isinstance(auc_max_threshold, (int, float)) or not auc_max_threshold > 0:
             raise ValueError(f"auc_max_threshold: expected a positive number of metres, got {auc_max_threshold!r}")
+        if auc_method not in ("vocap", "exact"):
+            raise ValueError(f"auc_method: expected 'vocap' or 'exact', got {auc_method!r}")
+        self.auc_method = auc_method
         self.auc_max_threshold = float(auc_max_threshold)
         self.max_elements = int(max_elements)
         self._objects: dict[object, _Object] = {}
@@ -603,7 +618,7 @@ class Evaluator:
             out[f"proj2d_{p:g}px"] = v
         out["add(-s)_2cm"] = _percent(e["add(-s)"] < 0.02)
         for key in ("add", "add-s", "add(-s)"):
-            out[f"auc_{key}"] = float(auc(e[key], self.auc_max_threshold))
+            out[f"auc_{key}"] = float(auc(e[key], self.auc_max_threshold, self.auc_method))
         out["mean_rot_deg"] = float(e["rot_deg"].mean())
         out["mean_trans_cm"] = float(e["trans_cm"].mean())
         out["mean_proj2d_px"] = float(e["proj2d_px"].mean())

@@ -47,3 +47,9 @@ def test_missing_weights_fail_clearly(tmp_path, bundle, monkeypatch, capsys):
     assert not png.exists()
     with pytest.raises(MissingWeightsError, match="weights"):
         run_demo(missing, tmp_path / "x.png", assets_path=bundle)
+
+
+def test_demo_out_must_be_a_png(tmp_path, bundle, weights):
+    with pytest.raises(ValueError, match="out: expected a path ending in .png"):
+        run_demo(weights, tmp_path / "demo_dir", assets_path=bundle)
+    assert not (tmp_path / "demo_dir").exists()

@@ -171,6 +171,21 @@ def test_auc_extremes_and_hand_values():
     assert auc(torch.full((5,), 0.025, dtype=torch.float64)).item() == pytest.approx(80.0, abs=1e-12)
 
 
+def test_exact_auc_is_the_area_under_the_step_curve(gen):
+    # one sample at 6 cm: accuracy 0 up to 6 cm, 1 after: 40 % (VOCap says 100)
+    one = torch.tensor([0.06], dtype=torch.float64)
+    assert auc(one, method="exact").item() == pytest.approx(40.0) and auc(one).item() == pytest.approx(100.0)
+    hand = torch.tensor([0.02, 0.04, 0.2, 0.06], dtype=torch.float64)  # (0.02/4 + 0.02*2/4 + 0.04*3/4) / 0.1
+    assert auc(hand, method="exact").item() == pytest.approx(45.0, abs=1e-12)
+    # against a numerical integral of the accuracy curve on a fine grid
+    d = torch.rand(37, generator=gen, dtype=torch.float64) * 0.15
+    s = torch.linspace(0, 0.1, 200_001, dtype=torch.float64)
+    curve = (d[None] <= s[:, None]).double().mean(dim=1)
+    assert auc(d, method="exact").item() == pytest.approx(100 * torch.trapezoid(curve, s).item() / 0.1, abs=1e-3)
+    with pytest.raises(ValueError, match="method"):
+        auc(d, method="trapz")
+
+
 def vocap_reference(distances: np.ndarray, max_distance: float = 0.1) -> float:
     """Line-by-line transcription of the YCB_Video_toolbox evaluation (evaluate_poses_keyframe.m + VOCap)."""
     D = distances.copy()
@@ -224,14 +239,15 @@ def test_evaluator_summary_and_tables(tmp_path):
     square1 = s["objects"][2]["iterations"][1]
     assert plate0["n"] == 2 and plate0["add(-s)_0.1d"] == 0.0 and plate0["deg_cm_5"] == 100.0
     assert plate0["proj2d_5px"] == 0.0 and plate0["proj2d_10px"] == 0.0
-    assert plate0["auc_add"] == pytest.approx(85.0, abs=1e-6)  # (0.03 / 2 + 0.1 - 0.03) / 0.1
+    assert plate0["auc_add"] == pytest.approx(70.0, abs=1e-6)  # exact: accuracy 1 from 3 cm to 10 cm
     assert plate1["add(-s)_0.1d"] == 50.0 and plate1["proj2d_5px"] == 50.0 and plate1["deg_cm_2"] == 50.0
-    assert plate1["auc_add"] == pytest.approx(100 * (0.001 * 0.5 + 0.029 * 1.0 + 0.07 * 1.0) / 0.1, abs=1e-6)
+    assert plate1["auc_add"] == pytest.approx(100 * (0.029 * 0.5 + 0.07 * 1.0) / 0.1, abs=1e-6)
     assert s["objects"][2]["symmetric"] is True
     assert square1["add(-s)_0.1d"] == 100.0 and square1["deg_cm_2"] == 100.0 and square1["proj2d_2px"] == 100.0
     assert square1["auc_add(-s)"] == pytest.approx(100.0) and square1["auc_add-s"] == pytest.approx(100.0)
     # plain ADD does not forgive the quarter turn (ADD = sqrt(2) * mean |x| = 5.4 cm)
-    assert square1["auc_add"] == pytest.approx(auc(add(turned, T_gt, pts)).item()) and square1["auc_add"] < 80.0
+    assert square1["auc_add"] == pytest.approx(auc(add(turned, T_gt, pts), method="exact").item())
+    assert square1["auc_add"] < 80.0
     assert s["mean"][1]["add(-s)_0.1d"] == 75.0 and s["mean"][1]["n"] == 4
     assert s["mean"][0]["add(-s)_0.1d"] == 50.0
 
