@@ -39,7 +39,7 @@ from deepim_warp.training.train import (
 from deepim_warp.cli import main
 from deepim_warp.network import DeepIMNet, load_model
 
-LOSS_KEYS = ("loss", "pose", "flow", "mask", "pose_it0", "pose_it1")
+LOSS_KEYS = ("loss", "pose", "flow", "mask", "pose_init", "pose_it0", "pose_it1")
 
 
 def _cfg(tmp_path, name: str, **kw) -> TrainConfig:

@@ -33,7 +33,8 @@ update, as in an unrolled graph. An update whose loss or network output is not f
 written, so the last checkpoint stays the last good state.
 
 Logging (rank 0 only): ``log.csv`` gets a row every ``log_interval`` steps with every loss term (averaged
-over the interval, the iterations and the ranks), the pose loss of each iteration (``pose_it0`` ...), the
+over the interval, the iterations and the ranks), the pose loss of the initial poses (``pose_init``, no
+update applied: what the network has to beat) and after each iteration (``pose_it0`` ...), the
 learning rate, samples/s (scenes, all ranks) and sample-iterations/s over the interval, and the share of the
 step spent in each phase of :data:`PHASES` (synthesis, rendering, zoom and targets, forward with the loss,
 backward, optimizer). The share comes from the step that closes the interval, which is timed with a CUDA
@@ -85,7 +86,7 @@ from tqdm import tqdm
 from deepim_warp.checks import trusted
 from deepim_warp.flow import flow_target
 from deepim_warp.geometry import delta_to_pose
-from deepim_warp.losses import deepim_loss
+from deepim_warp.losses import deepim_loss, point_matching_loss
 from deepim_warp.mesh import MeshSet
 from deepim_warp.network import DeepIMNet, count_parameters, load_model, save_model
 from deepim_warp.refine import rendered_masks
@@ -281,6 +282,8 @@ def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
     T = batch.T_init.float()
 
     sums = {"loss": 0.0, "pose": 0.0, "flow": 0.0, "mask": 0.0}
+    with torch.no_grad():
+        pose_init = state.ctx.all_reduce_mean(point_matching_loss(T, T_gt, points, syms).reshape(1))
     per_iter = []
     for it in range(cfg.train_iter):
         with timer("render"), torch.no_grad():
@@ -338,6 +341,7 @@ def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
         per_iter.append(state.ctx.all_reduce_mean(values))
         T = _next_pose(T, T_pred.detach())
     values = torch.stack(per_iter).tolist()  # (train_iter, 4), read back once per step
+    sums["pose_init"] = float(pose_init)  # (already computed: no further wait)
     for it, row in enumerate(values):
         for k, v in zip(("loss", "pose", "flow", "mask"), row, strict=True):
             sums[k] += v / cfg.train_iter
@@ -525,7 +529,7 @@ def export_weights(model: DeepIMNet, config: TrainConfig, path: str | os.PathLik
 def _log_columns(cfg: TrainConfig) -> list[str]:
     return (
         ["step", "lr", "loss", "pose", "flow", "mask"]
-        + [f"pose_it{i}" for i in range(cfg.train_iter)]
+        + ["pose_init"] + [f"pose_it{i}" for i in range(cfg.train_iter)]
         + ["samples_per_s", "sample_iters_per_s", "step_ms", "profiled_step_ms"]
         + [f"share_{p}" for p in PHASES]
         + ["train_seconds"]
@@ -789,15 +793,16 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
                     if ctx.is_main:
                         _append_log(log_path, columns, row)
                         result.rows.append(row)
+                        pose = f"{row['pose_init']:.4f} -> {row[f'pose_it{config.train_iter - 1}']:.4f}"
                         if bar is not None:
-                            bar.set_postfix(loss=f"{row['loss']:.4f}", pose=f"{row['pose']:.4f}",
+                            bar.set_postfix(loss=f"{row['loss']:.4f}", pose=pose,
                                             samples_s=f"{row['samples_per_s']:.0f}",
                                             render=f"{row['share_render'] or 0:.0%}")
                         else:  # no bar (a log file, a remote command): one line per log row
                             shares = " ".join(f"{p} {row[f'share_{p}']:.0%}" for p in PHASES
                                               if row[f"share_{p}"] is not None)
-                            print(f"step {step}/{config.total_steps} loss {row['loss']:.4f} pose "
-                                  f"{row['pose']:.4f} flow {row['flow']:.3f} mask {row['mask']:.3f} lr {lr:.2g} | "
+                            print(f"step {step}/{config.total_steps} loss {row['loss']:.4f} pose {pose} "
+                                  f"flow {row['flow']:.3f} mask {row['mask']:.3f} lr {lr:.2g} | "
                                   f"{row['samples_per_s']:.0f} samples/s, {row['sample_iters_per_s']:.0f} "
                                   f"sample-iters/s | {shares} | {train_seconds / 60:.1f} min", flush=True)
                     interval.clear()
