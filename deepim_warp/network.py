@@ -175,8 +175,14 @@ class NetworkConfig:
     aux_heads: bool = True
     """Build the auxiliary flow and observed-mask heads (used in training; ``forward(..., aux=True)``)."""
 
+    center_input: bool = True
+    """Subtract 0.5 from the RGB and mask channels inside ``forward`` (depth channels are already centred on
+    the object), so the first layer sees zero-centred inputs, as FlowNet subtracts the image mean. In two
+    otherwise identical 12-minute CPU runs (benchmarks/RESULTS.md) it reached the same pose loss about 200
+    steps earlier and ended 4% lower."""
+
     def __post_init__(self) -> None:
-        for name in ("use_depth", "aux_heads"):
+        for name in ("use_depth", "aux_heads", "center_input"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}: expected a bool, got {getattr(self, name)!r}")
         wm = self.width_mult
@@ -270,6 +276,10 @@ class DeepIMNet(nn.Module):
         if not isinstance(config, NetworkConfig):
             raise TypeError(f"config: expected a NetworkConfig, got {type(config).__name__}")
         self.config = config
+        offset = torch.zeros(1, config.in_channels, 1, 1)
+        if config.center_input:
+            offset[:, :8] = 0.5  # RGB x2 and the two masks; the depth channels stay as they are
+        self.register_buffer("input_offset", offset, persistent=False)
 
         self.encoder = nn.ModuleDict()
         c_in = config.in_channels
@@ -373,7 +383,7 @@ class DeepIMNet(nn.Module):
             raise ValueError("aux: this network was built with aux_heads=False, so aux=True is not available")
 
         feats: dict[str, torch.Tensor] = {}
-        f = x
+        f = x - self.input_offset.to(x.dtype) if self.config.center_input else x
         for name, *_ in _ENCODER:
             f = F.leaky_relu(self.encoder[name](f), _LEAK)
             feats[name] = f

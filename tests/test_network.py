@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -344,3 +345,25 @@ def test_overfits_fixed_pose_deltas(gen):
             dim=1,
         )
     assert torch.equal(cross.argmin(dim=1), torch.arange(4)), cross
+
+
+@pytest.mark.parametrize("use_depth", [False, True])
+def test_center_input_subtracts_half_from_rgb_and_masks_only(gen, use_depth):
+    cfg = NetworkConfig(width_mult=TINY, input_size=(64, 64), use_depth=use_depth)
+    torch.manual_seed(0)
+    centred = DeepIMNet(cfg).eval()
+    _randomise_heads(centred, gen)
+    with torch.no_grad():  # give the mask and depth channels of conv1 weight, so a wrong offset shows
+        centred.encoder["conv1"].weight[:, 6:].normal_(0, 0.1, generator=gen)
+    plain = DeepIMNet(dataclasses.replace(cfg, center_input=False)).eval()
+    plain.load_state_dict(centred.state_dict())  # the offset is no parameter: the same weights load
+    assert "input_offset" not in centred.state_dict()
+    x = torch.rand(2, cfg.in_channels, 64, 64, generator=gen)
+    shifted = x.clone()
+    shifted[:, :8] -= 0.5
+    with torch.no_grad():
+        a, b = centred(x, aux=True), plain(shifted, aux=True)
+        c = plain(x, aux=True)
+    for k in ("quat", "trans", "flow", "mask_logits"):
+        assert torch.allclose(a[k], b[k], atol=1e-5), k
+    assert not torch.allclose(a["trans"], c["trans"], atol=1e-5)
