@@ -81,6 +81,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="bf16 autocast for the network: auto = on for CUDA, off for CPU")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="write the results to this JSON file")
+    p.add_argument("--count-ops", action="store_true",
+                   help="count the torch operators one call at the smallest batch dispatches (torch.profiler), "
+                        "views and metadata excluded: each is a kernel launch on CUDA, so this device-independent "
+                        "count bounds the per-call launch overhead")
     p.add_argument("--cprofile", default=None,
                    help="also write a Python profile (cProfile, by cumulative and by own time) of one call at "
                         "the smallest batch to this text file: where host-side overhead goes")
@@ -102,6 +106,35 @@ def _scene(batch: int, image_size: tuple[int, int], gen: torch.Generator):
     T[:, 0, 3], T[:, 1, 3], T[:, 2, 3] = u / f * z, v / f * z, z
     image = torch.rand(3, H, W, generator=gen)
     return image, K, T.float()
+
+
+# Operators that only make views or read metadata (no kernel on CUDA); nested dispatches are counted once
+# through their innermost compute operator where torch.profiler reports both.
+_NO_KERNEL = {
+    "aten::as_strided", "aten::view", "aten::select", "aten::unsqueeze", "aten::reshape", "aten::slice",
+    "aten::expand", "aten::resolve_conj", "aten::resolve_neg", "aten::empty", "aten::empty_strided",
+    "aten::resize_", "aten::alias", "aten::t", "aten::transpose", "aten::permute", "aten::squeeze",
+    "aten::detach", "aten::detach_", "aten::lift_fresh", "aten::_reshape_alias", "aten::unbind", "aten::split",
+    "aten::chunk", "aten::contiguous", "aten::to", "aten::_unsafe_view", "aten::flatten", "aten::expand_as",
+    "aten::item", "aten::is_nonzero", "aten::result_type", "aten::empty_like", "aten::narrow", "aten::movedim",
+    "aten::unflatten", "aten::view_as", "aten::reshape_as", "aten::type_as", "aten::conv2d", "aten::convolution",
+    "aten::_convolution", "aten::_nnpack_available", "aten::linear", "aten::matmul", "aten::__and__",
+    "aten::index_put_", "aten::_to_copy", "aten::clone", "aten::zeros", "aten::full", "aten::new_zeros",
+}
+_HOST_SYNC = {"aten::_local_scalar_dense", "aten::nonzero"}
+
+
+def _count_ops(call) -> dict:
+    """Operators dispatched by one call: compute operators (kernel launches on CUDA) and host reads."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        call()
+    counts = {e.key: e.count for e in prof.key_averages() if e.key.startswith("aten::")}
+    compute = {k: v for k, v in counts.items() if k not in _NO_KERNEL}
+    top = sorted(compute.items(), key=lambda kv: -kv[1])[:12]
+    return {"compute_ops": sum(compute.values()), "host_syncs": sum(counts.get(k, 0) for k in _HOST_SYNC),
+            "all_aten_ops": sum(counts.values()), "top": top}
 
 
 def _write_cprofile(call, device: torch.device, path: str) -> None:
@@ -191,6 +224,7 @@ def main(argv: list[str] | None = None) -> dict:
             phase_runs.append(phases)
         if args.cprofile and B == min(args.batch):
             _write_cprofile(call, device, args.cprofile)
+        ops = _count_ops(call) if args.count_ops and B == min(args.batch) else None
         phase_ms = {k: statistics.median(p.get(k, 0.0) for p in phase_runs) * 1e3 for k in PHASES}
         prof_ms = statistics.median(prof_times) * 1e3
         phase_ms["other"] = max(0.0, prof_ms - sum(phase_ms.values()))
@@ -205,7 +239,12 @@ def main(argv: list[str] | None = None) -> dict:
             "objects_per_s": B / (median_ms / 1e3),
             "object_iters_per_s": B * args.iters / (median_ms / 1e3),
             "first_call_s": first_s,
+            **({"ops": ops} if ops else {}),
         })
+        if ops:
+            print(f"batch {B}: {ops['compute_ops']} compute operators per call ({ops['compute_ops'] / args.iters:.0f} "
+                  f"per iteration), {ops['host_syncs']} host reads (item / nonzero), {ops['all_aten_ops']} aten "
+                  f"calls in all; most frequent: {', '.join(f'{k[6:]} {v}' for k, v in ops['top'][:8])}")
 
     cols = ["batch", "ms/call", "min ms", *[f"{k} ms" for k in (*PHASES, "other")], "obj/s", "obj*it/s"]
     print()
