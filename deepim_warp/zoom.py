@@ -372,8 +372,10 @@ def _check_boxes(boxes: torch.Tensor) -> int:
     B = check_shape(boxes, ("B", 4), "boxes")["B"]
     check_float(boxes, "boxes")
     check_finite(boxes, "boxes")
+    if not checking_values():
+        return B
     bad = (boxes[:, 2] <= boxes[:, 0]) | (boxes[:, 3] <= boxes[:, 1])
-    if checking_values() and bool(bad.any()):
+    if bool(bad.any()):
         first = int(bad.nonzero()[0])
         raise ValueError(
             f"boxes: expected x1 > x0 and y1 > y0, got {boxes[first].tolist()} for sample {first}"
