@@ -276,10 +276,6 @@ class DeepIMNet(nn.Module):
         if not isinstance(config, NetworkConfig):
             raise TypeError(f"config: expected a NetworkConfig, got {type(config).__name__}")
         self.config = config
-        offset = torch.zeros(1, config.in_channels, 1, 1)
-        if config.center_input:
-            offset[:, :8] = 0.5  # RGB x2 and the two masks; the depth channels stay as they are
-        self.register_buffer("input_offset", offset, persistent=False)
 
         self.encoder = nn.ModuleDict()
         c_in = config.in_channels
@@ -383,7 +379,9 @@ class DeepIMNet(nn.Module):
             raise ValueError("aux: this network was built with aux_heads=False, so aux=True is not available")
 
         feats: dict[str, torch.Tensor] = {}
-        f = x - self.input_offset.to(x.dtype) if self.config.center_input else x
+        f = x
+        if cfg.center_input:  # RGB x2 and the two masks; the depth channels stay as they are
+            f = x - 0.5 if not cfg.use_depth else torch.cat([x[:, :8] - 0.5, x[:, 8:]], dim=1)
         for name, *_ in _ENCODER:
             f = F.leaky_relu(self.encoder[name](f), _LEAK)
             feats[name] = f

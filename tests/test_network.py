@@ -356,8 +356,7 @@ def test_center_input_subtracts_half_from_rgb_and_masks_only(gen, use_depth):
     with torch.no_grad():  # give the mask and depth channels of conv1 weight, so a wrong offset shows
         centred.encoder["conv1"].weight[:, 6:].normal_(0, 0.1, generator=gen)
     plain = DeepIMNet(dataclasses.replace(cfg, center_input=False)).eval()
-    plain.load_state_dict(centred.state_dict())  # the offset is no parameter: the same weights load
-    assert "input_offset" not in centred.state_dict()
+    plain.load_state_dict(centred.state_dict())  # the offset is no parameter or buffer: the same weights load
     x = torch.rand(2, cfg.in_channels, 64, 64, generator=gen)
     shifted = x.clone()
     shifted[:, :8] -= 0.5
