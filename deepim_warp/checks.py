@@ -13,6 +13,7 @@ own, already checked, outputs back into it (``refine``'s iterations, the trainin
 from __future__ import annotations
 
 import contextvars
+import math
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 
@@ -23,6 +24,7 @@ __all__ = [
     "check_finite",
     "check_float",
     "check_intrinsics",
+    "check_number",
     "check_rotation",
     "check_same_device",
     "check_shape",
@@ -54,6 +56,14 @@ def trusted() -> Iterator[None]:
 def checking_values() -> bool:
     """False inside :func:`trusted`: value checks that read tensors back to the host are skipped."""
     return not _TRUSTED.get()
+
+
+def check_number(v: object, name: str, lower: float = 0.0, strict: bool = True) -> None:
+    """Raise ``ValueError`` unless ``v`` is a finite real number (a bool is not) ``> lower`` (``>= lower``
+    with ``strict=False``): for scalar settings such as weights, scales and learning rates."""
+    if (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+            or not (v > lower if strict else v >= lower)):
+        raise ValueError(f"{name}: expected a finite number {'>' if strict else '>='} {lower:g}, got {v!r}")
 
 
 def check_shape(x: torch.Tensor, spec: Sequence[str | int], name: str) -> dict[str, int]:

@@ -25,14 +25,13 @@ Rotationally symmetric objects: the pose losses take, per sample, the closest of
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Literal
 
 import torch
 import torch.nn.functional as F
 
-from deepim_warp.checks import ShapeError, check_float, check_shape
+from deepim_warp.checks import ShapeError, check_float, check_number, check_shape
 
 __all__ = [
     "LossConfig",
@@ -69,13 +68,9 @@ class LossConfig:
 
     def __post_init__(self) -> None:
         for name in ("alpha", "beta", "gamma"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
+            check_number(getattr(self, name), name, strict=False)
         for name in ("pose_scale", "flow_scale"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
+            check_number(getattr(self, name), name)
         if self.pose_loss not in ("point_matching", "dist"):
             raise ValueError(f"pose_loss: expected 'point_matching' or 'dist', got {self.pose_loss!r}")
 

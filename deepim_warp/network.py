@@ -95,7 +95,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from deepim_warp.checks import ShapeError, check_float, check_shape, checking_values
+from deepim_warp.checks import ShapeError, check_float, check_number, check_shape, checking_values
 
 __all__ = [
     "INPUT_CHANNELS",
@@ -185,9 +185,7 @@ class NetworkConfig:
         for name in ("use_depth", "aux_heads", "center_input"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}: expected a bool, got {getattr(self, name)!r}")
-        wm = self.width_mult
-        if isinstance(wm, bool) or not isinstance(wm, (int, float)) or not math.isfinite(wm) or wm <= 0:
-            raise ValueError(f"width_mult: expected a finite number > 0, got {wm!r}")
+        check_number(self.width_mult, "width_mult")
         size = self.input_size
         if (
             not isinstance(size, (tuple, list))

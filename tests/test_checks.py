@@ -5,7 +5,15 @@ from __future__ import annotations
 import pytest
 import torch
 
-from deepim_warp.checks import ShapeError, check_finite, check_intrinsics, check_rotation, checking_values, trusted
+from deepim_warp.checks import (
+    ShapeError,
+    check_finite,
+    check_intrinsics,
+    check_number,
+    check_rotation,
+    checking_values,
+    trusted,
+)
 from deepim_warp.geometry import delta_to_pose
 
 
@@ -40,3 +48,13 @@ def test_trusted_skips_value_checks_but_not_shapes_and_restores():
     assert checking_values()
     with pytest.raises(ValueError, match="x"):
         check_finite(nan, "x")
+
+
+def test_check_number():
+    check_number(0.5, "lr")
+    check_number(0, "beta", strict=False)
+    for bad in (0, -1.0, float("nan"), float("inf"), True, "1", None):
+        with pytest.raises(ValueError, match=r"lr: expected a finite number > 0, got"):
+            check_number(bad, "lr")
+    with pytest.raises(ValueError, match=r"beta: expected a finite number >= 0, got -0.1"):
+        check_number(-0.1, "beta", strict=False)

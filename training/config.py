@@ -30,6 +30,7 @@ from typing import Any, Literal
 
 from deepim_warp.training.synth import SynthConfig
 
+from deepim_warp.checks import check_number
 from deepim_warp.geometry import DeltaMode
 from deepim_warp.losses import LossConfig
 from deepim_warp.network import NetworkConfig
@@ -146,9 +147,7 @@ class TrainConfig:
         _check_int(self.warmup_steps, "warmup_steps", 0)
         _check_int(self.seed, "seed", 0)
         for name in ("lr", "lr_gamma", "zoom_lambda", "max_export_mb"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
+            check_number(getattr(self, name), name)
         ms = self.lr_milestones
         if (
             not isinstance(ms, (tuple, list))
