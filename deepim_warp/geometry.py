@@ -58,6 +58,7 @@ __all__ = [
     "quaternion_to_rotation_matrix",
     "rotation_matrix_to_euler",
     "rotation_matrix_to_quaternion",
+    "sanitize_delta",
     "transform_points",
 ]
 
@@ -499,6 +500,23 @@ def pose_to_delta(
     else:
         trans = t_t - t_s
     return _rotation_matrix_to_quaternion(R_d), trans
+
+
+def sanitize_delta(quat: torch.Tensor, trans: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Replace network updates that :func:`delta_to_pose` cannot apply by "no change", without a host sync.
+
+    Args:
+        quat: ``(B, 4)`` rotation updates; trans: ``(B, 3)`` translation updates.
+
+    Returns:
+        ``(quat, trans, ok)``: the updates with every sample whose quaternion or translation is not finite, or
+        whose quaternion has norm <= 1e-12, set to the identity quaternion and zero translation, and the
+        ``(B,)`` bool mask of the samples that were fine.
+    """
+    ok = torch.isfinite(quat).all(-1) & torch.isfinite(trans).all(-1) & (quat.norm(dim=-1) > 1e-12)
+    quat = torch.where(ok[:, None], quat, quat.new_tensor([1.0, 0.0, 0.0, 0.0]))
+    trans = torch.where(ok[:, None], trans, 0.0)
+    return quat, trans, ok
 
 
 def delta_to_pose(

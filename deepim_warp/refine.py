@@ -56,7 +56,7 @@ import numpy as np
 import torch
 
 from deepim_warp.checks import ShapeError, check_finite, check_intrinsics, check_shape, trusted
-from deepim_warp.geometry import DeltaMode, check_pose, delta_to_pose
+from deepim_warp.geometry import DeltaMode, check_pose, delta_to_pose, sanitize_delta
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.network import DeepIMNet, load_model
 from deepim_warp.render import Light, project_vertices, rasterize, render
@@ -342,10 +342,7 @@ def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: tor
                 with _phase(ctx, "update"):
                     T_prev = T[keep]
                     # A non-finite or zero prediction (a broken model) flags its object instead of raising.
-                    sane = (torch.isfinite(quat).all(-1) & torch.isfinite(trans).all(-1)
-                            & (quat.norm(dim=-1) > 1e-12))
-                    quat = torch.where(sane[:, None], quat, quat.new_tensor([1.0, 0.0, 0.0, 0.0]))
-                    trans = torch.where(sane[:, None], trans, 0.0)
+                    quat, trans, sane = sanitize_delta(quat, trans)
                     T_new = delta_to_pose(T_prev, quat.to(T.dtype), trans.to(T.dtype), mode=ctx.mode)
                     ok = sane & torch.isfinite(T_new).flatten(1).all(dim=1) & (T_new[:, 2, 3] > 0)
                     T_new = torch.where(ok[:, None, None], T_new, T_prev)

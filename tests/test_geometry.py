@@ -332,3 +332,14 @@ def test_bad_inputs_name_the_argument(gen):
         project_points(torch.ones(1, 3, dtype=torch.float64), -K_TEST)
     with pytest.raises(ShapeError, match="^angles:"):
         euler_to_rotation_matrix(torch.zeros(2))
+
+
+def test_sanitize_delta_replaces_unusable_updates_by_no_change():
+    from deepim_warp.geometry import sanitize_delta
+
+    quat = torch.tensor([[0.9, 0.1, 0.0, 0.0], [float("nan"), 0, 0, 1], [0.0, 0.0, 0.0, 0.0], [1.0, 0, 0, 0]])
+    trans = torch.tensor([[0.1, 0.0, 0.0], [0.0, 0.0, 0.0], [0.2, 0.0, 0.0], [0.0, float("inf"), 0.0]])
+    q, t, ok = sanitize_delta(quat, trans)
+    assert ok.tolist() == [True, False, False, False]
+    assert torch.equal(q[0], quat[0]) and torch.equal(t[0], trans[0])
+    assert torch.equal(q[1:], torch.tensor([[1.0, 0, 0, 0]]).expand(3, 4)) and torch.equal(t[1:], torch.zeros(3, 3))

@@ -85,7 +85,7 @@ from tqdm import tqdm
 
 from deepim_warp.checks import trusted
 from deepim_warp.flow import flow_target
-from deepim_warp.geometry import delta_to_pose
+from deepim_warp.geometry import delta_to_pose, sanitize_delta
 from deepim_warp.losses import deepim_loss, point_matching_loss
 from deepim_warp.mesh import MeshSet
 from deepim_warp.network import DeepIMNet, count_parameters, load_model, save_model
@@ -312,11 +312,11 @@ def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
             with _autocast(state):
                 out = state.net(x, aux=cfg.network.aux_heads)
             quat, trans = out["quat"].float(), out["trans"].float()
-            out_ok = torch.isfinite(quat).all() & torch.isfinite(trans).all()
-            # A non-finite output gives a quaternion of norm 0 or NaN: keep delta_to_pose away from it (its
-            # value checks are off in the step) and report it below, with the loss, in one host sync.
-            T_pred = delta_to_pose(T, torch.where(out_ok, quat, quat.new_tensor([1.0, 0, 0, 0])),
-                                   torch.where(out_ok, trans, 0.0), mode=cfg.delta_mode)
+            # A non-finite or zero output: keep delta_to_pose away from it (its value checks are off in the
+            # step) and report it below, with the loss, in one host sync.
+            quat_ok, trans_ok, sane = sanitize_delta(quat, trans)
+            out_ok = sane.all()
+            T_pred = delta_to_pose(T, quat_ok, trans_ok, mode=cfg.delta_mode)
             aux = {}
             if cfg.network.aux_heads:
                 aux = dict(flow_pred=out["flow"].float(), flow_tgt=flow_tgt, flow_valid=flow_valid,
