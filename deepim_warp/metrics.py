@@ -370,6 +370,14 @@ def _check_diameter(diameter: float) -> float:
     return float(diameter)
 
 
+_AUC_METHODS = ("vocap", "exact")
+
+
+def _check_auc_method(method: str, name: str) -> None:
+    if method not in _AUC_METHODS:
+        raise ValueError(f"{name}: expected 'vocap' or 'exact', got {method!r}")
+
+
 def auc(distances: torch.Tensor, max_threshold: float = 0.1, method: str = "vocap") -> torch.Tensor:
     """Area under the accuracy-threshold curve (YCB-Video protocol of PoseCNN), in percent.
 
@@ -404,8 +412,7 @@ def auc(distances: torch.Tensor, max_threshold: float = 0.1, method: str = "voca
     if isinstance(max_threshold, bool) or not isinstance(max_threshold, (int, float)) \
             or not math.isfinite(max_threshold) or max_threshold <= 0:
         raise ValueError(f"max_threshold: expected a positive finite number of metres, got {max_threshold!r}")
-    if method not in ("vocap", "exact"):
-        raise ValueError(f"method: expected 'vocap' or 'exact', got {method!r}")
+    _check_auc_method(method, "method")
     n = distances.shape[0]
     if n == 0:
         return torch.tensor(math.nan, dtype=distances.dtype, device=distances.device)
@@ -529,8 +536,7 @@ class Evaluator:
                  auc_method: str = "exact"):
         if not isinstance(auc_max_threshold, (int, float)) or not auc_max_threshold > 0:
             raise ValueError(f"auc_max_threshold: expected a positive number of metres, got {auc_max_threshold!r}")
-        if auc_method not in ("vocap", "exact"):
-            raise ValueError(f"auc_method: expected 'vocap' or 'exact', got {auc_method!r}")
+        _check_auc_method(auc_method, "auc_method")
         self.auc_method = auc_method
         self.auc_max_threshold = float(auc_max_threshold)
         self.max_elements = int(max_elements)
