@@ -85,6 +85,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="count the torch operators one call at the smallest batch dispatches (torch.profiler), "
                         "views and metadata excluded: each is a kernel launch on CUDA, so this device-independent "
                         "count bounds the per-call launch overhead")
+    p.add_argument("--cuda-graph", action="store_true",
+                   help="also time refine(..., cuda_graph=True) (the loop captured as one CUDA graph and replayed; "
+                        "on the CPU the same fixed-shape loop runs eagerly): the 'graph' columns")
     p.add_argument("--cprofile", default=None,
                    help="also write a Python profile (cProfile, by cumulative and by own time) of one call at "
                         "the smallest batch to this text file: where host-side overhead goes")
@@ -156,6 +159,30 @@ def _write_cprofile(call, device: torch.device, path: str) -> None:
     print(f"wrote {path}")
 
 
+def _time_graph(args, device, image, K, T0, mesh, net, amp) -> dict:
+    """Latency of ``refine(..., cuda_graph=True)``: the first call captures, later calls replay."""
+
+    def call():
+        return refine(image, K, mesh, T0, iters=args.iters, model=net, amp=amp, cuda_graph=True)
+
+    t = time.perf_counter()
+    call()
+    _sync(device)
+    first_s = time.perf_counter() - t
+    for _ in range(args.warmup):
+        call()
+    times = []
+    for _ in range(args.repeats):
+        t = time.perf_counter()
+        call()
+        _sync(device)
+        times.append(time.perf_counter() - t)
+    median_ms = statistics.median(times) * 1e3
+    B = T0.shape[0]
+    return {"latency_ms_median": median_ms, "latency_ms_min": min(times) * 1e3, "first_call_s": first_s,
+            "objects_per_s": B / (median_ms / 1e3), "object_iters_per_s": B * args.iters / (median_ms / 1e3)}
+
+
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -225,6 +252,7 @@ def main(argv: list[str] | None = None) -> dict:
         if args.cprofile and B == min(args.batch):
             _write_cprofile(call, device, args.cprofile)
         ops = _count_ops(call) if args.count_ops and B == min(args.batch) else None
+        graph = _time_graph(args, device, image, K, T0, mesh, net, amp) if args.cuda_graph else None
         phase_ms = {k: statistics.median(p.get(k, 0.0) for p in phase_runs) * 1e3 for k in PHASES}
         prof_ms = statistics.median(prof_times) * 1e3
         phase_ms["other"] = max(0.0, prof_ms - sum(phase_ms.values()))
@@ -240,6 +268,7 @@ def main(argv: list[str] | None = None) -> dict:
             "object_iters_per_s": B * args.iters / (median_ms / 1e3),
             "first_call_s": first_s,
             **({"ops": ops} if ops else {}),
+            **({"graph": graph} if graph else {}),
         })
         if ops:
             print(f"batch {B}: {ops['compute_ops']} compute operators per call ({ops['compute_ops'] / args.iters:.0f} "
@@ -258,6 +287,14 @@ def main(argv: list[str] | None = None) -> dict:
         print("| " + " | ".join(cells) + " |")
     print("\nms/call: unprofiled calls; phase columns: profiled calls (CUDA synchronised at each phase "
           "boundary), alternating with them; all medians of --repeats.")
+    if args.cuda_graph:
+        print("\n| batch | graph ms/call | graph min ms | first call (capture) s | obj*it/s | vs default |")
+        print("|---:|---:|---:|---:|---:|---:|")
+        for r in rows:
+            g = r["graph"]
+            print(f"| {r['batch']} | {g['latency_ms_median']:.2f} | {g['latency_ms_min']:.2f} | "
+                  f"{g['first_call_s']:.2f} | {g['object_iters_per_s']:.1f} | "
+                  f"{r['latency_ms_median'] / g['latency_ms_median']:.2f}x |")
     if args.input_size == (480, 640) and args.width_mult == 1.0:
         print(f"issue 4 targets (480x640, full width, H100): 1 object x 4 iters < {TARGET_LATENCY_MS_1x4} ms; "
               f">= {TARGET_OBJECT_ITERS_PER_S} object-iterations/s batched.")

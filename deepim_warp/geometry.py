@@ -170,7 +170,7 @@ def make_pose(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
 def _make_pose(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     top = torch.cat([R, t.unsqueeze(-1)], dim=-1)
     bottom = torch.zeros(*R.shape[:-2], 1, 4, dtype=R.dtype, device=R.device)
-    bottom[..., 0, 3] = 1.0
+    bottom[..., 0, 3].fill_(1.0)  # (no host-to-device copy: CUDA-graph safe)
     return torch.cat([top, bottom], dim=-2)
 
 
@@ -514,7 +514,9 @@ def sanitize_delta(quat: torch.Tensor, trans: torch.Tensor) -> tuple[torch.Tenso
         ``(B,)`` bool mask of the samples that were fine.
     """
     ok = torch.isfinite(quat).all(-1) & torch.isfinite(trans).all(-1) & (quat.norm(dim=-1) > 1e-12)
-    quat = torch.where(ok[:, None], quat, quat.new_tensor([1.0, 0.0, 0.0, 0.0]))
+    identity = torch.zeros_like(quat)
+    identity[:, 0].fill_(1.0)  # (no host-to-device copy: CUDA-graph safe)
+    quat = torch.where(ok[:, None], quat, identity)
     trans = torch.where(ok[:, None], trans, 0.0)
     return quat, trans, ok
 

@@ -47,9 +47,11 @@ from __future__ import annotations
 import os
 import time
 import warnings
+import weakref
+from collections import OrderedDict
 from collections.abc import Sequence
 from contextlib import contextmanager, nullcontext
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal, get_args
 
 import numpy as np
@@ -59,7 +61,7 @@ from deepim_warp.checks import ShapeError, check_finite, check_intrinsics, check
 from deepim_warp.geometry import DeltaMode, check_pose, delta_to_pose, sanitize_delta
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.network import DeepIMNet, load_model
-from deepim_warp.render import Light, project_vertices, rasterize, render
+from deepim_warp.render import Light, _light_tensors, project_vertices, rasterize, render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
 __all__ = ["PHASES", "RefineResult", "refine", "rendered_masks"]
@@ -131,6 +133,7 @@ def refine(
     light: Light | None = None,
     mode: DeltaMode = "disentangled",
     amp: bool | None = None,
+    cuda_graph: bool = False,
     profile: dict[str, float] | None = None,
 ):
     """Refine 6D object poses with DeepIM: render, zoom, match, update, ``iters`` times.
@@ -166,6 +169,16 @@ def refine(
         light: the light used to render (default: :class:`~deepim_warp.render.Light`'s headlight).
         mode: the delta parameterisation the network was trained with (``"disentangled"``, paper 3.3).
         amp: run the network under bfloat16 autocast. None: on CUDA yes, on CPU no.
+        cuda_graph: run the whole loop (all ``iters`` iterations of a batch) as one CUDA graph: captured
+            on the first call for a given model, meshes, batch size, image size, ``iters`` and options,
+            then replayed, which removes the Python and launch overhead of the ~600 operators of each
+            iteration (the latency of small batches). Every object goes through every iteration in
+            fixed-shape tensors (one left out is computed on a stand-in and discarded) and the visibility
+            pass rasterizes the full images, so a call does more GPU work and the first call pays for the
+            capture (a few hundred ms); results equal the default path's. Up to 4 captured graphs are
+            kept per model. Weights changed in place are seen by later replays; a new mesh tensor (or
+            moved weights) triggers a new capture. On the CPU the same fixed-shape loop runs without
+            capture. With ``profile``, a replay's time is added under ``"graph"``.
         profile: a dict to which the seconds of each phase in :data:`PHASES` are added.
 
     Returns:
@@ -190,6 +203,8 @@ def refine(
         raise ValueError(f"mode: expected one of {get_args(DeltaMode)}, got {mode!r}")
     if light is not None and not isinstance(light, Light):
         raise TypeError(f"light: expected None or a deepim_warp.render.Light, got {type(light).__name__}")
+    if not isinstance(cuda_graph, (bool, np.bool_)):
+        raise TypeError(f"cuda_graph: expected a bool, got {type(cuda_graph).__name__}")
     if profile is not None and not isinstance(profile, dict):
         raise TypeError(f"profile: expected None or a dict to add phase timings to, got {type(profile).__name__}")
     if model is None:
@@ -243,13 +258,11 @@ def refine(
         # Inputs were checked above; the loop feeds refine's own outputs back in, so the value checks that
         # synchronise with the GPU are skipped there (trusted()); shape and dtype checks still run.
         with torch.no_grad(), trusted():
+            run = _refine_graphed if cuda_graph else _refine_chunk
             for s in range(0, B, step):
                 sl = slice(s, min(B, s + step))
                 chunks.append(
-                    _refine_chunk(
-                        ctx, T[sl], K_obj[sl], mesh_ids[sl], ids_img[sl],
-                        None if obj is None else obj[sl], iters,
-                    )
+                    run(ctx, T[sl], K_obj[sl], mesh_ids[sl], ids_img[sl], None if obj is None else obj[sl], iters)
                 )
     finally:
         net.train(was_training)
@@ -370,8 +383,173 @@ def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: tor
     }
 
 
+def _refine_static(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor,
+                   ids_img: torch.Tensor, obj: torch.Tensor | None, iters: int) -> dict[str, torch.Tensor]:
+    """:func:`_refine_chunk` with shapes that do not depend on the data and no host sync (CUDA-graph safe).
+
+    Every object goes through every step of every iteration; one that :func:`_refine_chunk` would leave out
+    (behind the camera, empty rendered mask, unusable update) is computed on a stand-in pose (1 m in front
+    of the camera) and a stand-in box, and its result is discarded (``torch.where``), so the returned
+    histories are those of :func:`_refine_chunk`. The visibility pass rasterizes the full images (no window,
+    whose size would be read back). Nothing here reads a tensor back to the host or copies host data to the
+    device (``tests/test_refine.py`` checks both), which a CUDA graph capture needs.
+    """
+    b = T.shape[0]
+    dev = T.device
+    h, w = ctx.net.config.input_size
+    H, W = ctx.size
+    T = T.clone()
+    done = T[:, 2, 3] <= 0
+    iterations = torch.zeros(b, dtype=torch.int64, device=dev)
+    # (fill_, not "x[i] = 1.0": torch copies a Python scalar assigned to a 0-d view from the host)
+    stand_in = torch.eye(4, dtype=T.dtype, device=dev).expand(b, 4, 4).clone()
+    stand_in[:, 2, 3].fill_(1.0)
+    full_box = torch.empty(b, 4, dtype=torch.float32, device=dev)
+    full_box[:, :2].fill_(-0.5)
+    full_box[:, 2].fill_(W - 0.5)
+    full_box[:, 3].fill_(H - 0.5)
+    poses = [T.clone()]
+    rot_deg, trans_cm, boxes = [], [], []
+    for _ in range(iters):
+        active = ~done
+        with _phase(ctx, "render"):
+            T_prev = torch.where(active[:, None, None], T, stand_in)
+            T_a = T_prev.float()
+            visible = rendered_masks(ctx.mesh_set, T_a, K, mesh_ids, ctx.size, windowed=False)
+            seen = visible.flatten(1).any(dim=1)
+            done = done | (active & ~seen)  # projects outside the image: stop here, flagged
+            keep = active & seen
+        with _phase(ctx, "zoom"):
+            box = torch.where(keep[:, None], _zoom_box_only(ctx, visible, T_a, K), full_box)
+            K_crop = crop_intrinsics(K, box, (h, w))
+            obs = _observed_crops(ctx, box, ids_img)
+        with _phase(ctx, "render"):
+            rend = render(ctx.mesh_set, T_a, K_crop, (h, w), mesh_ids=mesh_ids, light=ctx.light,
+                          near=_NEAR, far=_FAR)
+        with _phase(ctx, "network"):
+            x = _network_input(ctx, obs, rend, T_a)
+            quat, trans = _predict(ctx, x, obj)
+        with _phase(ctx, "update"):
+            quat, trans, sane = sanitize_delta(quat, trans)
+            T_new = delta_to_pose(T_prev, quat.to(T.dtype), trans.to(T.dtype), mode=ctx.mode)
+            ok = keep & sane & torch.isfinite(T_new).flatten(1).all(dim=1) & (T_new[:, 2, 3] > 0)
+            T_new = torch.where(ok[:, None, None], T_new, T_prev)
+            done = done | (keep & ~ok)
+            iterations = iterations + ok.long()
+            T = torch.where(ok[:, None, None], T_new, T)
+            qn = quat / quat.norm(dim=-1, keepdim=True)
+            angle = 2 * torch.atan2(qn[:, 1:].norm(dim=-1), qn[:, 0].abs())
+            rot_deg.append(torch.where(ok, torch.rad2deg(angle), 0.0).float())
+            trans_cm.append(torch.where(ok, (T_new[:, :3, 3] - T_prev[:, :3, 3]).norm(dim=-1) * 100.0, 0.0).float())
+            boxes.append(torch.where(keep[:, None], box, float("nan")))
+        poses.append(T.clone())
+    return {
+        "poses": torch.stack(poses),
+        "rot_deg": torch.stack(rot_deg),
+        "trans_cm": torch.stack(trans_cm),
+        "boxes": torch.stack(boxes),
+        "outside": done[None],
+        "iterations": iterations[None],
+    }
+
+
+_GRAPHS_PER_MODEL = 4
+_graphs: weakref.WeakKeyDictionary[DeepIMNet, OrderedDict] = weakref.WeakKeyDictionary()
+
+
+@dataclass
+class _Graph:
+    graph: object  # torch.cuda.CUDAGraph
+    inputs: dict[str, torch.Tensor]  # the static tensors the graph reads; copied into before each replay
+    outputs: dict[str, torch.Tensor]  # the static tensors it writes
+    mesh_set: MeshSet  # kept alive: its cached device buffers are baked into the graph
+    sources: tuple  # the meshes' tensors at capture time (a new tensor means new device buffers)
+    params: tuple[int, ...]  # data pointers of the model's parameters and buffers at capture time
+
+
+def _refine_graphed(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor,
+                    ids_img: torch.Tensor, obj: torch.Tensor | None, iters: int) -> dict[str, torch.Tensor]:
+    """:func:`_refine_static`, captured once as a CUDA graph per configuration and replayed (CPU: eager)."""
+    light = _light_inputs(ctx.light, T.shape[0], ctx.device)
+    inputs = {"T": T, "K": K, "mesh_ids": mesh_ids, "ids_img": ids_img, "images": ctx.images,
+              **({"depth": ctx.depth} if ctx.depth is not None else {}),
+              **({"obj": obj} if obj is not None else {}),
+              **{f"light_{k}": v for k, v in light.items()}}
+    shininess = float((ctx.light or Light()).shininess)
+    if ctx.device.type != "cuda":
+        return _refine_static(_static_context(ctx, inputs, shininess), T, K, mesh_ids, ids_img, obj, iters)
+    sources = _mesh_sources(ctx.mesh_set)
+    if any(t.requires_grad for t in sources):
+        raise ValueError("cuda_graph: a mesh tensor requires grad, so its device copy is rebuilt on every call and "
+                         "cannot be baked into a graph; pass meshes without requires_grad, or cuda_graph=False")
+    params = tuple(t.data_ptr() for t in (*ctx.net.parameters(), *ctx.net.buffers()))
+    key = (str(ctx.device), id(ctx.mesh_set), iters, ctx.mode, ctx.amp, shininess, ctx.size,
+           *((k, tuple(v.shape), v.dtype) for k, v in inputs.items()))
+    cache = _graphs.setdefault(ctx.net, OrderedDict())
+    entry = cache.get(key)
+    if entry is not None and (entry.params != params or len(entry.sources) != len(sources)
+                              or any(a is not b for a, b in zip(entry.sources, sources, strict=True))):
+        del cache[key]
+        entry = None
+    if entry is None:
+        entry = _capture(ctx, inputs, shininess, iters, sources, params)
+        cache[key] = entry
+        while len(cache) > _GRAPHS_PER_MODEL:
+            cache.popitem(last=False)
+    cache.move_to_end(key)
+    t = time.perf_counter() if ctx.profile is not None else 0.0
+    for k, v in inputs.items():
+        entry.inputs[k].copy_(v)
+    entry.graph.replay()
+    out = {k: v.clone() for k, v in entry.outputs.items()}  # the next replay overwrites the static outputs
+    if ctx.profile is not None:
+        _sync(ctx.device, ctx.profile)
+        _add(ctx.profile, "graph", time.perf_counter() - t)
+    return out
+
+
+def _capture(ctx: _Context, inputs: dict[str, torch.Tensor], shininess: float, iters: int, sources: tuple,
+             params: tuple[int, ...]) -> _Graph:
+    static = {k: v.clone(memory_format=torch.contiguous_format) for k, v in inputs.items()}
+    sctx = _static_context(ctx, static, shininess)
+    args = (static["T"], static["K"], static["mesh_ids"], static["ids_img"], static.get("obj"), iters)
+    dev = ctx.device
+    # Warm-up on a side stream (as torch's graph docs ask): loads warp's kernels, creates the cuDNN/cuBLAS
+    # workspaces and the meshes' device buffers before anything is captured.
+    side = torch.cuda.Stream(dev)
+    side.wait_stream(torch.cuda.current_stream(dev))
+    with torch.cuda.stream(side):
+        _refine_static(sctx, *args)
+    torch.cuda.current_stream(dev).wait_stream(side)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):  # warp launches on torch's current stream, the capture stream here
+        outputs = _refine_static(sctx, *args)
+    return _Graph(graph=graph, inputs=static, outputs=outputs, mesh_set=ctx.mesh_set, sources=sources,
+                  params=params)
+
+
+def _static_context(ctx: _Context, inputs: dict[str, torch.Tensor], shininess: float) -> _Context:
+    """``ctx`` reading the images, depth and light from ``inputs`` (tensors on the device), no profiling."""
+    light = Light(direction=inputs["light_direction"], ambient=inputs["light_ambient"],
+                  diffuse=inputs["light_diffuse"], specular=inputs["light_specular"], shininess=shininess,
+                  color=inputs["light_color"])
+    return replace(ctx, images=inputs["images"], depth=inputs.get("depth"), light=light, profile=None)
+
+
+def _light_inputs(light: Light | None, b: int, device: torch.device) -> dict[str, torch.Tensor]:
+    """The light as per-view float32 tensors on ``device`` (a graph cannot copy Python numbers in)."""
+    return {k: v.expand(b, *v.shape[1:]).contiguous()
+            for k, v in _light_tensors(light or Light(), b, device, torch.float32).items()}
+
+
+def _mesh_sources(mesh_set: MeshSet) -> tuple:
+    return tuple(t for m in mesh_set.meshes for t in (m.vertices, m.faces, m.normals, m.vertex_colors, m.uvs,
+                                                      m.texture, m.color, m.points) if t is not None)
+
+
 def rendered_masks(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor,
-                 size: tuple[int, int], vertex_count: torch.Tensor | None = None) -> torch.Tensor:
+                   size: tuple[int, int], vertex_count: torch.Tensor | None = None,
+                   windowed: bool = True) -> torch.Tensor:
     """``(b, 1, H, W)`` bool: where each object is visible in the full image (z-buffer only, no shading).
 
     Exactly the mask :func:`render` would return at ``size`` (same projection, same rasterizer), computed in
@@ -381,10 +559,17 @@ def rendered_masks(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids
     pasted into the full-size mask. The vertices are shifted by whole pixels, which the rasterizer's
     fixed-point snapping (1/4096 px) maps to exact whole-pixel shifts: the coverage is unchanged. For a
     batch of hand-sized objects in a VGA image this rasterizes ~30x fewer pixels than the full images.
+
+    The window's size is read back to the host (one sync). ``windowed=False`` rasterizes the full images
+    instead: the same mask, with no host sync and shapes that do not depend on the poses (what a CUDA graph
+    needs, see ``refine(..., cuda_graph=True)``).
     """
     H, W = size
     b = T.shape[0]
     dev = T.device
+    if not windowed:
+        _, verts_pix, ids = project_vertices(mesh_set, T, K, mesh_ids)
+        return (rasterize(mesh_set, verts_pix, ids, (H, W), near=_NEAR, far=_FAR).slot >= 0)[:, None]
     if vertex_count is None:
         vertex_count = _vertex_count(mesh_set, dev)
     _, verts_pix, ids = project_vertices(mesh_set, T, K, mesh_ids)  # (b, 1, V, 3) x px, y px, z m
@@ -426,9 +611,13 @@ def _vertex_count(mesh_set: MeshSet, device: torch.device) -> torch.Tensor:
 
 def _zoom_box(ctx: _Context, visible: torch.Tensor, T: torch.Tensor, K: torch.Tensor):
     """Zoom boxes from the rendered masks only (test time) and the crop intrinsics at the network size."""
+    box = _zoom_box_only(ctx, visible, T, K)
+    return box, crop_intrinsics(K, box, ctx.net.config.input_size)
+
+
+def _zoom_box_only(ctx: _Context, visible: torch.Tensor, T: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     h, w = ctx.net.config.input_size
-    box = zoom_box(visible, T, K, aspect=w / h)
-    return box, crop_intrinsics(K, box, (h, w))
+    return zoom_box(visible, T, K, aspect=w / h)
 
 
 def _observed_crops(ctx: _Context, box: torch.Tensor, ids_img: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -461,7 +650,9 @@ def _network_input(ctx: _Context, obs: dict[str, torch.Tensor], rend, T: torch.T
 
 
 def _predict(ctx: _Context, x: torch.Tensor, obj: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-    amp = torch.autocast(device_type=ctx.device.type, dtype=torch.bfloat16) if ctx.amp else nullcontext()
+    # (no cast cache: nothing here needs a gradient, and a cache must not outlive a CUDA graph capture)
+    amp = (torch.autocast(device_type=ctx.device.type, dtype=torch.bfloat16, cache_enabled=False)
+           if ctx.amp else nullcontext())
     with amp:
         out = ctx.net(x, obj_idx=obj, aux=False)
     return out["quat"].float(), out["trans"].float()

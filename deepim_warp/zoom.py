@@ -204,7 +204,7 @@ def crop_intrinsics(K: torch.Tensor, boxes: torch.Tensor, out_size: tuple[int, i
     A[:, 0, 2] = -sx * boxes[:, 0] - 0.5
     A[:, 1, 1] = sy
     A[:, 1, 2] = -sy * boxes[:, 1] - 0.5
-    A[:, 2, 2] = 1.0
+    A[:, 2, 2].fill_(1.0)  # (no host-to-device copy: CUDA-graph safe)
     return A @ K
 
 

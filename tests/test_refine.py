@@ -163,10 +163,12 @@ def test_handset_heads_apply_delta_to_pose_iteratively(device, gen, box, sphere)
 # objects that cannot be refined
 
 
-def test_outside_and_behind_objects_are_returned_unchanged_and_flagged(device, gen, box):
+@pytest.mark.parametrize("cuda_graph", [False, True])
+def test_outside_and_behind_objects_are_returned_unchanged_and_flagged(device, gen, box, cuda_graph):
     net = _handset(_net(device=device))
     T0 = _poses([(0.0, 0.0, 0.5), (3.0, 0.0, 0.5), (0.0, 0.0, -0.5)], device)
-    T, res = refine(_image(gen, device=device), _K(device), box, T0, iters=ITERS, model=net, return_history=True)
+    T, res = refine(_image(gen, device=device), _K(device), box, T0, iters=ITERS, model=net, return_history=True,
+                    cuda_graph=cuda_graph)
     assert res.outside.tolist() == [False, True, True]
     assert res.iterations.tolist() == [ITERS, 0, 0]
     assert torch.equal(T[1:], T0[1:])
@@ -175,13 +177,14 @@ def test_outside_and_behind_objects_are_returned_unchanged_and_flagged(device, g
     assert bool((res.rot_update_deg[:, 1:] == 0).all()) and bool((res.trans_update_cm[:, 1:] == 0).all())
 
 
-def test_an_object_pushed_out_of_the_image_stops_there(device, gen, box):
+@pytest.mark.parametrize("cuda_graph", [False, True])
+def test_an_object_pushed_out_of_the_image_stops_there(device, gen, box, cuda_graph):
     # v_x = 0.3 per iteration: centre at u = 79.5 + 200 * 0.3 k. After two updates (u = 199.5) the box
     # (about 16 px half-width) lies right of the 160-px image: the third iteration finds an empty mask.
     net = _handset(_net(device=device), quat=(1.0, 0.0, 0.0, 0.0), trans=(0.3, 0.0, 0.0))
     T0 = _pose(angles=(0.0, 0.0, 0.0), device=device)
     T, res = refine(_image(gen, device=device), _K(device), box, T0, iters=4, model=net, return_history=True,
-                    amp=False)
+                    amp=False, cuda_graph=cuda_graph)
     assert bool(res.outside) and int(res.iterations) == 2
     # x / z = 2 * 0.3 at z = 0.5 m.
     torch.testing.assert_close(T[:3, 3].cpu(), torch.tensor([0.3, 0.0, 0.5]), rtol=0, atol=1e-6)
@@ -189,11 +192,12 @@ def test_an_object_pushed_out_of_the_image_stops_there(device, gen, box):
     assert bool(torch.isnan(res.boxes[2:]).all())
 
 
-def test_a_non_finite_update_keeps_the_last_pose_and_flags_it(gen, box):
+@pytest.mark.parametrize("cuda_graph", [False, True])
+def test_a_non_finite_update_keeps_the_last_pose_and_flags_it(gen, box, cuda_graph):
     # v_z = -100: z_tgt = z_src * e^100 overflows float32.
     net = _handset(_net(), quat=(1.0, 0.0, 0.0, 0.0), trans=(0.0, 0.0, -100.0))
     T0 = _pose()
-    T, res = refine(_image(gen), _K(), box, T0, iters=2, model=net, return_history=True)
+    T, res = refine(_image(gen), _K(), box, T0, iters=2, model=net, return_history=True, cuda_graph=cuda_graph)
     assert bool(res.outside) and int(res.iterations) == 0
     assert torch.equal(T, T0) and bool(torch.isfinite(res.poses).all())
 
@@ -361,6 +365,101 @@ def test_profile_collects_every_phase(gen, box):
 
 
 # --------------------------------------------------------------------------------------------------------------
+# the fixed-shape loop (cuda_graph=True): the same results, no host round trip
+
+
+def _mixed_scene(gen, device, box, sphere):
+    """Five objects of two meshes: three refinable, one outside the image, one behind the camera."""
+    T0 = _poses([(0.0, 0.0, 0.5), (0.03, 0.01, 0.55), (3.0, 0.0, 0.5), (0.0, 0.0, -0.5), (-0.03, 0.0, 0.6)], device)
+    return _image(gen, device=device), _K(device), [box, sphere, box, sphere, sphere], T0
+
+
+def _assert_same_refinement(got, want):
+    (T_got, r_got), (T_want, r_want) = got, want
+    torch.testing.assert_close(T_got, T_want, rtol=0, atol=1e-5)
+    torch.testing.assert_close(r_got.poses, r_want.poses, rtol=0, atol=1e-5)
+    assert torch.equal(r_got.outside, r_want.outside) and torch.equal(r_got.iterations, r_want.iterations)
+    torch.testing.assert_close(r_got.boxes, r_want.boxes, rtol=0, atol=1e-3, equal_nan=True)
+    torch.testing.assert_close(r_got.rot_update_deg, r_want.rot_update_deg, rtol=0, atol=1e-3)
+    torch.testing.assert_close(r_got.trans_update_cm, r_want.trans_update_cm, rtol=0, atol=1e-4)
+
+
+def test_fixed_shape_loop_matches_the_default_path(device, gen, box, sphere):
+    net = _sensitive(_net(device=device))
+    img, K, meshes, T0 = _mixed_scene(gen, device, box, sphere)
+    kw = dict(iters=ITERS, model=net, return_history=True, amp=False)
+    want = refine(img, K, meshes, T0, **kw)
+    assert want[1].outside.tolist() == [False, False, True, True, False]
+    assert float((want[0] - T0).abs().max()) > 1e-4  # the refinable objects moved
+    for _ in range(2):  # on CUDA: the capture, then a replay of it
+        _assert_same_refinement(refine(img, K, meshes, T0, cuda_graph=True, **kw), want)
+
+
+def test_fixed_shape_loop_reads_nothing_back_and_copies_nothing_in(gen, box, sphere, monkeypatch):
+    """What a CUDA graph capture forbids, checked on the CPU: no tensor read back to the host (item, bool,
+    nonzero) and no host data copied in (torch.tensor / Python numbers assigned into tensors)."""
+    import importlib
+
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    mod = importlib.import_module("deepim_warp.refine")
+    forbidden = {"_local_scalar_dense", "nonzero", "lift_fresh", "item", "is_nonzero"}
+    seen: dict[str, int] = {}
+
+    class Watch(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            name = func.__name__.split(".")[0]
+            if name in forbidden:
+                seen[name] = seen.get(name, 0) + 1
+            return func(*args, **(kwargs or {}))
+
+    def watched(fn):
+        def run(*a, **k):
+            with Watch():
+                return fn(*a, **k)
+        return run
+
+    img, K, meshes, T0 = _mixed_scene(gen, "cpu", box, sphere)
+    net = _sensitive(_net())
+    monkeypatch.setattr(mod, "_refine_chunk", watched(mod._refine_chunk))
+    refine(img, K, meshes, T0, iters=2, model=net)
+    assert seen.get("nonzero", 0) > 0  # the default loop does sync: the watch sees it
+    seen.clear()
+    monkeypatch.setattr(mod, "_refine_static", watched(mod._refine_static))
+    refine(img, K, meshes, T0, iters=2, model=net, cuda_graph=True)
+    assert seen == {}
+
+
+def test_cuda_graph_replays_new_inputs_and_sees_weight_changes(cuda_device, gen, box, sphere):
+    import importlib
+
+    mod = importlib.import_module("deepim_warp.refine")
+    net = _sensitive(_net(device=cuda_device))
+    img, K, meshes, T0 = _mixed_scene(gen, cuda_device, box, sphere)
+    kw = dict(iters=2, model=net, return_history=True)
+    refine(img, K, meshes, T0, cuda_graph=True, **kw)  # capture
+    # New poses, a new image and a new light in the same shapes: one graph, replayed on the new inputs.
+    T1 = T0.clone()
+    T1[:, 0, 3] += 0.01
+    img1 = _image(gen, device=cuda_device)
+    from deepim_warp.render import Light
+
+    light = Light(direction=(0.3, -0.2, -1.0), ambient=0.4)
+    _assert_same_refinement(refine(img1, K, meshes, T1, cuda_graph=True, light=light, **kw),
+                            refine(img1, K, meshes, T1, light=light, **kw))
+    assert len(mod._graphs[net]) == 1
+    with torch.no_grad():  # weights changed in place (load_state_dict does this): the replay reads them
+        net.trans_head.bias.add_(0.01)
+    _assert_same_refinement(refine(img, K, meshes, T0, cuda_graph=True, **kw), refine(img, K, meshes, T0, **kw))
+    assert len(mod._graphs[net]) == 1
+    refine(img[None].expand(2, -1, -1, -1), K, meshes[:2], T0[:2], cuda_graph=True, **kw)  # another shape
+    assert len(mod._graphs[net]) == 2
+    prof: dict[str, float] = {}
+    refine(img, K, meshes, T0, cuda_graph=True, profile=prof, **kw)
+    assert prof["graph"] > 0 and prof["prepare"] > 0
+
+
+# --------------------------------------------------------------------------------------------------------------
 # bad input
 
 
@@ -401,6 +500,7 @@ def _bad_cases():
         ("mode", {"mode": "euler"}, ValueError),
         ("light", {"light": "sun"}, TypeError),
         ("profile", {"profile": []}, TypeError),
+        ("cuda_graph", {"cuda_graph": "yes"}, TypeError),
         ("device", {"device": "tpu"}, ValueError),
     ], ok
 
