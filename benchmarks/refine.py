@@ -252,7 +252,13 @@ def main(argv: list[str] | None = None) -> dict:
         if args.cprofile and B == min(args.batch):
             _write_cprofile(call, device, args.cprofile)
         ops = _count_ops(call) if args.count_ops and B == min(args.batch) else None
-        graph = _time_graph(args, device, image, K, T0, mesh, net, amp) if args.cuda_graph else None
+        graph = None
+        if args.cuda_graph:
+            try:
+                graph = _time_graph(args, device, image, K, T0, mesh, net, amp)
+            except Exception as e:  # keep the default path's rows; report why the graph path failed
+                graph = {"error": f"{type(e).__name__}: {e}"}
+                print(f"batch {B}: cuda_graph=True failed: {graph['error']}")
         phase_ms = {k: statistics.median(p.get(k, 0.0) for p in phase_runs) * 1e3 for k in PHASES}
         prof_ms = statistics.median(prof_times) * 1e3
         phase_ms["other"] = max(0.0, prof_ms - sum(phase_ms.values()))
@@ -292,6 +298,9 @@ def main(argv: list[str] | None = None) -> dict:
         print("|---:|---:|---:|---:|---:|---:|")
         for r in rows:
             g = r["graph"]
+            if "error" in g:
+                print(f"| {r['batch']} | failed: {g['error'][:80]} | | | | |")
+                continue
             print(f"| {r['batch']} | {g['latency_ms_median']:.2f} | {g['latency_ms_min']:.2f} | "
                   f"{g['first_call_s']:.2f} | {g['object_iters_per_s']:.1f} | "
                   f"{r['latency_ms_median'] / g['latency_ms_median']:.2f}x |")
