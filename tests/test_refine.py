@@ -384,10 +384,21 @@ def _assert_same_refinement(got, want):
     torch.testing.assert_close(r_got.trans_update_cm, r_want.trans_update_cm, rtol=0, atol=1e-4)
 
 
-def test_fixed_shape_loop_matches_the_default_path(device, gen, box, sphere):
-    net = _sensitive(_net(device=device))
+@pytest.mark.parametrize("use_depth", [False, True])
+def test_fixed_shape_loop_matches_the_default_path(device, gen, box, sphere, use_depth):
+    net = _sensitive(_net(device=device, use_depth=use_depth))
     img, K, meshes, T0 = _mixed_scene(gen, device, box, sphere)
     kw = dict(iters=ITERS, model=net, return_history=True, amp=False)
+    if use_depth:  # the observed depth of the three refinable objects, a little off their poses
+        T_obs = T0[[0, 1, 4]].clone()
+        T_obs[:, 2, 3] += 0.01
+        ids = torch.tensor([[0, 1, 1]], device=device)
+        kw["depth"] = render([box, sphere], T_obs[None], K, (H, W), mesh_ids=ids).depth[0]
+        with torch.no_grad():  # the depth channels' conv1 weights start at zero: make them count
+            w = net.encoder["conv1"].weight
+            w[:, 8:] = torch.randn(w[:, 8:].shape, generator=torch.Generator().manual_seed(3)).to(w.device) * 0.1
+        plain = refine(img, K, meshes, T0, **{**kw, "depth": torch.zeros_like(kw["depth"])})[0]
+        assert float((plain - refine(img, K, meshes, T0, **kw)[0]).abs().max()) > 1e-6  # depth is used
     want = refine(img, K, meshes, T0, **kw)
     assert want[1].outside.tolist() == [False, False, True, True, False]
     assert float((want[0] - T0).abs().max()) > 1e-4  # the refinable objects moved
