@@ -340,47 +340,20 @@ def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: tor
                 done[active] = ~seen  # projects outside the image: stop here, flagged
                 idx = seen.nonzero().flatten()  # the one host sync of this step
                 keep = active[idx]
-                visible = visible[idx]
-                T_k = T_a[idx]
             if keep.numel():
                 with _phase(ctx, "zoom"):
-                    box, K_crop = _zoom_box(ctx, visible, T_k, K[keep])
-                    obs = _observed_crops(ctx, box, ids_img[keep])
-                with _phase(ctx, "render"):
-                    rend = render(ctx.mesh_set, T_k, K_crop, ctx.net.config.input_size,
-                                  mesh_ids=mesh_ids[keep], light=ctx.light, near=_NEAR, far=_FAR)
-                with _phase(ctx, "network"):
-                    x = _network_input(ctx, obs, rend, T_k)
-                    quat, trans = _predict(ctx, x, None if obj is None else obj[keep])
-                with _phase(ctx, "update"):
-                    T_prev = T[keep]
-                    # A non-finite or zero prediction (a broken model) flags its object instead of raising.
-                    quat, trans, sane = sanitize_delta(quat, trans)
-                    T_new = delta_to_pose(T_prev, quat.to(T.dtype), trans.to(T.dtype), mode=ctx.mode)
-                    ok = sane & torch.isfinite(T_new).flatten(1).all(dim=1) & (T_new[:, 2, 3] > 0)
-                    T_new = torch.where(ok[:, None, None], T_new, T_prev)
-                    done[keep] = ~ok  # (index tensors, not boolean masks: no host sync)
-                    iterations[keep] += ok.long()
-                    T[keep] = T_new
-                    # The angle between R_prev and R_new is that of R_d (R_new = R_d R_prev, or R_prev R_d in
-                    # the "model" mode): 2 atan2(|v|, |w|) of its quaternion, no rotation-matrix checks.
-                    qn = quat / quat.norm(dim=-1, keepdim=True)
-                    angle = 2 * torch.atan2(qn[:, 1:].norm(dim=-1), qn[:, 0].abs())
-                    r_it[keep] = torch.where(ok, torch.rad2deg(angle), 0.0)
-                    t_it[keep] = ((T_new[:, :3, 3] - T_prev[:, :3, 3]).norm(dim=-1) * 100.0).float()
-                    box_it[keep] = box.float()
+                    box = _zoom_box(ctx, visible[idx], T_a[idx], K[keep])
+                T_new, ok, r, t = _iterate(ctx, T[keep], box, K[keep], mesh_ids[keep], ids_img[keep],
+                                           None if obj is None else obj[keep])
+                done[keep] = ~ok  # (index tensors, not boolean masks: no host sync)
+                iterations[keep] += ok.long()
+                T[keep] = T_new
+                r_it[keep], t_it[keep], box_it[keep] = r, t, box.float()
         poses.append(T.clone())
         rot_deg.append(r_it)
         trans_cm.append(t_it)
         boxes.append(box_it)
-    return {
-        "poses": torch.stack(poses),
-        "rot_deg": torch.stack(rot_deg),
-        "trans_cm": torch.stack(trans_cm),
-        "boxes": torch.stack(boxes),
-        "outside": done[None],
-        "iterations": iterations[None],
-    }
+    return _histories(poses, rot_deg, trans_cm, boxes, done, iterations)
 
 
 def _refine_static(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor,
@@ -396,7 +369,6 @@ def _refine_static(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: to
     """
     b = T.shape[0]
     dev = T.device
-    h, w = ctx.net.config.input_size
     H, W = ctx.size
     T = T.clone()
     done = T[:, 2, 3] <= 0
@@ -420,29 +392,53 @@ def _refine_static(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: to
             done = done | (active & ~seen)  # projects outside the image: stop here, flagged
             keep = active & seen
         with _phase(ctx, "zoom"):
-            box = torch.where(keep[:, None], _zoom_box_only(ctx, visible, T_a, K), full_box)
-            K_crop = crop_intrinsics(K, box, (h, w))
-            obs = _observed_crops(ctx, box, ids_img)
-        with _phase(ctx, "render"):
-            rend = render(ctx.mesh_set, T_a, K_crop, (h, w), mesh_ids=mesh_ids, light=ctx.light,
-                          near=_NEAR, far=_FAR)
-        with _phase(ctx, "network"):
-            x = _network_input(ctx, obs, rend, T_a)
-            quat, trans = _predict(ctx, x, obj)
-        with _phase(ctx, "update"):
-            quat, trans, sane = sanitize_delta(quat, trans)
-            T_new = delta_to_pose(T_prev, quat.to(T.dtype), trans.to(T.dtype), mode=ctx.mode)
-            ok = keep & sane & torch.isfinite(T_new).flatten(1).all(dim=1) & (T_new[:, 2, 3] > 0)
-            T_new = torch.where(ok[:, None, None], T_new, T_prev)
-            done = done | (keep & ~ok)
-            iterations = iterations + ok.long()
-            T = torch.where(ok[:, None, None], T_new, T)
-            qn = quat / quat.norm(dim=-1, keepdim=True)
-            angle = 2 * torch.atan2(qn[:, 1:].norm(dim=-1), qn[:, 0].abs())
-            rot_deg.append(torch.where(ok, torch.rad2deg(angle), 0.0).float())
-            trans_cm.append(torch.where(ok, (T_new[:, :3, 3] - T_prev[:, :3, 3]).norm(dim=-1) * 100.0, 0.0).float())
-            boxes.append(torch.where(keep[:, None], box, float("nan")))
+            box = torch.where(keep[:, None], _zoom_box(ctx, visible, T_a, K), full_box)
+        T_new, ok, r, t = _iterate(ctx, T_prev, box, K, mesh_ids, ids_img, obj)
+        ok = ok & keep
+        done = done | (keep & ~ok)
+        iterations = iterations + ok.long()
+        T = torch.where(ok[:, None, None], T_new, T)
+        rot_deg.append(torch.where(ok, r, 0.0))
+        trans_cm.append(torch.where(ok, t, 0.0))
+        boxes.append(torch.where(keep[:, None], box, float("nan")))
         poses.append(T.clone())
+    return _histories(poses, rot_deg, trans_cm, boxes, done, iterations)
+
+
+def _iterate(ctx: _Context, T_prev: torch.Tensor, box: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor,
+             ids_img: torch.Tensor, obj: torch.Tensor | None):
+    """One iteration after the zoom box: crops, render, network, update, for every object given.
+
+    Returns ``(T_new, ok, rot_deg, trans_cm)``: the updated poses (``T_prev`` where ``ok`` is False: the
+    network's update was unusable, the pose overflowed or went behind the camera) and the update sizes
+    (0 where not ``ok``).
+    """
+    T_a = T_prev.float()
+    with _phase(ctx, "zoom"):
+        K_crop = crop_intrinsics(K, box, ctx.net.config.input_size)
+        obs = _observed_crops(ctx, box, ids_img)
+    with _phase(ctx, "render"):
+        rend = render(ctx.mesh_set, T_a, K_crop, ctx.net.config.input_size, mesh_ids=mesh_ids, light=ctx.light,
+                      near=_NEAR, far=_FAR)
+    with _phase(ctx, "network"):
+        x = _network_input(ctx, obs, rend, T_a)
+        quat, trans = _predict(ctx, x, obj)
+    with _phase(ctx, "update"):
+        # A non-finite or zero prediction (a broken model) flags its object instead of raising.
+        quat, trans, sane = sanitize_delta(quat, trans)
+        T_new = delta_to_pose(T_prev, quat.to(T_prev.dtype), trans.to(T_prev.dtype), mode=ctx.mode)
+        ok = sane & torch.isfinite(T_new).flatten(1).all(dim=1) & (T_new[:, 2, 3] > 0)
+        T_new = torch.where(ok[:, None, None], T_new, T_prev)
+        # The angle between R_prev and R_new is that of R_d (R_new = R_d R_prev, or R_prev R_d in the
+        # "model" mode): 2 atan2(|v|, |w|) of its quaternion, no rotation-matrix checks.
+        qn = quat / quat.norm(dim=-1, keepdim=True)
+        angle = 2 * torch.atan2(qn[:, 1:].norm(dim=-1), qn[:, 0].abs())
+        rot_deg = torch.where(ok, torch.rad2deg(angle), 0.0).float()
+        trans_cm = ((T_new[:, :3, 3] - T_prev[:, :3, 3]).norm(dim=-1) * 100.0).float()
+    return T_new, ok, rot_deg, trans_cm
+
+
+def _histories(poses, rot_deg, trans_cm, boxes, done, iterations) -> dict[str, torch.Tensor]:
     return {
         "poses": torch.stack(poses),
         "rot_deg": torch.stack(rot_deg),
@@ -609,13 +605,8 @@ def _vertex_count(mesh_set: MeshSet, device: torch.device) -> torch.Tensor:
     return torch.tensor([m.num_vertices for m in mesh_set.meshes], device=device)
 
 
-def _zoom_box(ctx: _Context, visible: torch.Tensor, T: torch.Tensor, K: torch.Tensor):
-    """Zoom boxes from the rendered masks only (test time) and the crop intrinsics at the network size."""
-    box = _zoom_box_only(ctx, visible, T, K)
-    return box, crop_intrinsics(K, box, ctx.net.config.input_size)
-
-
-def _zoom_box_only(ctx: _Context, visible: torch.Tensor, T: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+def _zoom_box(ctx: _Context, visible: torch.Tensor, T: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Zoom boxes from the rendered masks only (test time), in the aspect ratio of the network input."""
     h, w = ctx.net.config.input_size
     return zoom_box(visible, T, K, aspect=w / h)
 
