@@ -320,7 +320,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--assets", default=None, help="asset bundle to take the objects from (default: bundled)")
     d.add_argument("--out", default="out/demo.png", help="PNG to write")
     d.add_argument("--json", default=None, help="also write the metrics as JSON here")
-    d.add_argument("--iters", type=int, default=4, help="refinement iterations")
+    d.add_argument("--iters", type=int, default=None,
+                   help="refinement iterations (default: as many as the weights were trained to unroll, else 4)")
     d.add_argument("--objects", type=int, default=5, help="objects in the scene")
     d.add_argument("--seed", type=int, default=7, help="seed of the scene and the initial-pose noise")
     d.add_argument("--device", default="auto", help="cpu, cuda or auto")

@@ -31,7 +31,13 @@ from deepim_warp.evaluate import GREEN, RED, contours, rigid_float64
 from deepim_warp.geometry import angular_distance
 from deepim_warp.mesh import as_mesh_set
 from deepim_warp.metrics import Evaluator
-from deepim_warp.network import load_model
+from deepim_warp.network import (
+    DEFAULT_WEIGHTS,
+    WEIGHTS_ENV,
+    default_weights_path,
+    load_model,
+    trained_iterations,
+)
 from deepim_warp.refine import refine, rendered_masks
 from deepim_warp.render import random_lights, render
 from deepim_warp.scenes import default_intrinsics
@@ -47,21 +53,8 @@ __all__ = [
     "run_demo",
 ]
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "deepim_warp.safetensors"
-"""Where the bundled weights live inside the package."""
-
-WEIGHTS_ENV = "DEEPIM_WARP_WEIGHTS"
-"""Environment variable that points the demo (and ``deepim-warp eval`` without ``--weights``) elsewhere."""
-
-
 class MissingWeightsError(FileNotFoundError):
     """The weights file the demo needs does not exist."""
-
-
-def default_weights_path() -> Path:
-    """The weights the demo uses: ``$DEEPIM_WARP_WEIGHTS`` if set, else :data:`DEFAULT_WEIGHTS`."""
-    env = os.environ.get(WEIGHTS_ENV)
-    return Path(env) if env else DEFAULT_WEIGHTS
 
 
 @dataclass
@@ -188,7 +181,7 @@ def _scene_contours(scene: DemoScene, T: torch.Tensor, device, width: int = 2) -
 def run_demo(
     weights: str | os.PathLike | None = None,
     out: str | os.PathLike = "out/demo.png",
-    iters: int = 4,
+    iters: int | None = None,
     device: torch.device | str = "cpu",
     seed: int = 7,
     max_objects: int = 5,
@@ -201,7 +194,8 @@ def run_demo(
     Args:
         weights: the ``.safetensors`` file; None: :func:`default_weights_path`.
         out: the PNG to write (observed | initial contours in red | refined contours in green).
-        iters: refinement iterations.
+        iters: refinement iterations; None: as many as the weights were trained to unroll (recorded in the
+            file by training, see :func:`~deepim_warp.network.trained_iterations`), else 4.
         device: where to render and refine.
         seed: the scene's seed.
         max_objects: objects in the scene.
@@ -228,6 +222,8 @@ def run_demo(
         )
     dev = torch.device(device)
     model = load_model(path, device=dev)
+    if iters is None:
+        iters = trained_iterations(path) or 4
     scene = demo_scene(load_assets(assets_path, dev), seed=seed, max_objects=max_objects, device=dev)
     n = len(scene.meshes)
     t = time.perf_counter()

@@ -98,13 +98,29 @@ from torch import nn
 from deepim_warp.checks import ShapeError, check_float, check_number, check_shape, checking_values
 
 __all__ = [
+    "DEFAULT_WEIGHTS",
     "INPUT_CHANNELS",
+    "WEIGHTS_ENV",
     "DeepIMNet",
     "NetworkConfig",
     "count_parameters",
+    "default_weights_path",
     "load_model",
     "save_model",
+    "trained_iterations",
 ]
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "deepim_warp.safetensors"
+"""Where the bundled weights live inside the package (see the README for what they are and how they score)."""
+
+WEIGHTS_ENV = "DEEPIM_WARP_WEIGHTS"
+"""Environment variable that points ``refine(model=None)``, the demo and ``deepim-warp eval`` elsewhere."""
+
+
+def default_weights_path() -> Path:
+    """The weights used when none are given: ``$DEEPIM_WARP_WEIGHTS`` if set, else :data:`DEFAULT_WEIGHTS`."""
+    env = os.environ.get(WEIGHTS_ENV)
+    return Path(env) if env else DEFAULT_WEIGHTS
 
 INPUT_CHANNELS: tuple[str, ...] = (
     "observed_r",
@@ -446,7 +462,8 @@ def count_parameters(model: nn.Module, include_aux: bool = True, trainable_only:
     return total
 
 
-def save_model(model: DeepIMNet, path: str | os.PathLike, dtype: torch.dtype | None = None) -> Path:
+def save_model(model: DeepIMNet, path: str | os.PathLike, dtype: torch.dtype | None = None,
+               train_iter: int | None = None) -> Path:
     """Write a network's weights as safetensors, its config in the file's metadata and in a ``.json`` beside it.
 
     The file is written atomically (temporary file, then rename). No pickle is involved.
@@ -457,6 +474,8 @@ def save_model(model: DeepIMNet, path: str | os.PathLike, dtype: torch.dtype | N
             suffix ``.json``.
         dtype: store floating-point tensors in this dtype (e.g. ``torch.bfloat16`` halves the size);
             None keeps the model's dtype. :func:`load_model` converts back into a float32 model.
+        train_iter: the number of unrolled iterations the network was trained with, recorded so that a
+            tool can refine with that many by default (:func:`trained_iterations`); None: not recorded.
 
     Returns:
         The path of the weights file.
@@ -468,6 +487,8 @@ def save_model(model: DeepIMNet, path: str | os.PathLike, dtype: torch.dtype | N
         raise ValueError(f"path: the weights file must not end in .json (the config goes there), got {path}")
     if dtype is not None and not dtype.is_floating_point:
         raise ValueError(f"dtype: expected a floating-point dtype or None, got {dtype}")
+    if train_iter is not None and (not _is_int(train_iter) or train_iter < 1):
+        raise ValueError(f"train_iter: expected None or an int >= 1, got {train_iter!r}")
     tensors = {}
     for k, v in model.state_dict().items():
         v = v.detach()
@@ -476,6 +497,8 @@ def save_model(model: DeepIMNet, path: str | os.PathLike, dtype: torch.dtype | N
         tensors[k] = v.cpu().contiguous()
     config_json = json.dumps(model.config.to_dict(), sort_keys=True)
     metadata = {"format": _FORMAT, "format_version": _FORMAT_VERSION, "config": config_json}
+    if train_iter is not None:
+        metadata["train_iter"] = str(train_iter)
     path.parent.mkdir(parents=True, exist_ok=True)
     _atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=metadata))
     beside = {
@@ -485,9 +508,33 @@ def save_model(model: DeepIMNet, path: str | os.PathLike, dtype: torch.dtype | N
         "dtype": str(dtype or next(model.parameters()).dtype).removeprefix("torch."),
         "num_parameters": count_parameters(model),
         "config": model.config.to_dict(),
+        **({"train_iter": train_iter} if train_iter is not None else {}),
     }
     _atomic_write(path.with_suffix(".json"), lambda tmp: Path(tmp).write_text(json.dumps(beside, indent=2) + "\n"))
     return path
+
+
+def trained_iterations(path: str | os.PathLike) -> int | None:
+    """The unrolled iterations a weights file's network was trained with (:func:`save_model`'s
+    ``train_iter``), or None where the file does not record it."""
+    value = _read_metadata(Path(path)).get("train_iter")
+    return int(value) if value is not None else None
+
+
+def _read_metadata(path: Path) -> dict:
+    if not path.is_file():
+        raise FileNotFoundError(f"path: no weights file at {path}")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+    except SafetensorError as e:
+        raise ValueError(f"path: {path} is not a safetensors file ({e})") from None
+    if metadata.get("format") != _FORMAT or "config" not in metadata:
+        raise ValueError(
+            f"path: {path} is not a deepim-warp network weights file (metadata format "
+            f"{metadata.get('format')!r}, expected {_FORMAT!r} with a 'config' entry)"
+        )
+    return metadata
 
 
 def load_model(path: str | os.PathLike, device: torch.device | str | None = None) -> DeepIMNet:
@@ -505,18 +552,7 @@ def load_model(path: str | os.PathLike, device: torch.device | str | None = None
             do not match the stored config.
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"path: no weights file at {path}")
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            metadata = f.metadata() or {}
-    except SafetensorError as e:
-        raise ValueError(f"path: {path} is not a safetensors file ({e})") from None
-    if metadata.get("format") != _FORMAT or "config" not in metadata:
-        raise ValueError(
-            f"path: {path} is not a deepim-warp network weights file (metadata format "
-            f"{metadata.get('format')!r}, expected {_FORMAT!r} with a 'config' entry)"
-        )
+    metadata = _read_metadata(path)
     config = NetworkConfig.from_dict(json.loads(metadata["config"]))
     model = DeepIMNet(config)
     state = load_file(str(path))
@@ -534,6 +570,9 @@ def _atomic_write(path: Path, write) -> None:
     os.close(fd)
     try:
         write(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes the file private; a weights file is for sharing
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -60,7 +60,7 @@ import torch
 from deepim_warp.checks import ShapeError, check_finite, check_intrinsics, check_shape, trusted
 from deepim_warp.geometry import DeltaMode, check_pose, delta_to_pose, sanitize_delta
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
-from deepim_warp.network import DeepIMNet, load_model
+from deepim_warp.network import WEIGHTS_ENV, DeepIMNet, default_weights_path, load_model
 from deepim_warp.render import Light, _light_tensors, project_vertices, rasterize, render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
@@ -154,7 +154,9 @@ def refine(
         iters: number of refinement iterations, >= 1 (the paper tests with 2 and 4).
         model: a :class:`~deepim_warp.network.DeepIMNet`, or the path of a ``.safetensors`` file written by
             :func:`~deepim_warp.network.save_model` (loaded with :func:`~deepim_warp.network.load_model`;
-            no pickle). Required until default weights ship.
+            no pickle; a file is loaded once per device and kept while it is unchanged). None: the bundled
+            weights (``$DEEPIM_WARP_WEIGHTS`` overrides), a small model trained on the CPU that is best at
+            ``iters=2``: see the README for what it scores.
         device: where to compute. Default: the device of the torch inputs (``image``, ``pose0``, ``K``,
             ``depth``) if one is not the CPU, else the model's device, else the CPU.
         return_history: also return a :class:`RefineResult`.
@@ -186,7 +188,8 @@ def refine(
         one, else a tensor on ``pose0``'s device. With ``return_history=True``, ``(T_co, RefineResult)``.
 
     Raises:
-        ValueError: ``model`` is None, or an argument has a bad value (non-finite or non-rigid ``pose0``,
+        FileNotFoundError: ``model`` names no file (or is None and no bundled weights are found).
+        ValueError: an argument has a bad value (non-finite or non-rigid ``pose0``,
             non-positive focal length in ``K``, float ``image`` outside [0, 1], ``iters < 1``, missing
             ``depth`` for a depth model, a model on another device); the message names the argument.
         ShapeError: a shape is wrong or the batch sizes of ``image``, ``K``, ``mesh``, ``pose0``,
@@ -208,10 +211,12 @@ def refine(
     if profile is not None and not isinstance(profile, dict):
         raise TypeError(f"profile: expected None or a dict to add phase timings to, got {type(profile).__name__}")
     if model is None:
-        raise ValueError(
-            "model: no default weights are bundled yet (they arrive with the training issue); pass model= "
-            "a DeepIMNet or the path of a .safetensors file written by deepim_warp.save_model"
-        )
+        model = default_weights_path()
+        if not model.is_file():
+            raise FileNotFoundError(
+                f"model: none given, and no weights file at {model} (the bundled weights, or ${WEIGHTS_ENV}); "
+                "pass model= a DeepIMNet or the path of a .safetensors file written by deepim_warp.save_model"
+            )
     if not isinstance(model, (DeepIMNet, str, os.PathLike)):
         raise TypeError(
             f"model: expected a DeepIMNet or a path to a .safetensors file, got {type(model).__name__}"
@@ -220,7 +225,7 @@ def refine(
     if not isinstance(model, DeepIMNet) and not os.path.isfile(model):
         raise FileNotFoundError(f"model: no weights file at {os.fspath(model)!r}")
     dev = _resolve_device(device, {"image": image, "pose0": pose0, "K": K, "depth": depth}, model)
-    net = load_model(model, device=dev) if not isinstance(model, DeepIMNet) else model
+    net = _load_cached(model, dev) if not isinstance(model, DeepIMNet) else model
     _check_model_device(net, dev)
     cfg = net.config
     amp = dev.type == "cuda" if amp is None else bool(amp)
@@ -674,6 +679,23 @@ def _add(profile: dict | None, name: str, seconds: float) -> None:
 
 # --------------------------------------------------------------------------------------------------------------
 # input checks and conversion
+
+
+_loaded: OrderedDict[tuple, DeepIMNet] = OrderedDict()
+
+
+def _load_cached(path, dev: torch.device) -> DeepIMNet:
+    """``load_model(path)`` on ``dev``, reused while the file is unchanged (a few files, most recent kept)."""
+    p = os.path.abspath(os.fspath(path))
+    st = os.stat(p)
+    key = (p, st.st_mtime_ns, st.st_size, str(dev))
+    net = _loaded.get(key)
+    if net is None:
+        net = _loaded[key] = load_model(p, device=dev)
+        while len(_loaded) > 4:
+            _loaded.popitem(last=False)
+    _loaded.move_to_end(key)
+    return net
 
 
 def _is_int(v: object) -> bool:

@@ -20,6 +20,7 @@ from deepim_warp.network import (
     count_parameters,
     load_model,
     save_model,
+    trained_iterations,
 )
 
 TINY = 0.125
@@ -252,6 +253,28 @@ def test_save_load_round_trip(tmp_path, gen):
     got16 = loaded16(x, obj_idx=idx)
     assert torch.allclose(got16["trans"], ref["trans"], atol=0.05 * ref["trans"].abs().max().item() + 1e-3)
     assert not torch.equal(got16["trans"], ref["trans"])
+
+
+def test_trained_iterations_are_recorded(tmp_path):
+    net = _net()
+    plain = save_model(net, tmp_path / "plain.safetensors")
+    assert trained_iterations(plain) is None and "train_iter" not in json.loads(plain.with_suffix(".json").read_text())
+    two = save_model(net, tmp_path / "two.safetensors", train_iter=2)
+    assert trained_iterations(two) == 2 and json.loads(two.with_suffix(".json").read_text())["train_iter"] == 2
+    for bad in (0, 2.0, "2"):
+        with pytest.raises(ValueError, match="train_iter"):
+            save_model(net, tmp_path / "bad.safetensors", train_iter=bad)
+    with pytest.raises(FileNotFoundError, match="path"):
+        trained_iterations(tmp_path / "missing.safetensors")
+
+
+def test_bundled_weights_load_and_fit_the_size_budget():
+    from deepim_warp.network import DEFAULT_WEIGHTS
+
+    assert DEFAULT_WEIGHTS.stat().st_size < 25e6
+    net = load_model(DEFAULT_WEIGHTS)
+    assert not net.config.aux_heads and net.config.center_input
+    assert trained_iterations(DEFAULT_WEIGHTS) == 2
 
 
 def test_load_errors(tmp_path):

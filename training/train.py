@@ -511,7 +511,7 @@ def export_weights(model: DeepIMNet, config: TrainConfig, path: str | os.PathLik
         dtype = torch.bfloat16
     else:
         dtype = torch.float32 if 4 * n + 65536 <= budget else torch.bfloat16
-    path = save_model(export, path, dtype=dtype)
+    path = save_model(export, path, dtype=dtype, train_iter=config.train_iter)
     size = path.stat().st_size
     if size > budget:
         raise ValueError(
