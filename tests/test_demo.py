@@ -37,6 +37,19 @@ def test_demo_runs_with_a_weights_file_from_the_environment(tmp_path, bundle, we
     assert len(doc["rot_err_deg"]["init"]) == len(doc["objects"]) == len(doc["rot_err_deg"]["refined"])
 
 
+def test_demo_with_the_bundled_weights_improves_the_initial_poses(tmp_path, bundle, monkeypatch, capsys):
+    """The README's main job, as shipped: the bundled weights, as many iterations as they were trained with."""
+    monkeypatch.delenv(WEIGHTS_ENV, raising=False)
+    js = tmp_path / "demo.json"
+    assert main(["demo", "--assets", bundle, "--out", str(tmp_path / "demo.png"), "--json", str(js),
+                 "--device", "cpu"]) == 0
+    doc = json.loads(js.read_text())
+    assert doc["iters"] == 2
+    mean = lambda v: sum(v) / len(v)
+    for err in ("rot_err_deg", "trans_err_cm"):
+        assert mean(doc[err]["refined"]) < mean(doc[err]["init"]), err
+
+
 def test_missing_weights_fail_clearly(tmp_path, bundle, monkeypatch, capsys):
     missing = tmp_path / "nothing.safetensors"
     monkeypatch.setenv(WEIGHTS_ENV, str(missing))

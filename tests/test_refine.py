@@ -328,10 +328,16 @@ def test_model_from_a_safetensors_path(tmp_path, gen, box):
                                refine(img, _K(), box, T0, iters=1, model=net), rtol=0, atol=1e-6)
 
 
-def test_model_is_required_and_checked(gen, box):
-    with pytest.raises(ValueError, match="model=") as e:
-        refine(_image(gen), _K(), box, _pose())
-    assert "training" in str(e.value)
+def test_model_defaults_to_the_bundled_weights_and_is_checked(gen, box, monkeypatch, tmp_path):
+    from deepim_warp.network import DEFAULT_WEIGHTS, WEIGHTS_ENV
+
+    img, T0 = _image(gen), _pose()
+    T = refine(img, _K(), box, T0, iters=2)
+    assert float((T - T0).abs().max()) > 1e-4  # a trained network moves the pose
+    torch.testing.assert_close(T, refine(img, _K(), box, T0, iters=2, model=str(DEFAULT_WEIGHTS)), rtol=0, atol=0)
+    monkeypatch.setenv(WEIGHTS_ENV, str(tmp_path / "none.safetensors"))
+    with pytest.raises(FileNotFoundError, match="model: none given"):
+        refine(img, _K(), box, T0)
     with pytest.raises(TypeError, match="model"):
         refine(_image(gen), _K(), box, _pose(), model=object())
     with pytest.raises(FileNotFoundError, match="model"):
