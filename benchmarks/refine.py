@@ -11,7 +11,8 @@ comes from profiled calls and the headline latency from unprofiled ones, the two
 - ``network``: building the input stack and the forward pass (bf16 autocast on CUDA; channels_last weights);
 - ``update``: the disentangled update (``delta_to_pose``) and the update sizes.
 
-The network is a randomly initialised ``DeepIMNet`` (no trained weights exist yet) with small random head
+The network is a randomly initialised ``DeepIMNet`` of the chosen width and input size (timing needs no trained
+weights; the bundled ones are much smaller than the paper's network) with small random head
 weights, so that poses move and every iteration renders a new pose. The object is a procedural sphere
 (``--subdivisions``) or any mesh file (``--mesh``), seen by a VGA-like camera (LINEMOD's focal length, scaled
 to ``--image-size``) at 0.5 - 0.9 m.
