@@ -44,7 +44,7 @@ def test_demo_with_the_bundled_weights_improves_the_initial_poses(tmp_path, bund
     assert main(["demo", "--assets", bundle, "--out", str(tmp_path / "demo.png"), "--json", str(js),
                  "--device", "cpu"]) == 0
     doc = json.loads(js.read_text())
-    assert doc["iters"] == 2
+    assert doc["iters"] == 4
     mean = lambda v: sum(v) / len(v)
     for err in ("rot_err_deg", "trans_err_cm"):
         assert mean(doc[err]["refined"]) < mean(doc[err]["init"]), err

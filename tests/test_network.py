@@ -274,7 +274,7 @@ def test_bundled_weights_load_and_fit_the_size_budget():
     assert DEFAULT_WEIGHTS.stat().st_size < 25e6
     net = load_model(DEFAULT_WEIGHTS)
     assert not net.config.aux_heads and net.config.center_input
-    assert trained_iterations(DEFAULT_WEIGHTS) == 2
+    assert trained_iterations(DEFAULT_WEIGHTS) == 4
 
 
 def test_load_errors(tmp_path):
