@@ -166,22 +166,22 @@ def _time_graph(args, device, image, K, T0, mesh, net, amp) -> dict:
     def call():
         return refine(image, K, mesh, T0, iters=args.iters, model=net, amp=amp, cuda_graph=True)
 
-    t = time.perf_counter()
-    call()
-    _sync(device)
-    first_s = time.perf_counter() - t
+    first_s = _timed(call, device)
     for _ in range(args.warmup):
         call()
-    times = []
-    for _ in range(args.repeats):
-        t = time.perf_counter()
-        call()
-        _sync(device)
-        times.append(time.perf_counter() - t)
+    times = [_timed(call, device) for _ in range(args.repeats)]
     median_ms = statistics.median(times) * 1e3
     B = T0.shape[0]
     return {"latency_ms_median": median_ms, "latency_ms_min": min(times) * 1e3, "first_call_s": first_s,
             "objects_per_s": B / (median_ms / 1e3), "object_iters_per_s": B * args.iters / (median_ms / 1e3)}
+
+
+def _timed(call, device: torch.device) -> float:
+    """Seconds of one ``call()``, the device synchronised before the clock stops."""
+    t = time.perf_counter()
+    call()
+    _sync(device)
+    return time.perf_counter() - t
 
 
 def _sync(device: torch.device) -> None:
@@ -229,10 +229,7 @@ def main(argv: list[str] | None = None) -> dict:
         def call(profile=None, image=image, K=K, T0=T0):
             return refine(image, K, mesh, T0, iters=args.iters, model=net, amp=amp, profile=profile)
 
-        t_first = time.perf_counter()
-        call()  # first call: warp kernel compilation / cuDNN autotuning on a fresh process
-        _sync(device)
-        first_s = time.perf_counter() - t_first
+        first_s = _timed(call, device)  # first call: warp kernel compilation / cuDNN autotuning on a fresh process
         for _ in range(args.warmup):
             call()
         _sync(device)
@@ -240,15 +237,9 @@ def main(argv: list[str] | None = None) -> dict:
         # each column is the median over the repeats.
         times, prof_times, phase_runs = [], [], []
         for _ in range(args.repeats):
-            t = time.perf_counter()
-            call()
-            _sync(device)
-            times.append(time.perf_counter() - t)
+            times.append(_timed(call, device))
             phases: dict[str, float] = {}
-            t = time.perf_counter()
-            call(profile=phases)
-            _sync(device)
-            prof_times.append(time.perf_counter() - t)
+            prof_times.append(_timed(lambda p=phases: call(profile=p), device))
             phase_runs.append(phases)
         if args.cprofile and B == min(args.batch):
             _write_cprofile(call, device, args.cprofile)
