@@ -122,6 +122,7 @@ def default_weights_path() -> Path:
     env = os.environ.get(WEIGHTS_ENV)
     return Path(env) if env else DEFAULT_WEIGHTS
 
+
 INPUT_CHANNELS: tuple[str, ...] = (
     "observed_r",
     "observed_g",
