@@ -61,7 +61,7 @@ from deepim_warp.checks import ShapeError, check_finite, check_intrinsics, check
 from deepim_warp.geometry import DeltaMode, check_pose, delta_to_pose, sanitize_delta
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.network import WEIGHTS_ENV, DeepIMNet, default_weights_path, load_model
-from deepim_warp.render import Light, _light_tensors, project_vertices, rasterize, render
+from deepim_warp.render import Light, project_vertices, rasterize, render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
 __all__ = ["PHASES", "RefineResult", "refine", "rendered_masks"]
@@ -540,7 +540,7 @@ def _static_context(ctx: _Context, inputs: dict[str, torch.Tensor], shininess: f
 def _light_inputs(light: Light | None, b: int, device: torch.device) -> dict[str, torch.Tensor]:
     """The light as per-view float32 tensors on ``device`` (a graph cannot copy Python numbers in)."""
     return {k: v.expand(b, *v.shape[1:]).contiguous()
-            for k, v in _light_tensors(light or Light(), b, device, torch.float32).items()}
+            for k, v in (light or Light()).per_view(b, device).items()}
 
 
 def _mesh_sources(mesh_set: MeshSet) -> tuple:

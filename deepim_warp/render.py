@@ -71,6 +71,31 @@ class Light:
     shininess: float = 20.0
     color: torch.Tensor | Sequence[float] = (1.0, 1.0, 1.0)
 
+    def per_view(self, batch: int, device: torch.device | str, dtype: torch.dtype = torch.float32
+                 ) -> dict[str, torch.Tensor]:
+        """The light as tensors with one entry per view, as :func:`render` uses it.
+
+        Returns ``direction`` (batch, 3) normalised, ``ambient``, ``diffuse``, ``specular`` (batch,) and
+        ``color`` (batch, 3) on ``device`` in ``dtype`` (``shininess`` stays a Python number). A shared entry
+        is expanded (a view, not a copy); a per-view entry must have ``batch`` rows, else a ShapeError names it.
+        """
+        def entry(x, shape, name):
+            t = torch.as_tensor(x, dtype=dtype, device=device)
+            if t.dim() == len(shape):
+                t = t.expand(batch, *shape)
+            if t.shape != (batch, *shape):
+                raise ShapeError(f"light.{name}: expected shape {shape} or {(batch, *shape)}, got {tuple(t.shape)}")
+            return t
+
+        d = entry(self.direction, (3,), "direction")
+        return {
+            "direction": d / d.norm(dim=-1, keepdim=True).clamp(min=1e-12),
+            "ambient": entry(self.ambient, (), "ambient"),
+            "diffuse": entry(self.diffuse, (), "diffuse"),
+            "specular": entry(self.specular, (), "specular"),
+            "color": entry(self.color, (3,), "color"),
+        }
+
 
 def random_lights(batch: int, generator: torch.Generator | None = None, device: torch.device | str = "cpu") -> Light:
     """One random light per view, as DeepIM's synthetic data uses (paper 4.1).
@@ -349,26 +374,6 @@ def barycentrics(
     return bary, vid
 
 
-def _light_tensors(light: Light, B: int, device, dtype) -> dict[str, torch.Tensor]:
-    def per_view(x, shape, name):
-        t = torch.as_tensor(x, dtype=dtype, device=device)
-        if t.dim() == len(shape):
-            t = t.expand(B, *shape)
-        if t.shape != (B, *shape):
-            raise ShapeError(f"light.{name}: expected shape {shape} or {(B, *shape)}, got {tuple(t.shape)}")
-        return t
-
-    d = per_view(light.direction, (3,), "direction")
-    d = d / d.norm(dim=-1, keepdim=True).clamp(min=1e-12)
-    return {
-        "direction": d,
-        "ambient": per_view(light.ambient, (), "ambient"),
-        "diffuse": per_view(light.diffuse, (), "diffuse"),
-        "specular": per_view(light.specular, (), "specular"),
-        "color": per_view(light.color, (3,), "color"),
-    }
-
-
 def render(
     meshes: Mesh | Sequence[Mesh] | MeshSet,
     T_co: torch.Tensor,
@@ -417,7 +422,7 @@ def render(
     T = T_co if T_co.dim() == 4 else T_co[:, None]
     B = ids.shape[0]
     device, dtype = T.device, T.dtype
-    lt = _light_tensors(light or Light(), B, device, dtype)
+    lt = (light or Light()).per_view(B, device, dtype)
     if differentiable is None:
         differentiable = dtype != torch.float32 or (torch.is_grad_enabled() and _wants_grad(mesh_set, T_co, K, lt))
     if not differentiable:
