@@ -21,6 +21,9 @@ if os.environ.get("DEEPIM_WARP_VERBOSE") != "1" and wp.config.log_level <= wp.LO
 def warp_device(device: torch.device) -> wp.context.Device:
     """The warp device for a torch device (initialises warp on first use)."""
     wp.init()  # a no-op after the first call
+    device = torch.device(device)
+    if device.type == "cuda" and device.index is None:  # warp needs the index; "cuda" means torch's current one
+        device = torch.device("cuda", torch.cuda.current_device())
     return wp.device_from_torch(device)
 
 
