@@ -380,14 +380,16 @@ def _mixed_scene(gen, device, box, sphere):
     return _image(gen, device=device), _K(device), [box, sphere, box, sphere, sphere], T0
 
 
-def _assert_same_refinement(got, want):
+def _assert_same_refinement(got, want, scale: float = 1.0):
+    """Same poses, flags, boxes and update sizes; ``scale`` widens every tolerance (CUDA: TF32 convolutions
+    over batches of different composition differ in the last bits)."""
     (T_got, r_got), (T_want, r_want) = got, want
-    torch.testing.assert_close(T_got, T_want, rtol=0, atol=1e-5)
-    torch.testing.assert_close(r_got.poses, r_want.poses, rtol=0, atol=1e-5)
+    torch.testing.assert_close(T_got, T_want, rtol=0, atol=1e-5 * scale)
+    torch.testing.assert_close(r_got.poses, r_want.poses, rtol=0, atol=1e-5 * scale)
     assert torch.equal(r_got.outside, r_want.outside) and torch.equal(r_got.iterations, r_want.iterations)
-    torch.testing.assert_close(r_got.boxes, r_want.boxes, rtol=0, atol=1e-3, equal_nan=True)
-    torch.testing.assert_close(r_got.rot_update_deg, r_want.rot_update_deg, rtol=0, atol=1e-3)
-    torch.testing.assert_close(r_got.trans_update_cm, r_want.trans_update_cm, rtol=0, atol=1e-4)
+    torch.testing.assert_close(r_got.boxes, r_want.boxes, rtol=0, atol=1e-3 * scale, equal_nan=True)
+    torch.testing.assert_close(r_got.rot_update_deg, r_want.rot_update_deg, rtol=0, atol=1e-3 * scale)
+    torch.testing.assert_close(r_got.trans_update_cm, r_want.trans_update_cm, rtol=0, atol=1e-4 * scale)
 
 
 @pytest.mark.parametrize("use_depth", [False, True])
@@ -453,7 +455,9 @@ def test_cuda_graph_replays_new_inputs_and_sees_weight_changes(cuda_device, gen,
     mod = importlib.import_module("deepim_warp.refine")
     net = _sensitive(_net(device=cuda_device))
     img, K, meshes, T0 = _mixed_scene(gen, cuda_device, box, sphere)
-    kw = dict(iters=2, model=net, return_history=True)
+    # float32 (bf16 is checked at the end): the replay must give the eager default path's result on the same
+    # inputs; a replay that read stale inputs or weights would be off by the 1 cm / 0.01 changes below.
+    kw = dict(iters=2, model=net, return_history=True, amp=False)
     refine(img, K, meshes, T0, cuda_graph=True, **kw)  # capture
     # New poses, a new image and a new light in the same shapes: one graph, replayed on the new inputs.
     T1 = T0.clone()
@@ -463,17 +467,21 @@ def test_cuda_graph_replays_new_inputs_and_sees_weight_changes(cuda_device, gen,
 
     light = Light(direction=(0.3, -0.2, -1.0), ambient=0.4)
     _assert_same_refinement(refine(img1, K, meshes, T1, cuda_graph=True, light=light, **kw),
-                            refine(img1, K, meshes, T1, light=light, **kw))
+                            refine(img1, K, meshes, T1, light=light, **kw), scale=20)
     assert len(mod._graphs[net]) == 1
     with torch.no_grad():  # weights changed in place (load_state_dict does this): the replay reads them
         net.trans_head.bias.add_(0.01)
-    _assert_same_refinement(refine(img, K, meshes, T0, cuda_graph=True, **kw), refine(img, K, meshes, T0, **kw))
+    _assert_same_refinement(refine(img, K, meshes, T0, cuda_graph=True, **kw), refine(img, K, meshes, T0, **kw),
+                            scale=20)
     assert len(mod._graphs[net]) == 1
     refine(img[None].expand(2, -1, -1, -1), K, meshes[:2], T0[:2], cuda_graph=True, **kw)  # another shape
     assert len(mod._graphs[net]) == 2
     prof: dict[str, float] = {}
     refine(img, K, meshes, T0, cuda_graph=True, profile=prof, **kw)
     assert prof["graph"] > 0 and prof["prepare"] > 0
+    kw["amp"] = True  # bf16 autocast, captured as a graph of its own, stays close to the eager bf16 path
+    T_bf16 = refine(img, K, meshes, T0, cuda_graph=True, **kw)[0]
+    torch.testing.assert_close(T_bf16, refine(img, K, meshes, T0, **kw)[0], rtol=0, atol=5e-3)
 
 
 # --------------------------------------------------------------------------------------------------------------
