@@ -691,7 +691,10 @@ def _load_cached(path, dev: torch.device) -> DeepIMNet:
     key = (p, st.st_mtime_ns, st.st_size, str(dev))
     net = _loaded.get(key)
     if net is None:
-        net = _loaded[key] = load_model(p, device=dev)
+        net = load_model(p, device=dev)
+        if dev.type == "cuda":  # cuDNN's fast convolutions under bf16 want NHWC; the input follows the weights
+            net = net.to(memory_format=torch.channels_last)
+        _loaded[key] = net
         while len(_loaded) > 4:
             _loaded.popitem(last=False)
     _loaded.move_to_end(key)

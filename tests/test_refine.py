@@ -545,7 +545,7 @@ def test_bad_inputs_raise_naming_the_argument(index, box):
 # CUDA
 
 
-def test_cuda_paths_agree(cuda_device, gen, box, sphere):
+def test_cuda_paths_agree(cuda_device, gen, box, sphere, tmp_path):
     import warp as wp
 
     img = _image(gen)
@@ -564,6 +564,15 @@ def test_cuda_paths_agree(cuda_device, gen, box, sphere):
     got_bf16 = refine(img.to(cuda_device), _K(cuda_device), [box, sphere], T0.to(cuda_device), iters=2,
                       model=net_gpu)
     torch.testing.assert_close(got_bf16.cpu(), got, rtol=0, atol=5e-3)
+    # A weights file loaded onto CUDA runs channels_last (as the benchmark's figures assume), same result.
+    path = save_model(net_gpu, tmp_path / "net.safetensors")
+    got_path = refine(img.to(cuda_device), _K(cuda_device), [box, sphere], T0.to(cuda_device), iters=2,
+                      model=path, amp=False)
+    torch.testing.assert_close(got_path.cpu(), got, rtol=0, atol=1e-4)
+    from deepim_warp.refine import _load_cached
+
+    loaded = _load_cached(path, got_path.device)
+    assert loaded.encoder["conv1"].weight.is_contiguous(memory_format=torch.channels_last)
     if wp.is_cpu_available():  # a CUDA-only warp build cannot run the CPU side
         want = refine(img, _K(), [box, sphere], T0, iters=2, model=_sensitive(_net()))
         torch.testing.assert_close(got, want, rtol=0, atol=1e-4)
