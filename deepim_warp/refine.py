@@ -539,8 +539,7 @@ def _static_context(ctx: _Context, inputs: dict[str, torch.Tensor], shininess: f
 
 def _light_inputs(light: Light | None, b: int, device: torch.device) -> dict[str, torch.Tensor]:
     """The light as per-view float32 tensors on ``device`` (a graph cannot copy Python numbers in)."""
-    return {k: v.expand(b, *v.shape[1:]).contiguous()
-            for k, v in (light or Light()).per_view(b, device).items()}
+    return {k: v.contiguous() for k, v in (light or Light()).per_view(b, device).items()}
 
 
 def _mesh_sources(mesh_set: MeshSet) -> tuple:
