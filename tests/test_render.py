@@ -251,7 +251,6 @@ def test_lambert_shading_matches_formula(device):
     assert out.rgb.shape == (4, 3, H, W) and len({round(float(v), 5) for v in out.rgb[:, 1, 60, 80]}) == 4
 
 
-
 def test_light_per_view_expands_normalises_and_names_bad_entries():
     lt = Light(direction=(0.0, 3.0, -4.0), ambient=0.25, color=torch.rand(3, 3)).per_view(3, "cpu", torch.float64)
     assert lt["direction"].shape == (3, 3) and lt["direction"].dtype == torch.float64
@@ -260,10 +259,11 @@ def test_light_per_view_expands_normalises_and_names_bad_entries():
     assert lt["color"].shape == (3, 3)
     with pytest.raises(ShapeError, match=r"light\.color.*\(3,\).*\(2, 3\)"):
         Light(color=torch.rand(2, 3)).per_view(4, "cpu")
+    T = torch.eye(4)[None].clone()
+    T[0, 2, 3] = 0.5
     with pytest.raises(ShapeError, match=r"light\.ambient"):
-        T = torch.eye(4)[None].clone()
-        T[0, 2, 3] = 0.5
         render(make_sphere(0.05), T, K0, (H, W), light=Light(ambient=torch.ones(2)))
+
 
 def _interior(mask: torch.Tensor, margin: int = 2) -> torch.Tensor:
     m = mask[:, 0].cpu().numpy() > 0
