@@ -26,6 +26,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import platform
@@ -92,6 +93,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--cprofile", default=None,
                    help="also write a Python profile (cProfile, by cumulative and by own time) of one call at "
                         "the smallest batch to this text file: where host-side overhead goes")
+    p.add_argument("--kernel-profile", default=None,
+                   help="also write the device kernels of one call at the largest batch (torch.profiler, sorted by "
+                        "their own device time; the default path and, with --cuda-graph, one graph replay) to this "
+                        "text file: which kernels the time outside the network goes to")
     return p
 
 
@@ -157,6 +162,25 @@ def _write_cprofile(call, device: torch.device, path: str) -> None:
         pstats.Stats(prof, stream=buf).sort_stats(key).print_stats(45)
     with open(path, "w") as f:
         f.write(buf.getvalue())
+    print(f"wrote {path}")
+
+
+def _write_kernel_profile(calls: dict, device: torch.device, path: str, rows: int = 40) -> None:
+    """Profile one (warm) call of each entry of ``calls`` and write its kernels by own device time."""
+    from torch.profiler import ProfilerActivity, profile
+
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    sort = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    with open(path, "w") as f:
+        for name, call in calls.items():
+            call()  # warm: the profile shows a steady-state call (a graph replay, not its capture)
+            _sync(device)
+            with profile(activities=activities) as prof:
+                call()
+                _sync(device)
+            f.write(f"## {name}\n\n")
+            f.write(prof.key_averages().table(sort_by=sort, row_limit=rows, max_name_column_width=70))
+            f.write("\n\n")
     print(f"wrote {path}")
 
 
@@ -244,6 +268,15 @@ def main(argv: list[str] | None = None) -> dict:
         if args.cprofile and B == min(args.batch):
             _write_cprofile(call, device, args.cprofile)
         ops = _count_ops(call) if args.count_ops and B == min(args.batch) else None
+        if args.kernel_profile and B == max(args.batch):
+            calls = {f"default path, batch {B}": call}
+            if args.cuda_graph:
+                calls[f"cuda_graph=True replay, batch {B}"] = functools.partial(
+                    refine, image, K, mesh, T0, iters=args.iters, model=net, amp=amp, cuda_graph=True)
+            try:
+                _write_kernel_profile(calls, device, args.kernel_profile)
+            except Exception as e:  # a profiler without device support must not cost the timing rows
+                print(f"--kernel-profile failed: {type(e).__name__}: {e}")
         graph = None
         if args.cuda_graph:
             try:
