@@ -3,8 +3,8 @@
 Each iteration, for every object that is still being refined:
 
 1. **Visibility pass** (phase ``"render"``). The mesh is rasterized at the current pose into the *full* image
-   (``(H, W)`` of ``image``, with ``K``): visibility only (:func:`deepim_warp.render.rasterize`: z-buffer and
-   resolve, no barycentrics, no shading), which gives the rendered mask the zoom box is computed from. This is
+   (``(H, W)`` of ``image``, with ``K``): visibility only (:func:`deepim_warp.render.coverage`: the z-buffer
+   alone, no ids, no barycentrics, no shading), which gives the rendered mask the zoom box is computed from. This is
    the paper's rendered mask exactly, clipped to the image like any rendering, at the cost of one z-buffer
    pass, and only over the part of the image the projected vertices can cover (see :func:`rendered_masks`;
    tested equal to a full-size render's mask). (A box from projected model points alone would not be
@@ -61,7 +61,7 @@ from deepim_warp.checks import ShapeError, check_finite, check_intrinsics, check
 from deepim_warp.geometry import DeltaMode, check_pose, delta_to_pose, sanitize_delta
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.network import WEIGHTS_ENV, DeepIMNet, default_weights_path, load_model
-from deepim_warp.render import Light, project_vertices, rasterize, render
+from deepim_warp.render import Light, coverage, project_vertices, render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
 __all__ = ["PHASES", "RefineResult", "refine", "rendered_masks"]
@@ -424,7 +424,7 @@ def _iterate(ctx: _Context, T_prev: torch.Tensor, box: torch.Tensor, K: torch.Te
         obs = _observed_crops(ctx, box, ids_img)
     with _phase(ctx, "render"):
         rend = render(ctx.mesh_set, T_a, K_crop, ctx.net.config.input_size, mesh_ids=mesh_ids, light=ctx.light,
-                      near=_NEAR, far=_FAR)
+                      near=_NEAR, far=_FAR, outputs=("rgb", "mask", "depth"))
     with _phase(ctx, "network"):
         x = _network_input(ctx, obs, rend, T_a)
         quat, trans = _predict(ctx, x, obj)
@@ -569,7 +569,7 @@ def rendered_masks(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids
     dev = T.device
     if not windowed:
         _, verts_pix, ids = project_vertices(mesh_set, T, K, mesh_ids)
-        return (rasterize(mesh_set, verts_pix, ids, (H, W), near=_NEAR, far=_FAR).slot >= 0)[:, None]
+        return coverage(mesh_set, verts_pix, ids, (H, W), near=_NEAR, far=_FAR)[:, None]
     if vertex_count is None:
         vertex_count = _vertex_count(mesh_set, dev)
     _, verts_pix, ids = project_vertices(mesh_set, T, K, mesh_ids)  # (b, 1, V, 3) x px, y px, z m
@@ -597,10 +597,10 @@ def rendered_masks(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids
     ox = x0[sel].clamp(max=W - ww)
     oy = y0[sel].clamp(max=H - wh)
     shift = torch.stack([ox, oy, torch.zeros_like(ox)], dim=-1).to(verts_pix.dtype)  # whole pixels
-    ras = rasterize(mesh_set, verts_pix[sel] - shift[:, None, None], ids[sel], (wh, ww), near=_NEAR, far=_FAR)
+    drawn = coverage(mesh_set, verts_pix[sel] - shift[:, None, None], ids[sel], (wh, ww), near=_NEAR, far=_FAR)
     rows = oy.long()[:, None] + torch.arange(wh, device=dev)[None]  # (s, wh)
     cols = ox.long()[:, None] + torch.arange(ww, device=dev)[None]  # (s, ww)
-    mask[sel[:, None, None], 0, rows[:, :, None], cols[:, None, :]] = ras.slot >= 0
+    mask[sel[:, None, None], 0, rows[:, :, None], cols[:, None, :]] = drawn
     return mask
 
 
@@ -638,9 +638,15 @@ def _network_input(ctx: _Context, obs: dict[str, torch.Tensor], rend, T: torch.T
         tz = T[:, 2, 3].float()[:, None, None, None]
         d_r, d_o = rend.depth.float(), obs["depth"]
         parts += [torch.where(d_r > 0, d_r - tz, 0.0), torch.where(d_o > 0, d_o - tz, 0.0)]
-    x = torch.cat(parts, dim=1)
-    if ctx.net.encoder["conv1"].weight.is_contiguous(memory_format=torch.channels_last) and x.dim() == 4:
-        x = x.contiguous(memory_format=torch.channels_last)
+    # Written once, straight into the network's layout (a cat, then a channels_last copy, is two passes).
+    fmt = (torch.channels_last if ctx.net.encoder["conv1"].weight.is_contiguous(memory_format=torch.channels_last)
+           else torch.contiguous_format)
+    b, _, h, w = parts[0].shape
+    x = torch.empty(b, sum(p.shape[1] for p in parts), h, w, device=parts[0].device, memory_format=fmt)
+    c = 0
+    for p in parts:
+        x[:, c : c + p.shape[1]].copy_(p)
+        c += p.shape[1]
     return x
 
 

@@ -39,10 +39,12 @@ from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.warp_runtime import warp_device, warp_stream
 
 __all__ = [
+    "OUTPUTS",
     "Light",
     "Rasterization",
     "RenderOutput",
     "barycentrics",
+    "coverage",
     "project_vertices",
     "random_lights",
     "rasterize",
@@ -147,15 +149,21 @@ class RenderOutput:
         bary: (B, 3, H, W) float perspective-correct barycentric coordinates of the visible face (0 on
             the background). With ``tri_id`` this is what attribute interpolation needs.
         mesh_id: (B, 1, H, W) int64 index of the visible mesh in the mesh list, -1 on the background.
+
+    A field left out of :func:`render`'s ``outputs`` is None.
     """
 
-    rgb: torch.Tensor
-    depth: torch.Tensor
-    mask: torch.Tensor
-    instance: torch.Tensor
-    tri_id: torch.Tensor
-    bary: torch.Tensor
-    mesh_id: torch.Tensor
+    rgb: torch.Tensor | None
+    depth: torch.Tensor | None
+    mask: torch.Tensor | None
+    instance: torch.Tensor | None
+    tri_id: torch.Tensor | None
+    bary: torch.Tensor | None
+    mesh_id: torch.Tensor | None
+
+
+OUTPUTS = ("rgb", "depth", "mask", "instance", "tri_id", "bary", "mesh_id")
+"""The fields of :class:`RenderOutput`, what :func:`render`'s ``outputs`` chooses from."""
 
 
 def _broadcast_inputs(
@@ -341,6 +349,25 @@ def rasterize(
     return Rasterization(slot=slot, face=face, mesh=mesh)
 
 
+def coverage(
+    meshes: Mesh | Sequence[Mesh] | MeshSet,
+    verts_pix: torch.Tensor,
+    mesh_ids: torch.Tensor,
+    size: tuple[int, int],
+    near: float = 0.01,
+    far: float = 100.0,
+    cull_backfaces: bool = False,
+) -> torch.Tensor:
+    """``(B, H, W)`` bool: where any slot is drawn; ``rasterize(...).slot >= 0`` without resolving ids.
+
+    The same z-buffer as :func:`rasterize` (arguments as there), read as "not empty": no slot, face or mesh
+    images are made, which is most of the memory traffic of a visibility-only pass.
+    """
+    mesh_set = as_mesh_set(meshes)
+    H, W = _check_size(size)
+    return _zbuffer(mesh_set, verts_pix, mesh_ids, H, W, near, far, cull_backfaces) != _raster.EMPTY_KEY
+
+
 def barycentrics(
     verts_pix: torch.Tensor,
     faces: torch.Tensor,
@@ -388,6 +415,7 @@ def render(
     far: float = 100.0,
     cull_backfaces: bool = False,
     differentiable: bool | None = None,
+    outputs: Sequence[str] | None = None,
 ) -> RenderOutput:
     """Render B views of a scene of N object slots with one z-buffer per view (objects occlude each other).
 
@@ -409,6 +437,9 @@ def render(
             runs them fused in one warp kernel (float32, no gradient, much faster). Default: torch only
             where a gradient is wanted (grad mode on and an input requires grad) or the dtype is not
             float32. Both give the same images.
+        outputs: the :class:`RenderOutput` fields wanted (names from :data:`OUTPUTS`; default all); the
+            others are None. The fused path then skips their work: e.g. ``("rgb", "mask", "depth")`` writes
+            no barycentrics and makes no int64 id images (what refinement and training read).
 
     Returns:
         A :class:`RenderOutput` in ``T_co``'s dtype and device. Gradients flow to ``T_co``, ``K``, vertex
@@ -418,6 +449,7 @@ def render(
     """
     mesh_set = as_mesh_set(meshes)
     H, W = _check_size(size)
+    wanted = _check_outputs(outputs)
     X_cam, verts_pix, ids = project_vertices(mesh_set, T_co, K, mesh_ids)
     T = T_co if T_co.dim() == 4 else T_co[:, None]
     B = ids.shape[0]
@@ -429,8 +461,8 @@ def render(
         if dtype != torch.float32:
             raise TypeError(f"T_co: the fused (differentiable=False) path renders float32, got {dtype}")
         out = _render_fused(mesh_set, X_cam, verts_pix, T, ids, (H, W), lt,
-                            float((light or Light()).shininess), shading, near, far, cull_backfaces)
-        return _with_background(out, background, H, W)
+                            float((light or Light()).shininess), shading, near, far, cull_backfaces, wanted)
+        return _select(_with_background(out, background, H, W), wanted)
     ras = rasterize(mesh_set, verts_pix, ids, (H, W), near=near, far=far, cull_backfaces=cull_backfaces)
 
     fg = ras.slot >= 0
@@ -494,7 +526,26 @@ def render(
         bary=bary_img,
         mesh_id=ras.mesh[:, None],
     )
-    return _with_background(out, background, H, W)
+    return _select(_with_background(out, background, H, W), wanted)
+
+
+def _check_outputs(outputs) -> frozenset[str]:
+    if outputs is None:
+        return frozenset(OUTPUTS)
+    if isinstance(outputs, str) or not all(isinstance(o, str) for o in outputs):
+        raise TypeError(f"outputs: expected a sequence of field names from {OUTPUTS}, got {outputs!r}")
+    unknown = sorted(set(outputs) - set(OUTPUTS))
+    if unknown or not outputs:
+        raise ValueError(f"outputs: expected one or more of {OUTPUTS}, got {tuple(outputs)!r}")
+    return frozenset(outputs)
+
+
+def _select(out: RenderOutput, wanted: frozenset[str]) -> RenderOutput:
+    """``out`` with the fields not in ``wanted`` set to None."""
+    for name in OUTPUTS:
+        if name not in wanted:
+            setattr(out, name, None)
+    return out
 
 
 def _with_background(out: RenderOutput, background: torch.Tensor | None, H: int, W: int) -> RenderOutput:
@@ -529,8 +580,12 @@ def _render_fused(
     near: float,
     far: float,
     cull_backfaces: bool,
+    wanted: frozenset[str] = frozenset(OUTPUTS),
 ) -> RenderOutput:
-    """Rasterize, then resolve + interpolate + shade in one warp kernel (float32, no gradient)."""
+    """Rasterize, then resolve + interpolate + shade in one warp kernel (float32, no gradient).
+
+    Barycentrics and the int64 id images are made only where ``wanted``; the background pass needs ``mask``.
+    """
     H, W = size
     B = ids.shape[0]
     device = T.device
@@ -543,7 +598,8 @@ def _render_fused(
         M, Fmax = normals.shape[:2]
         rgb = torch.empty(B, 3, H, W, device=device)
         depth = torch.empty(B, H, W, device=device)
-        bary = torch.empty(B, 3, H, W, device=device)
+        want_bary = "bary" in wanted
+        bary = torch.empty((B, 3, H, W) if want_bary else (1, 3, 1, 1), device=device)
         slot = torch.empty(B, H, W, dtype=torch.int32, device=device)
         face = torch.empty(B, H, W, dtype=torch.int32, device=device)
         coef = torch.stack([lt["ambient"], lt["diffuse"], lt["specular"]], -1).to(f32).contiguous()
@@ -568,20 +624,19 @@ def _render_fused(
                 wp.from_torch(lt["color"].to(f32).contiguous(), dtype=wp.vec3),
                 shininess,
                 int(bool(shading)),
+                int(want_bary),
             ],
             outputs=[wp.from_torch(rgb), wp.from_torch(depth), wp.from_torch(bary), wp.from_torch(slot),
                      wp.from_torch(face)],
             device=warp_device(device),
             stream=warp_stream(device),
         )
-        slot, face = slot.long(), face.long()
-        mesh = torch.where(slot >= 0, ids.gather(1, slot.clamp(min=0).view(B, -1)).view(B, H, W), -1)
-    return RenderOutput(
-        rgb=rgb,
-        depth=depth[:, None],
-        mask=(slot >= 0)[:, None].to(f32),
-        instance=(slot + 1)[:, None],
-        tri_id=face[:, None],
-        bary=bary,
-        mesh_id=mesh[:, None],
-    )
+        mask = (slot >= 0)[:, None].to(f32)
+        instance = (slot.long() + 1)[:, None] if "instance" in wanted else None
+        tri_id = face.long()[:, None] if "tri_id" in wanted else None
+        mesh = None
+        if "mesh_id" in wanted:
+            s = slot.long()
+            mesh = torch.where(s >= 0, ids.gather(1, s.clamp(min=0).view(B, -1)).view(B, H, W), -1)[:, None]
+    return RenderOutput(rgb=rgb, depth=depth[:, None], mask=mask, instance=instance, tri_id=tri_id,
+                        bary=bary if want_bary else None, mesh_id=mesh)

@@ -63,6 +63,7 @@ def shade_kernel(
     light_color: wp.array(dtype=wp.vec3),
     shininess: float,
     shading: int,
+    want_bary: int,
     rgb: wp.array4d(dtype=float),
     depth: wp.array3d(dtype=float),
     bary_out: wp.array4d(dtype=float),
@@ -75,7 +76,8 @@ def shade_kernel(
     (x px, y px, z m) and camera-frame vertices; rot (B, N) object-to-camera rotations; albedo (M, Vmax);
     uvs (M, Vmax); normals (M, Fmax * 3) corner normals; tex_info (M,); light_dir / light_color (B,);
     light_coef (B,) = (ambient, diffuse, specular). Outputs: rgb (B, 3, H, W) in [0, 1], depth (B, H, W)
-    metres (0 empty), bary_out (B, 3, H, W), slot_out / face_out (B, H, W) (-1 empty).
+    metres (0 empty), bary_out (B, 3, H, W) (unwritten, of any shape, where want_bary is 0), slot_out /
+    face_out (B, H, W) (-1 empty).
     """
     b, v, u = wp.tid()
     key = zbuf[b, v, u]
@@ -85,7 +87,8 @@ def shade_kernel(
         depth[b, v, u] = 0.0
         for c in range(3):
             rgb[b, c, v, u] = 0.0
-            bary_out[b, c, v, u] = 0.0
+            if want_bary != 0:
+                bary_out[b, c, v, u] = 0.0
         return
     tri = int(key & _ID_MASK)
     s = tri // faces_per_slot
@@ -109,9 +112,10 @@ def shade_kernel(
     b0 = w0 * inv
     b1 = w1 * inv
     b2 = w2 * inv
-    bary_out[b, 0, v, u] = b0
-    bary_out[b, 1, v, u] = b1
-    bary_out[b, 2, v, u] = b2
+    if want_bary != 0:
+        bary_out[b, 0, v, u] = b0
+        bary_out[b, 1, v, u] = b1
+        bary_out[b, 2, v, u] = b2
     pos = verts_cam[b, s, idx[0]] * b0 + verts_cam[b, s, idx[1]] * b1 + verts_cam[b, s, idx[2]] * b2
     depth[b, v, u] = pos[2]
     color = albedo[m, idx[0]] * b0 + albedo[m, idx[1]] * b1 + albedo[m, idx[2]] * b2

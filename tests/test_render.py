@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 from deepim_warp.checks import ShapeError
 from deepim_warp.mesh import load_mesh, make_box, make_sphere, mesh_from_trimesh
 from deepim_warp.raycast import MeshBVH, raycast
-from deepim_warp.render import Light, barycentrics, random_lights, rasterize, render
+from deepim_warp.render import OUTPUTS, Light, barycentrics, coverage, project_vertices, random_lights, rasterize, render
 
 H, W = 120, 160
 K0 = torch.tensor([[150.0, 0.0, 79.5], [0.0, 150.0, 59.5], [0.0, 0.0, 1.0]])
@@ -416,6 +416,22 @@ def test_matches_golden_on_every_device(device):
     assert np.abs(depth - ref["depth"]).max() < 1e-5
 
 
+def test_coverage_is_the_golden_files_foreground_on_every_device(device):
+    """coverage() (the z-buffer read as 'drawn', no ids resolved) is the foreground of the golden render."""
+    meshes, T = _golden_scene()
+    _, verts_pix, ids = project_vertices(meshes, T.to(device), K0.to(device), None)
+    drawn = coverage(meshes, verts_pix, ids, (H, W))
+    assert drawn.dtype == torch.bool and drawn.shape == (T.shape[0], H, W)
+    ref = np.load(GOLDEN)["instance"][:, 0] > 0
+    assert (drawn.cpu().numpy() == ref).all()
+    # Without the box that fills the views: background too, and the same pixels as rasterize's slots.
+    ids = ids.clone()
+    ids[:, 1] = -1
+    drawn = coverage(meshes, verts_pix, ids, (H, W))
+    assert drawn.any() and (~drawn).any()
+    assert torch.equal(drawn, rasterize(meshes, verts_pix, ids, (H, W)).slot >= 0)
+
+
 def test_large_triangles_close_to_camera_match_ray_caster(device):
     box = make_box((0.2, 0.2, 0.2))
     T = random_poses(3, seed=4, z=(0.2, 0.24), xy=0.01).to(device)  # corners stay in front of near
@@ -452,3 +468,27 @@ def test_fused_kernel_matches_torch_path(device):
     assert int((b.instance == 3).sum()) > 50  # the textured plane is in view
     # Default: no input wants a gradient, so the fused path runs; it is the same image.
     assert torch.equal(render(meshes, T, K0.to(device), (H, W), light=lights).rgb, b.rgb)
+
+
+@pytest.mark.parametrize("differentiable", [False, True])
+def test_outputs_subset_gives_the_same_fields_and_none_for_the_rest(device, differentiable):
+    meshes = [make_box((0.05, 0.06, 0.04), color=(0.3, 0.6, 0.9)), make_sphere(0.04, 3), torus_mesh()]
+    T = random_poses(6, seed=3, z=(0.35, 0.6), xy=0.05).view(2, 3, 4, 4).to(device)
+    bg = torch.rand(2, 3, H, W, generator=torch.Generator().manual_seed(4)).to(device)
+    full = render(meshes, T, K0.to(device), (H, W), background=bg, differentiable=differentiable)
+    for wanted in [("rgb", "mask", "depth"), ("instance",), ("tri_id", "mesh_id"), ("bary", "rgb")]:
+        part = render(meshes, T, K0.to(device), (H, W), background=bg, differentiable=differentiable,
+                      outputs=wanted)
+        for name in OUTPUTS:
+            got, ref = getattr(part, name), getattr(full, name)
+            if name in wanted:
+                assert got is not None and torch.equal(got, ref), name
+            else:
+                assert got is None, name
+
+
+@pytest.mark.parametrize(("outputs", "exc"), [(("rgb", "normals"), ValueError), ((), ValueError),
+                                              ("rgb", TypeError), ((1,), TypeError)])
+def test_bad_outputs_are_named(outputs, exc):
+    with pytest.raises(exc, match="outputs"):
+        render(make_box((0.05, 0.05, 0.05)), random_poses(1, seed=0), K0, (H, W), outputs=outputs)

@@ -299,7 +299,8 @@ def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
                 crops["mask_dilated"] = mask_dilated
             obs = zoom(crops, box, out_size=(h, w)).crops
         with timer("render"), torch.no_grad():
-            rend = render(state.objects.mesh_set, T, K_crop, (h, w), mesh_ids=mesh_ids, near=_NEAR, far=_FAR)
+            rend = render(state.objects.mesh_set, T, K_crop, (h, w), mesh_ids=mesh_ids, near=_NEAR, far=_FAR,
+                          outputs=("rgb", "mask", "depth"))
         with timer("zoom"), torch.no_grad():
             flow_tgt, flow_valid = flow_target(rend.depth, K_crop, T, T_gt, depth_obs_crop=obs["depth"])
             mask_tgt = (obs["mask"] > 0.5).float()
