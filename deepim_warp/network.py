@@ -81,6 +81,7 @@ bfloat16, ``save_model(..., dtype=torch.bfloat16)``).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -107,6 +108,7 @@ __all__ = [
     "default_weights_path",
     "load_model",
     "save_model",
+    "stack_input",
     "trained_iterations",
 ]
 
@@ -443,6 +445,20 @@ class DeepIMNet(nn.Module):
         if cfg.regressor == "shared":
             return None
         return obj_idx.to(device=device, dtype=torch.long)
+
+
+def stack_input(parts: list[torch.Tensor], channels_last: bool = False) -> torch.Tensor:
+    """The network input: ``(B, C_i, H, W)`` parts stacked along channels (``torch.cat(parts, 1)``), written
+    once straight into channels_last memory where asked (a cat followed by a layout copy is two passes)."""
+    b, _, h, w = parts[0].shape
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    dtype = functools.reduce(torch.promote_types, (p.dtype for p in parts))
+    x = torch.empty(b, sum(p.shape[1] for p in parts), h, w, dtype=dtype, device=parts[0].device, memory_format=fmt)
+    c = 0
+    for p in parts:
+        x[:, c : c + p.shape[1]].copy_(p)
+        c += p.shape[1]
+    return x
 
 
 def count_parameters(model: nn.Module, include_aux: bool = True, trainable_only: bool = False) -> int:

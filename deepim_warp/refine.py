@@ -60,7 +60,7 @@ import torch
 from deepim_warp.checks import ShapeError, check_finite, check_intrinsics, check_shape, trusted
 from deepim_warp.geometry import DeltaMode, check_pose, delta_to_pose, sanitize_delta
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
-from deepim_warp.network import WEIGHTS_ENV, DeepIMNet, default_weights_path, load_model
+from deepim_warp.network import WEIGHTS_ENV, DeepIMNet, default_weights_path, load_model, stack_input
 from deepim_warp.render import Light, coverage, project_vertices, render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
@@ -638,16 +638,7 @@ def _network_input(ctx: _Context, obs: dict[str, torch.Tensor], rend, T: torch.T
         tz = T[:, 2, 3].float()[:, None, None, None]
         d_r, d_o = rend.depth.float(), obs["depth"]
         parts += [torch.where(d_r > 0, d_r - tz, 0.0), torch.where(d_o > 0, d_o - tz, 0.0)]
-    # Written once, straight into the network's layout (a cat, then a channels_last copy, is two passes).
-    fmt = (torch.channels_last if ctx.net.encoder["conv1"].weight.is_contiguous(memory_format=torch.channels_last)
-           else torch.contiguous_format)
-    b, _, h, w = parts[0].shape
-    x = torch.empty(b, sum(p.shape[1] for p in parts), h, w, device=parts[0].device, memory_format=fmt)
-    c = 0
-    for p in parts:
-        x[:, c : c + p.shape[1]].copy_(p)
-        c += p.shape[1]
-    return x
+    return stack_input(parts, ctx.net.encoder["conv1"].weight.is_contiguous(memory_format=torch.channels_last))
 
 
 def _predict(ctx: _Context, x: torch.Tensor, obj: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:

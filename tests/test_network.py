@@ -20,6 +20,7 @@ from deepim_warp.network import (
     count_parameters,
     load_model,
     save_model,
+    stack_input,
     trained_iterations,
 )
 
@@ -389,3 +390,15 @@ def test_center_input_subtracts_half_from_rgb_and_masks_only(gen, use_depth):
     for k in ("quat", "trans", "flow", "mask_logits"):
         assert torch.allclose(a[k], b[k], atol=1e-5), k
     assert not torch.allclose(a["trans"], c["trans"], atol=1e-5)
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_stack_input_is_cat_in_the_asked_layout(channels_last):
+    g = torch.Generator().manual_seed(0)
+    parts = [torch.rand(2, 3, 8, 12, generator=g), torch.rand(2, 1, 8, 12, generator=g).bfloat16(),
+             torch.rand(2, 5, 8, 12, generator=g)[:, 1:4]]  # a non-contiguous part
+    x = stack_input(parts, channels_last=channels_last)
+    assert x.dtype == torch.float32
+    assert torch.equal(x, torch.cat([p.float() for p in parts], dim=1))
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    assert x.is_contiguous(memory_format=fmt)

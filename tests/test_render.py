@@ -16,7 +16,16 @@ from scipy.spatial.transform import Rotation
 from deepim_warp.checks import ShapeError
 from deepim_warp.mesh import load_mesh, make_box, make_sphere, mesh_from_trimesh
 from deepim_warp.raycast import MeshBVH, raycast
-from deepim_warp.render import OUTPUTS, Light, barycentrics, coverage, project_vertices, random_lights, rasterize, render
+from deepim_warp.render import (
+    OUTPUTS,
+    Light,
+    barycentrics,
+    coverage,
+    project_vertices,
+    random_lights,
+    rasterize,
+    render,
+)
 
 H, W = 120, 160
 K0 = torch.tensor([[150.0, 0.0, 79.5], [0.0, 150.0, 59.5], [0.0, 0.0, 1.0]])

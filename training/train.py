@@ -88,7 +88,7 @@ from deepim_warp.flow import flow_target
 from deepim_warp.geometry import delta_to_pose, sanitize_delta
 from deepim_warp.losses import deepim_loss, point_matching_loss
 from deepim_warp.mesh import MeshSet
-from deepim_warp.network import DeepIMNet, count_parameters, load_model, save_model
+from deepim_warp.network import DeepIMNet, count_parameters, load_model, save_model, stack_input
 from deepim_warp.refine import rendered_masks
 from deepim_warp.render import render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
@@ -305,9 +305,7 @@ def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
             flow_tgt, flow_valid = flow_target(rend.depth, K_crop, T, T_gt, depth_obs_crop=obs["depth"])
             mask_tgt = (obs["mask"] > 0.5).float()
             mask_in = rend.mask if cfg.observed_mask_input == "rendered" else obs["mask_dilated"]
-            x = torch.cat([obs["rgb"], rend.rgb, mask_in, rend.mask], dim=1)
-            if cfg.channels_last:
-                x = x.contiguous(memory_format=torch.channels_last)
+            x = stack_input([obs["rgb"], rend.rgb, mask_in, rend.mask], channels_last=cfg.channels_last)
 
         with timer("forward"):
             with _autocast(state):
