@@ -37,7 +37,7 @@ from deepim_warp.training.train import (
 )
 
 from deepim_warp.cli import main
-from deepim_warp.network import DeepIMNet, load_model
+from deepim_warp.network import DeepIMNet, load_model, save_model
 
 LOSS_KEYS = ("loss", "pose", "flow", "mask", "pose_init", "pose_it0", "pose_it1")
 
@@ -129,6 +129,39 @@ def test_warm_restart_from_the_portable_snapshot(tmp_path, bundle):
         rest = train(cfg, device="cpu", assets_path=bundle, progress=False, resume=True)
     assert rest.finished and [r["step"] for r in rest.rows] == [3]
     assert load_checkpoint(run / CHECKPOINT_NAME)["step"] == 3
+
+
+def test_init_weights_fine_tunes_from_an_exported_file(tmp_path, bundle):
+    cfg = _cfg(tmp_path, "ft", total_steps=2)
+    torch.manual_seed(123)  # not the run's seed: the file's weights differ from the run's own initialisation
+    source = DeepIMNet(dataclasses.replace(cfg.network, aux_heads=False))
+    path = save_model(source, tmp_path / "start.safetensors")
+    cfg = replace_path(cfg, "init_weights", str(path))
+
+    start = train(cfg, device="cpu", assets_path=bundle, progress=False, max_steps=0)
+    torch.manual_seed(cfg.seed)
+    fresh = DeepIMNet(cfg.network).state_dict()
+    got, want = start.model.state_dict(), source.state_dict()
+    assert set(got) - set(want) and all(k.startswith("aux.") for k in set(got) - set(want))
+    for k, v in got.items():  # the file's weights exactly; the aux heads it lacks from the seed's initialisation
+        assert torch.equal(v, want[k] if k in want else fresh[k]), k
+
+    path.unlink()  # a resumed run continues from its checkpoint and never reads the file again
+    rest = train(cfg, device="cpu", assets_path=bundle, progress=False, resume=True)
+    assert rest.finished and rest.step == 2
+
+
+def test_init_weights_of_another_network_or_no_file_is_named(tmp_path, bundle):
+    cfg = _cfg(tmp_path, "ft")
+    other = save_model(DeepIMNet(dataclasses.replace(cfg.network, width_mult=cfg.network.width_mult * 2)),
+                       tmp_path / "wide.safetensors")
+    with pytest.raises(ValueError, match=r"init_weights: .*width_mult"):
+        train(replace_path(cfg, "init_weights", str(other)), device="cpu", assets_path=bundle, progress=False)
+    with pytest.raises(FileNotFoundError, match="init_weights: no weights file"):
+        train(replace_path(cfg, "init_weights", str(tmp_path / "none.safetensors")), device="cpu",
+              assets_path=bundle, progress=False)
+    with pytest.raises(ValueError, match="init_weights"):
+        replace_path(cfg, "init_weights", "")
 
 
 def test_max_minutes_checkpoints_and_stops(tmp_path, bundle):

@@ -122,6 +122,13 @@ class TrainConfig:
     seed: int = 0
     """Seed of the run: the network initialisation, and (plus the rank) each process's scenes."""
 
+    init_weights: str | None = None
+    """Start a new run from the weights in this file instead of a random initialisation: fine-tuning, e.g.
+    of the bundled ``deepim_warp/weights/deepim_warp.safetensors`` on your own objects (with its
+    ``deepim_warp.train.json`` as --config). A file written by export or ``save_model``; its network must be
+    config.network apart from aux_heads: the auxiliary heads, which exported files leave out, start from
+    their random initialisation. Read only when a run starts: a resumed run continues from its checkpoint."""
+
     log_interval: int = 10
     """Write a CSV row (and update the progress bar's losses) every this many steps."""
 
@@ -170,6 +177,8 @@ class TrainConfig:
         _check_choice(self.export_dtype, "export_dtype", ("auto", "float32", "bfloat16"))
         if not isinstance(self.channels_last, bool):
             raise TypeError(f"channels_last: expected a bool, got {self.channels_last!r}")
+        if self.init_weights is not None and (not isinstance(self.init_weights, str) or not self.init_weights):
+            raise ValueError(f"init_weights: expected None or a non-empty path string, got {self.init_weights!r}")
         if not isinstance(self.out_dir, str) or not self.out_dir:
             raise ValueError(f"out_dir: expected a non-empty path string, got {self.out_dir!r}")
         if self.loss.beta > 0 and not self.network.aux_heads:

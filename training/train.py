@@ -385,6 +385,26 @@ def _set_rng_state(state: _State, rng: dict) -> None:
         torch.cuda.set_rng_state(rng["cuda"], state.ctx.device)
 
 
+def _init_from_weights(model: DeepIMNet, config: TrainConfig) -> None:
+    """Load ``config.init_weights`` into a new run's network (fine-tuning); aux heads the file lacks stay."""
+    path = Path(config.init_weights)
+    if not path.is_file():
+        raise FileNotFoundError(f"init_weights: no weights file at {path}")
+    source = load_model(path)
+    have, want = source.config, config.network
+    differ = [f.name for f in dataclasses.fields(want)
+              if f.name != "aux_heads" and getattr(have, f.name) != getattr(want, f.name)]
+    if differ:
+        shown = ", ".join(f"{k}: file {getattr(have, k)!r}, config {getattr(want, k)!r}" for k in differ)
+        raise ValueError(f"init_weights: the network in {path} differs from config.network ({shown}); train with "
+                         f"the config it came with (e.g. --config {path.with_suffix('.json')} or its .train.json)"
+                         " or override those network fields")
+    missing, unexpected = model.load_state_dict(source.state_dict(), strict=False)
+    stray = [k for k in missing if not k.startswith("aux.")] + list(unexpected)
+    if stray:  # equal configs give equal tensors: this would be a bug, never a user error
+        raise RuntimeError(f"init_weights: {path} does not match the network's tensors: {stray[:5]}")
+
+
 def _save_checkpoint(state: _State, step: int, elapsed: float, path: Path) -> None:
     """Gather every rank's RNG state; rank 0 writes the checkpoint atomically."""
     rngs = state.ctx.gather_objects({k: (v.cpu() if v is not None else None) for k, v in _rng_state(state).items()})
@@ -725,6 +745,9 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
                           f"{max(config.warmup_steps, 1)} steps): not bit-identical to an uninterrupted run",
                           stacklevel=3)
         del snap
+
+    elif config.init_weights is not None:
+        _init_from_weights(model, config)
 
     columns = _log_columns(config)
     log_path = out_dir / LOG_NAME
