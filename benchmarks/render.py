@@ -39,12 +39,27 @@ def main() -> None:
     batches = args.batches or ([1, 16, 64] if device.type == "cuda" else [1])
     repeat = args.repeat or (20 if device.type == "cuda" else 3)
     print(f"machine: {machine(device)}; image {SIZE[1]}x{SIZE[0]}; median of {repeat}")
-    rows = bench_render(device, batches, args.meshes, args.objects, args.ops, repeat)
-    print(format_render_table(rows))
-    if args.json:
+    done: list[dict] = []
+
+    def write(complete: bool) -> None:
+        """The JSON so far, rewritten after every row (atomically): a run cut short keeps what it measured."""
+        if not args.json:
+            return
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump({"machine": machine(device), "size": SIZE, "repeat": repeat, "rows": rows}, f, indent=1)
+        tmp = f"{args.json}.tmp"
+        with open(tmp, "w") as f:
+            json.dump({"machine": machine(device), "size": SIZE, "repeat": repeat, "complete": complete,
+                       "rows": done}, f, indent=1)
+        os.replace(tmp, args.json)
+
+    def on_row(row: dict) -> None:
+        done.append(row)
+        write(False)
+
+    rows = bench_render(device, batches, args.meshes, args.objects, args.ops, repeat, on_row=on_row)
+    print(format_render_table(rows))
+    write(True)
+    if args.json:
         print(f"wrote {args.json}")
 
 

@@ -104,11 +104,13 @@ def bench_render(
     ops: Sequence[str] = ("raster", "render", "raycast"),
     repeat: int = 10,
     progress: bool = True,
+    on_row: Callable[[dict], None] | None = None,
 ) -> list[dict]:
     """Time rasterize / render / raycast at 640x480 and return one dict per measurement.
 
     Each row: mesh, faces, objects (per view), batch (views), op, ms (median per call), views_per_s,
-    fg_pixels_per_view, device, machine.
+    fg_pixels_per_view, device, machine. ``on_row`` is called with each row as soon as it is measured (so
+    a caller can keep what a run that is cut short had measured).
     """
     device = torch.device(device)
     Kd = K.to(device)
@@ -139,6 +141,8 @@ def bench_render(
             rows.append(dict(mesh=name, faces=mesh.num_faces, objects=n_obj, batch=B, op=op, ms=sec * 1e3,
                              views_per_s=B / sec, fg_pixels_per_view=fg, device=str(device),
                              machine=machine(device)))
+            if on_row is not None:
+                on_row(rows[-1])
             bar.update()
     bar.close()
     return rows

@@ -29,6 +29,15 @@ def test_bench_writes_json(tmp_path):
     assert all(r["ms"] > 0 and r["fg_pixels_per_view"] > 0 for r in rows)
 
 
+def test_bench_render_hands_over_each_row_as_it_is_measured():
+    from deepim_warp.bench import bench_render
+
+    seen = []
+    rows = bench_render("cpu", [1], meshes=["box12"], objects=[1], ops=["raster", "render"], repeat=1,
+                        progress=False, on_row=lambda r: seen.append((len(seen), r["op"], r["ms"])))
+    assert [(i, r["op"], r["ms"]) for i, r in enumerate(rows)] == seen and [s[1] for s in seen] == ["raster", "render"]
+
+
 def test_bop_export(tmp_path):
     assert main(["bop-export", str(tmp_path / "bop"), "--device", "cpu", "--height", "48", "--width", "64",
                  "--images", "2"]) == 0
