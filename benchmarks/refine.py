@@ -301,6 +301,9 @@ def main(argv: list[str] | None = None) -> dict:
             **({"ops": ops} if ops else {}),
             **({"graph": graph} if graph else {}),
         })
+        g_ms = graph.get("latency_ms_median") if graph else None
+        print(f"batch {B}: {median_ms:.2f} ms/call, {B * args.iters / (median_ms / 1e3):.0f} object-iterations/s"
+              + (f"; cuda_graph=True {g_ms:.2f} ms/call" if g_ms is not None else ""), flush=True)
         if ops:
             print(f"batch {B}: {ops['compute_ops']} compute operators per call ({ops['compute_ops'] / args.iters:.0f} "
                   f"per iteration), {ops['host_syncs']} host reads (item / nonzero), {ops['all_aten_ops']} aten "
