@@ -150,6 +150,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.print_config:
         print(cfg.to_json(), end="")
         return 0
+    if args.plot_only:
+        from deepim_warp.training.curves import CURVES_NAME, plot_curves
+
+        try:
+            plot_curves(run_dir / training.LOG_NAME, run_dir / CURVES_NAME)
+        except (FileNotFoundError, ValueError) as e:
+            raise SystemExit(f"--plot-only: {e}") from None
+        print(f"wrote {run_dir / CURVES_NAME}")
+        return 0
     if args.export_only:
         if saved is None:
             raise SystemExit(f"--export-only: no checkpoint or snapshot in {run_dir}")
@@ -288,6 +297,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--assets", default=None, help="asset bundle (deepim-warp assets pack); default: the bundled one")
     t.add_argument("--export-to", default=None, help="weights file to export (default: OUT_DIR/model.safetensors)")
     t.add_argument("--export-only", action="store_true", help="export the checkpoint in --out-dir, do not train")
+    t.add_argument("--plot-only", action="store_true",
+                   help="draw OUT_DIR/curves.png (learning curves) from OUT_DIR/log.csv, do not train")
     t.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config_arguments(t.add_argument_group("config fields (override the preset)"), TrainConfig,

@@ -23,6 +23,7 @@ from deepim_warp.training.config import (
     replace_path,
     tiny,
 )
+from deepim_warp.training.curves import CURVES_NAME
 from deepim_warp.training.train import (
     CHECKPOINT_NAME,
     LOG_NAME,
@@ -35,6 +36,7 @@ from deepim_warp.training.train import (
     load_snapshot,
     train,
 )
+from PIL import Image
 
 from deepim_warp.cli import main
 from deepim_warp.network import DeepIMNet, load_model, save_model
@@ -72,6 +74,7 @@ def test_two_steps_end_to_end(tmp_path, bundle):
         assert float(r["share_render"]) > 0  # the visibility pass and the crop render are timed
 
     assert TrainConfig.from_json(out / "config.json") == cfg
+    assert Image.open(out / CURVES_NAME).size[0] > 0  # the learning curves are drawn with the checkpoint
     ckpt = load_checkpoint(out / CHECKPOINT_NAME)
     assert ckpt["step"] == 2 and ckpt["config"] == cfg and len(ckpt["rng"]) == 1
 

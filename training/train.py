@@ -39,7 +39,8 @@ learning rate, samples/s (scenes, all ranks) and sample-iterations/s over the in
 step spent in each phase of :data:`PHASES` (synthesis, rendering, zoom and targets, forward with the loss,
 backward, optimizer). The share comes from the step that closes the interval, which is timed with a CUDA
 synchronisation at each phase boundary (``profiled_step_ms``); the other steps run unsynchronised. A tqdm
-bar shows the step, the losses, samples/s and the rendering share.
+bar shows the step, the losses, samples/s and the rendering share. At every checkpoint ``curves.png``
+(:func:`deepim_warp.training.curves.plot_curves`) redraws the log as learning curves.
 
 Checkpoints (rank 0 writes, atomically: temporary file, then ``os.replace``) hold the model, the optimizer,
 the step, every rank's random-generator states and the resolved config; ``resume=True`` continues from
@@ -76,6 +77,7 @@ from pathlib import Path
 import torch
 from deepim_warp.training.assets import load_assets
 from deepim_warp.training.config import TrainConfig, config_from_dict
+from deepim_warp.training.curves import CURVES_NAME, plot_curves
 from deepim_warp.training.distributed import DistContext, init_distributed, shutdown_distributed
 from deepim_warp.training.synth import synthesize
 from safetensors import safe_open
@@ -424,7 +426,20 @@ def _save_checkpoint(state: _State, step: int, elapsed: float, path: Path) -> No
             path,
         )
         _write_snapshot(state.model, state.config, step, elapsed, path.parent)
+        _write_curves(path.parent)
     state.ctx.barrier()
+
+
+def _write_curves(out_dir: Path) -> None:
+    """Redraw ``curves.png`` from the log; a picture that cannot be drawn never stops the run."""
+    if not (out_dir / LOG_NAME).is_file():
+        return
+    try:
+        plot_curves(out_dir / LOG_NAME, out_dir / CURVES_NAME)
+    except ValueError:  # no rows yet (a checkpoint before the first log interval)
+        pass
+    except Exception as e:
+        warnings.warn(f"curves: could not draw {out_dir / CURVES_NAME}: {type(e).__name__}: {e}", stacklevel=2)
 
 
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict:
