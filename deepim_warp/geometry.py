@@ -262,7 +262,7 @@ def _project_points(X_cam: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
 
 
 def quaternion_to_rotation_matrix(quaternion: torch.Tensor) -> torch.Tensor:
-    """Convert quaternions ``(w, x, y, z)`` to rotation matrices (kornia's conversion underneath).
+    """Convert quaternions ``(w, x, y, z)`` to rotation matrices.
 
     The quaternion is normalised first (a scaled quaternion gives the same rotation); ``q`` and ``-q`` give
     the same matrix. Differentiable.
@@ -286,7 +286,18 @@ def quaternion_to_rotation_matrix(quaternion: torch.Tensor) -> torch.Tensor:
 
 
 def _quaternion_to_rotation_matrix(q: torch.Tensor) -> torch.Tensor:
-    return _kconv.quaternion_to_rotation_matrix(q)
+    """``(..., 4)`` ``(w, x, y, z)`` of any non-zero norm to ``(..., 3, 3)``, in a dozen tensor operations.
+
+    ``R = (1 - 2|v|^2) I + 2 v v^T + [2 w v]_x`` for the unit quaternion ``(w, v)``, every term read off one
+    outer product ``2 q q^T / |q|^2``. kornia's conversion (the tests' reference, with scipy) gives the same
+    matrices in 36 operations; inside refine's loop each operation is a kernel launch.
+    """
+    outer = q[..., :, None] * (q * (2.0 / (q * q).sum(dim=-1, keepdim=True)))[..., None, :]  # 2 q q^T / |q|^2
+    eye = torch.eye(3, dtype=q.dtype, device=q.device)
+    # Row i of the cross-product matrix [a]_x is e_i x a, here with a = 2 w v.
+    skew = torch.linalg.cross(eye.expand(*q.shape[:-1], 3, 3), outer[..., :1, 1:], dim=-1)
+    diag = 1.0 - outer.diagonal(dim1=-2, dim2=-1)[..., 1:].sum(dim=-1)  # 1 - 2 |v|^2
+    return outer[..., 1:, 1:] + skew + diag[..., None, None] * eye
 
 
 def rotation_matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
@@ -567,7 +578,7 @@ def delta_to_pose(
     T_src = T_src.expand(*lead, 4, 4)
     quat = quat.expand(*lead, 4)
     trans = trans.expand(*lead, 3)
-    R_d = _quaternion_to_rotation_matrix(quat / quat.norm(dim=-1, keepdim=True))
+    R_d = _quaternion_to_rotation_matrix(quat)  # normalises
     R_s, t_s = T_src[..., :3, :3], T_src[..., :3, 3]
     if mode == "model":
         R_t = R_s @ R_d

@@ -123,6 +123,16 @@ def test_quaternion_conversions_match_scipy(gen):
     torch.testing.assert_close(quaternion_to_rotation_matrix(3.0 * q_scipy), R, atol=1e-12, rtol=0)
 
 
+def test_quaternion_to_matrix_matches_kornia_in_float32_with_gradients(gen):
+    from kornia.geometry.conversions import quaternion_to_rotation_matrix as kornia_q2r
+
+    q = torch.randn(3, 50, 4, generator=gen)  # leading batch dims, unnormalised
+    ref = kornia_q2r(q / q.norm(dim=-1, keepdim=True))
+    torch.testing.assert_close(quaternion_to_rotation_matrix(q), ref, atol=2e-6, rtol=0)
+    q64 = torch.randn(6, 4, generator=gen, dtype=torch.float64).requires_grad_()
+    assert torch.autograd.gradcheck(quaternion_to_rotation_matrix, (q64,))
+
+
 def test_euler_matches_scipy_and_round_trips(gen):
     angles = (torch.rand(100, 3, generator=gen, dtype=torch.float64) * 2 - 1) * torch.tensor(
         [math.pi, math.pi / 2, math.pi], dtype=torch.float64)
