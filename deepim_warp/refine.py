@@ -573,33 +573,31 @@ def rendered_masks(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids
     if vertex_count is None:
         vertex_count = _vertex_count(mesh_set, dev)
     _, verts_pix, ids = project_vertices(mesh_set, T, K, mesh_ids)  # (b, 1, V, 3) x px, y px, z m
-    u, v, z = verts_pix[:, 0].unbind(-1)  # (b, V)
-    count = vertex_count[ids[:, 0]]
-    real = torch.arange(u.shape[1], device=dev)[None] < count[:, None]  # padding vertices are not the mesh's
-    ok = real & (z >= _NEAR) & (z <= _FAR) & torch.isfinite(u) & torch.isfinite(v)
-    inf = float("inf")
-    u_lo = torch.where(ok, u, inf).amin(dim=1)
-    u_hi = torch.where(ok, u, -inf).amax(dim=1)
-    v_lo = torch.where(ok, v, inf).amin(dim=1)
-    v_hi = torch.where(ok, v, -inf).amax(dim=1)
-    # Integer pixel ranges (one pixel of margin for the 1/4096 px snapping), clipped to the image.
-    x0 = (u_lo.clamp(-1.0, W).floor() - 1).clamp(0, W - 1)
-    x1 = (u_hi.clamp(-1.0, W).ceil() + 1).clamp(0, W - 1)
-    y0 = (v_lo.clamp(-1.0, H).floor() - 1).clamp(0, H - 1)
-    y1 = (v_hi.clamp(-1.0, H).ceil() + 1).clamp(0, H - 1)
-    in_view = ok.any(dim=1) & (u_hi >= -1) & (u_lo <= W) & (v_hi >= -1) & (v_lo <= H)
+    # x and y are handled together as (b, 2) pairs: each tensor operation here is a kernel launch on CUDA.
+    uv, z = verts_pix[:, 0, :, :2], verts_pix[:, 0, :, 2]  # (b, V, 2), (b, V)
+    real = torch.arange(uv.shape[1], device=dev)[None] < vertex_count[ids[:, 0]][:, None]  # not padding
+    ok = (real & (z >= _NEAR) & (z <= _FAR) & torch.isfinite(uv).all(dim=-1))[..., None]
+    lo = torch.where(ok, uv, float("inf")).amin(dim=1)  # (b, 2) bounding box of the usable vertices
+    hi = torch.where(ok, uv, float("-inf")).amax(dim=1)
+    last = torch.arange(2, device=dev) * (H - W) + (W - 1)  # (W - 1, H - 1), made on the device (no copy)
+    # Integer pixel ranges (one pixel of margin for the 1/4096 px snapping), clipped to the image; an
+    # infinite bound (no usable vertex) clips like any other.
+    first_px = torch.minimum((lo.floor() - 1).clamp(min=0), last)
+    last_px = torch.minimum((hi.ceil() + 1).clamp(min=0), last)
+    in_view = ok.any(dim=1)[:, 0] & (hi >= -1).all(dim=1) & (lo <= last + 1).all(dim=1)
     mask = torch.zeros(b, 1, H, W, dtype=torch.bool, device=dev)
     sel = in_view.nonzero().flatten()
     if sel.numel() == 0:
         return mask
-    ww, wh = (int(v) + 1 for v in torch.stack([(x1 - x0)[sel].amax(), (y1 - y0)[sel].amax()]).tolist())
+    extent = (last_px - first_px)[sel].amax(dim=0)  # (2,): the batch's window is the largest box
+    ww, wh = (int(v) + 1 for v in extent.tolist())
     # One window size for the batch, moved left/up where it would leave the image (ww <= W, wh <= H).
-    ox = x0[sel].clamp(max=W - ww)
-    oy = y0[sel].clamp(max=H - wh)
-    shift = torch.stack([ox, oy, torch.zeros_like(ox)], dim=-1).to(verts_pix.dtype)  # whole pixels
+    origin = torch.minimum(first_px[sel], last - extent)  # (s, 2) whole pixels
+    shift = torch.nn.functional.pad(origin, (0, 1)).to(verts_pix.dtype)  # (x, y, 0)
     drawn = coverage(mesh_set, verts_pix[sel] - shift[:, None, None], ids[sel], (wh, ww), near=_NEAR, far=_FAR)
-    rows = oy.long()[:, None] + torch.arange(wh, device=dev)[None]  # (s, wh)
-    cols = ox.long()[:, None] + torch.arange(ww, device=dev)[None]  # (s, ww)
+    origin = origin.long()
+    rows = origin[:, 1:] + torch.arange(wh, device=dev)[None]  # (s, wh)
+    cols = origin[:, :1] + torch.arange(ww, device=dev)[None]  # (s, ww)
     mask[sel[:, None, None], 0, rows[:, :, None], cols[:, None, :]] = drawn
     return mask
 

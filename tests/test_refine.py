@@ -19,7 +19,7 @@ from deepim_warp.checks import ShapeError
 from deepim_warp.geometry import delta_to_pose, euler_to_rotation_matrix
 from deepim_warp.mesh import make_box, make_sphere
 from deepim_warp.network import DeepIMNet, NetworkConfig, save_model
-from deepim_warp.refine import PHASES, RefineResult, refine
+from deepim_warp.refine import PHASES, RefineResult, refine, rendered_masks
 from deepim_warp.render import render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
@@ -262,6 +262,27 @@ def test_zoom_boxes_come_from_the_full_image_rendered_masks(device, gen, box, sp
     torch.testing.assert_close(res.boxes[0], want, rtol=0, atol=1e-5)
     # Object 1 is cut by the right border: its box is that of the visible part, reaching past the image.
     assert float(full.mask[1, 0, :, -1].sum()) > 0 and float(want[1, 2]) > W
+
+
+def test_windowed_visibility_masks_are_the_full_renders_masks(device, box, sphere):
+    """rendered_masks in a window (default) and over the full image (the CUDA-graph path) give exactly the
+    mask render() returns: objects inside, cut by each border, far and small, behind the camera, out of view."""
+    from deepim_warp.mesh import as_mesh_set
+
+    ts = [(0.0, 0.0, 0.5), (0.19, 0.0, 0.5), (-0.19, 0.0, 0.5), (0.0, 0.14, 0.45), (0.0, -0.15, 0.5),
+          (0.01, -0.01, 2.0), (0.0, 0.0, -0.5), (1.5, 0.0, 0.5), (0.03, 0.02, 0.12)]
+    meshes = [box, sphere] * 5
+    mesh_set = as_mesh_set(meshes)
+    ids = torch.tensor([i % 2 for i in range(len(ts))], device=device)[:, None]
+    T = torch.stack([_pose(t, (0.5 * i, -0.3 * i, 0.2 * i), device) for i, t in enumerate(ts)])
+    K = _K(device).expand(len(ts), 3, 3)
+    want = render(mesh_set, T, K, (H, W), mesh_ids=ids).mask.bool()
+    for windowed in (True, False):
+        got = rendered_masks(mesh_set, T, K, ids, (H, W), windowed=windowed)
+        assert got.dtype == torch.bool and torch.equal(got, want), windowed
+    counts = want.flatten(1).sum(1).tolist()
+    assert counts[6] == 0 and counts[7] == 0 and all(c > 0 for c in counts[:6])  # the cases are what they say
+    assert bool(want[1, 0, :, -1].any() and want[2, 0, :, 0].any() and want[3, 0, -1].any() and want[4, 0, 0].any())
 
 
 # --------------------------------------------------------------------------------------------------------------
