@@ -147,7 +147,7 @@ def zoom_box(
             f"T_co: expected the object origin in front of the camera (t_z > 0), got t_z <= 0 for samples {bad}"
         )
     p = (K @ t.unsqueeze(-1)).squeeze(-1)
-    xc, yc = p[:, 0] / p[:, 2], p[:, 1] / p[:, 2]
+    c = p[:, :2] / p[:, 2:3]  # (B, 2): (x_c, y_c); x and y go together (each tensor op is a kernel launch)
 
     bounds, nonempty = _mask_bounds(mask_rend, dtype)  # (B, 4) l, t, r, b
     # Inside trusted() without fallback points, the caller guarantees non-empty masks (no host sync).
@@ -161,20 +161,19 @@ def zoom_box(
         fb = _projected_bounds(fallback_points, T_co, K, B, empty)
         bounds = torch.where(nonempty.unsqueeze(-1), bounds, fb)
 
-    x_dist = torch.maximum((bounds[:, 0] - xc).abs(), (bounds[:, 2] - xc).abs())
-    y_dist = torch.maximum((bounds[:, 1] - yc).abs(), (bounds[:, 3] - yc).abs())
+    # (x_dist, y_dist): the larger distance from the centre to the (left, right) and (top, bottom) bounds.
+    dist = (bounds.reshape(B, 2, 2) - c[:, None]).abs().amax(dim=1)
     if mask_obs is not None:
         ob, ob_ok = _mask_bounds(mask_obs, dtype)
-        ox = torch.maximum((ob[:, 0] - xc).abs(), (ob[:, 2] - xc).abs())
-        oy = torch.maximum((ob[:, 1] - yc).abs(), (ob[:, 3] - yc).abs())
-        x_dist = torch.where(ob_ok, torch.maximum(x_dist, ox), x_dist)
-        y_dist = torch.where(ob_ok, torch.maximum(y_dist, oy), y_dist)
+        ob_dist = (ob.reshape(B, 2, 2) - c[:, None]).abs().amax(dim=1)
+        dist = torch.where(ob_ok[:, None], torch.maximum(dist, ob_dist), dist)
+    x_dist, y_dist = dist.unbind(-1)
 
     width = torch.maximum(x_dist, y_dist * aspect) * (2 * lam)
     # The smaller side is at least min_size: width >= min_size and height = width / r >= min_size.
     width = width.clamp(min=min_size * max(1.0, aspect))
-    height = width / aspect
-    return torch.stack([xc - width / 2, yc - height / 2, xc + width / 2, yc + height / 2], dim=-1)
+    half = torch.stack([width, width / aspect], dim=-1) / 2
+    return torch.cat([c - half, c + half], dim=-1)
 
 
 def crop_intrinsics(K: torch.Tensor, boxes: torch.Tensor, out_size: tuple[int, int]) -> torch.Tensor:
@@ -197,15 +196,13 @@ def crop_intrinsics(K: torch.Tensor, boxes: torch.Tensor, out_size: tuple[int, i
     h, w = _check_size(out_size)
     check_intrinsics(K, "K")
     K = _batch_K(K, B).to(dtype=boxes.dtype, device=boxes.device)
-    sx = w / (boxes[:, 2] - boxes[:, 0])
-    sy = h / (boxes[:, 3] - boxes[:, 1])
-    A = torch.zeros(B, 3, 3, dtype=boxes.dtype, device=boxes.device)
-    A[:, 0, 0] = sx
-    A[:, 0, 2] = -sx * boxes[:, 0] - 0.5
-    A[:, 1, 1] = sy
-    A[:, 1, 2] = -sy * boxes[:, 1] - 0.5
-    A[:, 2, 2].fill_(1.0)  # (no host-to-device copy: CUDA-graph safe)
-    return A @ K
+    extent = boxes[:, 2:] - boxes[:, :2]  # (B, 2)
+    s = torch.stack([w / extent[:, 0], h / extent[:, 1]], dim=-1)  # (s_x, s_y)
+    offset = -s * boxes[:, :2] - 0.5  # (-s_x x0 - 0.5, -s_y y0 - 0.5)
+    # The product with K written out (the first two rows; the third is K's): a handful of kernels, no
+    # host-to-device copy (CUDA-graph safe).
+    top = s[..., None] * K[:, :2] + offset[..., None] * K[:, 2:3]
+    return torch.cat([top, K[:, 2:3]], dim=1)
 
 
 def zoom(
