@@ -226,11 +226,10 @@ def _camera_vertices(mesh_set: MeshSet, T_co: torch.Tensor, mesh_ids: torch.Tens
 def _project(X: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """(B, N, V, 3) camera points -> (x px, y px, z m); points at z <= 0 keep z (the kernel culls them)."""
     z = X[..., 2]
-    zs = torch.where(z > 1e-12, z, torch.ones_like(z))
-    Kb = K[:, None, None]  # (B, 1, 1, 3, 3)
-    x = Kb[..., 0, 0] * X[..., 0] / zs + Kb[..., 0, 1] * X[..., 1] / zs + Kb[..., 0, 2]
-    y = Kb[..., 1, 1] * X[..., 1] / zs + Kb[..., 1, 2]
-    return torch.stack([x, y, z], dim=-1)
+    xy = X[..., :2] / torch.where(z > 1e-12, z, 1.0)[..., None]  # (B, N, V, 2) normalised image coordinates
+    # (f_x x + s y + c_x, f_y y + c_y) as one small matmul (K[1, 0] is 0): six tensor ops, not thirteen.
+    uv = xy @ K[:, None, :2, :2].transpose(-1, -2) + K[:, None, None, :2, 2]
+    return torch.cat([uv, z[..., None]], dim=-1)
 
 
 def project_vertices(
