@@ -333,19 +333,31 @@ def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: tor
     poses = [T.clone()]
     rot_deg, trans_cm, boxes = [], [], []
     for _ in range(iters):
-        r_it = torch.zeros(b, dtype=torch.float32, device=dev)
-        t_it = torch.zeros(b, dtype=torch.float32, device=dev)
-        box_it = torch.full((b, 4), float("nan"), dtype=torch.float32, device=dev)
+        r_it = t_it = box_it = None
         active = (~done).nonzero().flatten()
         if active.numel():
+            # Where every object takes part (the common case, known from the sizes the host reads anyway),
+            # the tensors are used whole: no gathers and scatters, fewer kernel launches.
+            whole = active.numel() == b
             with _phase(ctx, "render"):
-                T_a = T[active].float()
-                visible = rendered_masks(ctx.mesh_set, T_a, K[active], mesh_ids[active], ctx.size, ctx.vertex_count)
+                T_a = (T if whole else T[active]).float()
+                visible = rendered_masks(ctx.mesh_set, T_a, K if whole else K[active],
+                                         mesh_ids if whole else mesh_ids[active], ctx.size, ctx.vertex_count)
                 seen = visible.flatten(1).any(dim=1)
-                done[active] = ~seen  # projects outside the image: stop here, flagged
                 idx = seen.nonzero().flatten()  # the one host sync of this step
+                every = whole and idx.numel() == b
+                if not every:
+                    done[active] = ~seen  # projects outside the image: stop here, flagged
                 keep = active[idx]
-            if keep.numel():
+            if every:
+                with _phase(ctx, "zoom"):
+                    box = _zoom_box(ctx, visible, T_a, K)
+                T_new, ok, r_it, t_it = _iterate(ctx, T, box, K, mesh_ids, ids_img, obj)
+                done = ~ok
+                iterations = iterations + ok.long()
+                T = T_new
+                box_it = box.float()
+            elif keep.numel():
                 with _phase(ctx, "zoom"):
                     box = _zoom_box(ctx, visible[idx], T_a[idx], K[keep])
                 T_new, ok, r, t = _iterate(ctx, T[keep], box, K[keep], mesh_ids[keep], ids_img[keep],
@@ -353,12 +365,25 @@ def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: tor
                 done[keep] = ~ok  # (index tensors, not boolean masks: no host sync)
                 iterations[keep] += ok.long()
                 T[keep] = T_new
-                r_it[keep], t_it[keep], box_it[keep] = r, t, box.float()
+                r_it, t_it, box_it = _scattered(b, keep, r, t, box)
+        if r_it is None:
+            r_it, t_it, box_it = _scattered(b, active[:0], None, None, None)
         poses.append(T.clone())
         rot_deg.append(r_it)
         trans_cm.append(t_it)
         boxes.append(box_it)
     return _histories(poses, rot_deg, trans_cm, boxes, done, iterations)
+
+
+def _scattered(b: int, keep: torch.Tensor, r, t, box) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The ``(b,)``, ``(b,)``, ``(b, 4)`` histories of one iteration: 0 / 0 / NaN but at ``keep``."""
+    dev = keep.device
+    r_it = torch.zeros(b, dtype=torch.float32, device=dev)
+    t_it = torch.zeros(b, dtype=torch.float32, device=dev)
+    box_it = torch.full((b, 4), float("nan"), dtype=torch.float32, device=dev)
+    if keep.numel():
+        r_it[keep], t_it[keep], box_it[keep] = r, t, box.float()
+    return r_it, t_it, box_it
 
 
 def _refine_static(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor,
@@ -435,9 +460,9 @@ def _iterate(ctx: _Context, T_prev: torch.Tensor, box: torch.Tensor, K: torch.Te
         ok = sane & torch.isfinite(T_new).flatten(1).all(dim=1) & (T_new[:, 2, 3] > 0)
         T_new = torch.where(ok[:, None, None], T_new, T_prev)
         # The angle between R_prev and R_new is that of R_d (R_new = R_d R_prev, or R_prev R_d in the
-        # "model" mode): 2 atan2(|v|, |w|) of its quaternion, no rotation-matrix checks.
-        qn = quat / quat.norm(dim=-1, keepdim=True)
-        angle = 2 * torch.atan2(qn[:, 1:].norm(dim=-1), qn[:, 0].abs())
+        # "model" mode): 2 atan2(|v|, |w|) of its quaternion (any scale: atan2 needs no normalising), no
+        # rotation-matrix checks.
+        angle = 2 * torch.atan2(quat[:, 1:].norm(dim=-1), quat[:, 0].abs())
         rot_deg = torch.where(ok, torch.rad2deg(angle), 0.0).float()
         trans_cm = ((T_new[:, :3, 3] - T_prev[:, :3, 3]).norm(dim=-1) * 100.0).float()
     return T_new, ok, rot_deg, trans_cm
