@@ -599,11 +599,13 @@ def rendered_masks(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids
         vertex_count = _vertex_count(mesh_set, dev)
     _, verts_pix, ids = project_vertices(mesh_set, T, K, mesh_ids)  # (b, 1, V, 3) x px, y px, z m
     # x and y are handled together as (b, 2) pairs: each tensor operation here is a kernel launch on CUDA.
-    uv, z = verts_pix[:, 0, :, :2], verts_pix[:, 0, :, 2]  # (b, V, 2), (b, V)
-    real = torch.arange(uv.shape[1], device=dev)[None] < vertex_count[ids[:, 0]][:, None]  # not padding
-    ok = (real & (z >= _NEAR) & (z <= _FAR) & torch.isfinite(uv).all(dim=-1))[..., None]
-    lo = torch.where(ok, uv, float("inf")).amin(dim=1)  # (b, 2) bounding box of the usable vertices
-    hi = torch.where(ok, uv, float("-inf")).amax(dim=1)
+    # (b, 2, V) in one copy: the reductions below then run along contiguous memory (on the CPU the strided
+    # (b, V, 2) slice made them slower than the two separate passes they replace).
+    uv, z = verts_pix[:, 0, :, :2].transpose(1, 2).contiguous(), verts_pix[:, 0, :, 2]  # (b, 2, V), (b, V)
+    real = torch.arange(z.shape[1], device=dev)[None] < vertex_count[ids[:, 0]][:, None]  # not padding
+    ok = (real & (z >= _NEAR) & (z <= _FAR) & torch.isfinite(uv).all(dim=1))[:, None]  # (b, 1, V)
+    lo = torch.where(ok, uv, float("inf")).amin(dim=-1)  # (b, 2) bounding box of the usable vertices
+    hi = torch.where(ok, uv, float("-inf")).amax(dim=-1)
     last = torch.arange(2, device=dev) * (H - W) + (W - 1)  # (W - 1, H - 1), made on the device (no copy)
     # Integer pixel ranges (one pixel of margin for the 1/4096 px snapping), clipped to the image; an
     # infinite bound (no usable vertex) clips like any other.
