@@ -740,7 +740,9 @@ def _to_tensor(x, name: str) -> torch.Tensor:
     if isinstance(x, np.ndarray):
         if x.dtype == object:
             raise TypeError(f"{name}: expected a numeric array, got a numpy array of dtype object")
-        return torch.from_numpy(np.ascontiguousarray(x))
+        x = np.ascontiguousarray(x)
+        # A read-only array (np.asarray of a PIL image, a memory map) is copied: torch cannot share it safely.
+        return torch.from_numpy(x if x.flags.writeable else x.copy())
     if isinstance(x, (list, tuple)):
         try:
             return torch.as_tensor(np.asarray(x))

@@ -10,6 +10,7 @@ devices can be compared).
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -301,6 +302,16 @@ def test_numpy_hwc_uint8_matches_torch_chw_float(gen, box):
     T_t = refine(img_t, torch.from_numpy(K), box, torch.from_numpy(T0), iters=2, model=net)
     np.testing.assert_allclose(T_np, T_t.numpy(), rtol=0, atol=1e-6)
     assert np.abs(T_np - T0).max() > 1e-4  # the sensitive network did move the pose
+    # A read-only array (np.asarray of a PIL image) is copied, not shared (torch warns about and cannot
+    # protect a non-writable buffer); a writable one is shared. The result is the same.
+    from deepim_warp.refine import _to_tensor
+
+    assert _to_tensor(img_u8, "image").data_ptr() == img_u8.ctypes.data
+    img_u8.flags.writeable = False
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert _to_tensor(img_u8, "image").data_ptr() != img_u8.ctypes.data
+        np.testing.assert_array_equal(refine(img_u8, K, box, T0, iters=2, model=net), T_np)
 
 
 def test_ambiguous_layout_needs_layout(box):
