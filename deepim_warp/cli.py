@@ -6,6 +6,7 @@
     deepim-warp train       train DeepIM on scenes synthesised in the step (torchrun for DDP); resumable
     deepim-warp eval        evaluate weights on the synthetic benchmark and BOP datasets: tables, JSON, PNGs
     deepim-warp demo        refine the bundled objects in a built-in scene with the bundled weights
+    deepim-warp refine      refine your own poses: an image, its intrinsics, meshes and initial poses in files
     deepim-warp assets pack gather training meshes and background photos from installed packages into one bundle
 """
 
@@ -229,6 +230,142 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _numbers(text: str, flag: str) -> list[float] | dict:
+    """Numbers given inline (``"572.4,573.6,325.3,242"``) or in a file: JSON (a list, nested lists, or a dict,
+    returned for the caller to read) or text separated by spaces, commas or new lines."""
+    import numpy as np
+
+    path = Path(text)
+    if path.is_file():
+        raw = path.read_text()
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw.replace(",", " ").split()
+    elif path.suffix in (".json", ".txt") or not any(c.isdigit() for c in text):
+        raise SystemExit(f"{flag}: no file {text!r} (and not a list of numbers)")
+    else:
+        value = text.replace(",", " ").split()
+    if isinstance(value, dict):
+        return value
+    try:
+        return [float(v) for v in np.asarray(value, dtype=np.float64).ravel()]
+    except (TypeError, ValueError) as e:
+        raise SystemExit(f"{flag}: expected numbers in {text!r}: {e}") from None
+
+
+def _intrinsics(text: str) -> torch.Tensor:
+    """``--K``: fx,fy,cx,cy or the 9 entries of K (row-major), inline or in a file (BOP ``cam_K`` read too)."""
+    v = _numbers(text, "--K")
+    if isinstance(v, dict):
+        key = next((k for k in ("cam_K", "K") if k in v), None)
+        if key is None:
+            raise SystemExit(f"--K: the JSON in {text!r} has no 'cam_K' or 'K' entry (keys: {sorted(v)})")
+        v = [float(x) for x in torch.as_tensor(v[key], dtype=torch.float64).flatten().tolist()]
+    if len(v) == 4:
+        fx, fy, cx, cy = v
+        return torch.tensor([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    if len(v) == 9:
+        return torch.tensor(v, dtype=torch.float64).view(3, 3)
+    raise SystemExit(f"--K: expected 4 numbers (fx, fy, cx, cy) or the 9 entries of K, got {len(v)} in {text!r}")
+
+
+def _pose(text: str) -> torch.Tensor:
+    """``--pose``: T_co in metres as 16 or 12 numbers (row-major 4x4 or 3x4), or a JSON dict with ``R`` (9)
+    and ``t`` (3, metres), or BOP's ``cam_R_m2c`` and ``cam_t_m2c`` (millimetres, as BOP stores them)."""
+    v = _numbers(text, "--pose")
+    if isinstance(v, dict):
+        if "cam_R_m2c" in v and "cam_t_m2c" in v:
+            R, t, scale = v["cam_R_m2c"], v["cam_t_m2c"], 1e-3
+        elif "R" in v and "t" in v:
+            R, t, scale = v["R"], v["t"], 1.0
+        else:
+            raise SystemExit(f"--pose: the JSON in {text!r} needs 'R' and 't' (metres) or BOP's 'cam_R_m2c' and "
+                             f"'cam_t_m2c' (mm); keys: {sorted(v)}")
+        R = torch.as_tensor(R, dtype=torch.float64).flatten()
+        t = torch.as_tensor(t, dtype=torch.float64).flatten() * scale
+        if R.numel() != 9 or t.numel() != 3:
+            raise SystemExit(f"--pose: expected R with 9 and t with 3 numbers in {text!r}, got {R.numel()} and "
+                             f"{t.numel()}")
+        v = torch.cat([R.view(3, 3), t.view(3, 1)], dim=1).flatten().tolist()
+    if len(v) not in (12, 16):
+        raise SystemExit(f"--pose: expected 16 (4x4) or 12 (3x4) numbers, row-major, metres, got {len(v)} in "
+                         f"{text!r}")
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3] = torch.tensor(v[:12], dtype=torch.float64).view(3, 4)
+    return T
+
+
+def cmd_refine(args: argparse.Namespace) -> int:
+    """Refine initial poses of objects in one image of yours: prints the update per object, writes the refined
+    poses as JSON and the image with the initial (red) and refined (green) contours.
+
+    Poses are T_co (object to camera, OpenCV camera, metres): 16 or 12 numbers row-major in a text or JSON
+    file, or JSON with R and t (metres), or BOP's cam_R_m2c / cam_t_m2c (mm). One --pose per --mesh.
+    """
+    import numpy as np
+    from PIL import Image
+
+    from deepim_warp.evaluate import GREEN, RED, pose_contours
+    from deepim_warp.mesh import load_mesh
+    from deepim_warp.network import default_weights_path, load_model, trained_iterations
+    from deepim_warp.refine import refine
+
+    if not Path(args.image).is_file():
+        raise SystemExit(f"--image: no image file at {args.image}")
+    if len(args.pose) != len(args.mesh):
+        raise SystemExit(f"--pose: expected one pose per --mesh ({len(args.mesh)}), got {len(args.pose)}")
+    weights = Path(args.weights) if args.weights else default_weights_path()
+    if not weights.is_file():
+        raise SystemExit(f"--weights: no weights file at {weights}")
+    image = np.array(Image.open(args.image).convert("RGB"))
+    K = _intrinsics(args.K)
+    T0 = torch.stack([_pose(p) for p in args.pose])
+    meshes = []
+    for path in args.mesh:
+        try:
+            meshes.append(load_mesh(path, units=args.units))
+        except (FileNotFoundError, ValueError) as e:
+            raise SystemExit(f"--mesh: {path}: {e}") from None
+    device = _device(args.device)
+    iters = args.iters if args.iters is not None else (trained_iterations(weights) or 4)
+    model = load_model(weights, device)
+    T, res = refine(image, K, meshes, T0, iters=iters, model=model, device=device, return_history=True)
+    T, res_poses = T.cpu(), res.poses.cpu()
+
+    print(f"{len(meshes)} object(s) in {args.image} ({image.shape[1]}x{image.shape[0]}), {iters} iterations, "
+          f"weights {weights.name}")
+    print(f"{'mesh':<28} {'refined':>7} {'moved cm':>9} {'turned deg':>10}   t refined (m)")
+    rows = []
+    for i, m in enumerate(meshes):
+        moved = float((T[i, :3, 3] - T0[i, :3, 3]).norm()) * 100
+        R_rel = T[i, :3, :3] @ T0[i, :3, :3].T
+        turned = float(torch.rad2deg(torch.arccos(((R_rel.trace() - 1) / 2).clamp(-1, 1))))
+        flag = "no" if bool(res.outside[i]) else "yes"
+        print(f"{m.name[:28]:<28} {flag:>7} {moved:>9.2f} {turned:>10.2f}   "
+              + " ".join(f"{x:+.4f}" for x in T[i, :3, 3].tolist()))
+        rows.append({"mesh": str(args.mesh[i]), "pose_init": T0[i].tolist(), "pose_refined": T[i].tolist(),
+                     "poses": res_poses[:, i].tolist(), "refined": not bool(res.outside[i]),
+                     "iterations": int(res.iterations[i]), "rot_update_deg": res.rot_update_deg[:, i].tolist(),
+                     "trans_update_cm": res.trans_update_cm[:, i].tolist()})
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"image": str(args.image), "K": K.tolist(), "iters": iters,
+                               "weights": str(weights), "objects": rows}, indent=1) + "\n")
+    print(f"wrote {out} (T_co in metres, row-major)")
+    if args.overlay:
+        n, size = len(meshes), image.shape[:2]
+        pic = torch.from_numpy(image).permute(2, 0, 1).float() / 255
+        for poses, colour in ((T0, RED), (T, GREEN)):  # every object's initial contour, then the refined on top
+            edge = pose_contours(meshes, poses, K.float().expand(n, 3, 3), torch.arange(n), size).any(dim=0)[0]
+            pic[:, edge] = torch.tensor(colour)[:, None]
+        ov = Path(args.overlay)
+        ov.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray((pic.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)).save(ov)
+        print(f"wrote {ov} (initial contours red, refined green)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``deepim-warp`` (subcommands and their options)."""
     p = argparse.ArgumentParser(prog="deepim-warp", description=__doc__,
@@ -325,6 +462,21 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_config_arguments(v.add_argument_group("synthesis fields of the benchmark"), SynthConfig, prefix="synth.")
     v.set_defaults(func=cmd_eval)
+
+    f = sub.add_parser("refine", help="refine your own initial poses in an image", description=cmd_refine.__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    f.add_argument("--image", required=True, help="the observed image (PNG, JPEG, ...; RGB)")
+    f.add_argument("--K", required=True, help="intrinsics: fx,fy,cx,cy or 9 numbers, inline or a file (BOP cam_K)")
+    f.add_argument("--mesh", nargs="+", required=True, help="mesh files (trimesh-readable), one per object")
+    f.add_argument("--units", default="auto", choices=["auto", "m", "mm", "cm"], help="units of the mesh files")
+    f.add_argument("--pose", nargs="+", required=True, help="initial pose files, one per --mesh (see above)")
+    f.add_argument("--iters", type=int, default=None,
+                   help="iterations (default: as many as the weights were trained to unroll, else 4)")
+    f.add_argument("--weights", default=None, help="a .safetensors file (default: $DEEPIM_WARP_WEIGHTS or bundled)")
+    f.add_argument("--out", default="out/refine.json", help="JSON with the refined poses and every iteration")
+    f.add_argument("--overlay", default="out/refine.png", help="PNG with the contours ('' for none)")
+    f.add_argument("--device", default="auto", help="cpu, cuda or auto")
+    f.set_defaults(func=cmd_refine)
 
     d = sub.add_parser("demo", help="refine a built-in scene with the bundled weights", description=cmd_demo.__doc__)
     d.add_argument("--weights", default=None, help="a .safetensors file (default: $DEEPIM_WARP_WEIGHTS or bundled)")

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from deepim_warp.mesh import Mesh, as_mesh_set
+from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.metrics import Evaluator
 from deepim_warp.network import DeepIMNet, load_model
 from deepim_warp.refine import refine, rendered_masks
@@ -51,6 +51,7 @@ __all__ = [
     "contours",
     "evaluate_source",
     "overlay_grid",
+    "pose_contours",
     "render_overlays",
     "rigid_float64",
     "run_evaluation",
@@ -328,7 +329,7 @@ def render_overlays(
     Returns:
         (n, 3, h, w) float in [0, 1] on the images' device.
     """
-    n, _, H, W = images.shape
+    H, W = images.shape[-2:]
     dev = images.device
     s = 1.0 if tile_width is None else tile_width / W
     h, w = (H, W) if tile_width is None else (max(1, round(H * s)), int(tile_width))
@@ -338,19 +339,28 @@ def render_overlays(
                      device=dev)
     Ks = A @ K.to(dev).float()
     mesh_set = as_mesh_set(list(meshes))
-    ids = obj.to(dev).long()
     out = img.clone()
     for T, colour in ((T_init, RED), (T_refined, GREEN)):
-        T = T.to(dev).float()
-        front = T[:, 2, 3] > 0.01
-        if not bool(front.any()):
-            continue
-        edge = torch.zeros(n, 1, h, w, dtype=torch.bool, device=dev)
-        sil = rendered_masks(mesh_set, T[front], Ks[front], ids[front, None], (h, w))
-        edge[front] = contours(sil, line_width)
+        edge = pose_contours(mesh_set, T, Ks, obj, (h, w), line_width)
         c = torch.tensor(colour, device=dev).view(1, 3, 1, 1)
         out = torch.where(edge, c, out)
     return out.clamp(0, 1)
+
+
+def pose_contours(meshes: Sequence[Mesh] | MeshSet, T: torch.Tensor, K: torch.Tensor, obj: torch.Tensor,
+                  size: tuple[int, int], line_width: int = 2) -> torch.Tensor:
+    """``(n, 1, H, W)`` bool: the contour of each object's silhouette (refine()'s visibility pass) at ``T``
+    (``(n, 4, 4)``) seen by ``K`` (``(n, 3, 3)``); empty for an object less than 1 cm in front of the camera.
+    ``obj`` (n,) indexes ``meshes``. On the device of ``K``."""
+    dev = K.device
+    mesh_set = as_mesh_set(meshes if isinstance(meshes, MeshSet) else list(meshes))
+    T, ids = T.to(dev).float(), obj.to(dev).long()
+    edge = torch.zeros(T.shape[0], 1, *size, dtype=torch.bool, device=dev)
+    front = T[:, 2, 3] > 0.01
+    if bool(front.any()):
+        sil = rendered_masks(mesh_set, T[front], K.float()[front], ids[front, None], size)
+        edge[front] = contours(sil, line_width)
+    return edge
 
 
 def overlay_grid(tiles: torch.Tensor, ncols: int = 4, pad: int = 4) -> np.ndarray:

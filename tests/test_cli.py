@@ -42,3 +42,90 @@ def test_bop_export(tmp_path):
     assert main(["bop-export", str(tmp_path / "bop"), "--device", "cpu", "--height", "48", "--width", "64",
                  "--images", "2"]) == 0
     assert (tmp_path / "bop" / "models" / "models_info.json").exists()
+
+
+def _refine_inputs(tmp_path):
+    """A box and a cylinder rendered into a 120x160 image, their files, K and initial poses in two formats."""
+    import torch
+    import trimesh
+
+    from deepim_warp.evaluate import GREEN
+    from deepim_warp.mesh import load_mesh
+    from deepim_warp.render import render
+
+    trimesh.creation.box(extents=(0.08, 0.06, 0.05)).export(tmp_path / "box.ply")
+    trimesh.creation.cylinder(radius=0.03, height=0.08).export(tmp_path / "can.ply")
+    meshes = [load_mesh(tmp_path / "box.ply"), load_mesh(tmp_path / "can.ply")]
+    K = torch.tensor([[150.0, 0, 79.5], [0, 150.0, 59.5], [0, 0, 1]])
+    T_gt = torch.eye(4).repeat(2, 1, 1)
+    T_gt[0, :3, 3] = torch.tensor([-0.05, 0.0, 0.5])
+    T_gt[1, :3, 3] = torch.tensor([0.06, 0.02, 0.55])
+    rgb = render(meshes, T_gt[None], K, (120, 160), mesh_ids=torch.tensor([[0, 1]])).rgb[0]
+    Image.fromarray((rgb.permute(1, 2, 0).numpy() * 255).astype(np.uint8)).save(tmp_path / "image.png")
+    T0 = T_gt.clone()
+    T0[:, 0, 3] += 0.01
+    (tmp_path / "box_pose.txt").write_text("\n".join(" ".join(f"{v:.9g}" for v in row) for row in T0[0].tolist()))
+    bop = {"cam_R_m2c": T0[1, :3, :3].flatten().tolist(), "cam_t_m2c": (T0[1, :3, 3] * 1000).tolist()}
+    (tmp_path / "can_pose.json").write_text(json.dumps(bop))
+    (tmp_path / "K.json").write_text(json.dumps({"cam_K": K.flatten().tolist()}))
+    return meshes, K, T0, GREEN
+
+
+def test_refine_command_matches_the_library_call(tmp_path, weights, capsys):
+    import torch
+
+    from deepim_warp.network import load_model
+    from deepim_warp.refine import refine
+
+    meshes, K, T0, green = _refine_inputs(tmp_path)
+    args = ["refine", "--image", str(tmp_path / "image.png"), "--K", str(tmp_path / "K.json"),
+            "--mesh", str(tmp_path / "box.ply"), str(tmp_path / "can.ply"),
+            "--pose", str(tmp_path / "box_pose.txt"), str(tmp_path / "can_pose.json"), "--iters", "2",
+            "--weights", weights, "--out", str(tmp_path / "r.json"), "--overlay", str(tmp_path / "r.png"),
+            "--device", "cpu"]
+    assert main(args) == 0
+    got = json.loads((tmp_path / "r.json").read_text())
+    assert [len(o["poses"]) for o in got["objects"]] == [3, 3]
+    init = torch.tensor([o["pose_init"] for o in got["objects"]], dtype=torch.float64)
+    torch.testing.assert_close(init, T0.double(), atol=1e-6, rtol=0)  # the text file and BOP's mm both read
+    image = np.asarray(Image.open(tmp_path / "image.png").convert("RGB"))
+    want = refine(image, K, meshes, T0, iters=2, model=load_model(weights))
+    torch.testing.assert_close(torch.tensor([o["pose_refined"] for o in got["objects"]], dtype=torch.float64),
+                               want.double(),
+                               atol=1e-5, rtol=0)
+    pic = np.asarray(Image.open(tmp_path / "r.png"))
+    assert pic.shape == image.shape
+    assert (np.abs(pic.astype(float) - np.array(green) * 255).max(axis=-1) < 1).sum() > 50  # refined contours
+    assert "can" in capsys.readouterr().out
+
+    inline = [*args[:3], "--K", "150,150,79.5,59.5", *args[5:]]  # fx,fy,cx,cy inline gives the same
+    assert main(inline) == 0
+    again = json.loads((tmp_path / "r.json").read_text())
+    assert again["objects"][0]["pose_refined"] == got["objects"][0]["pose_refined"]
+
+
+def test_refine_command_names_bad_inputs(tmp_path, weights):
+    import pytest
+
+    _refine_inputs(tmp_path)
+    base = {"--image": str(tmp_path / "image.png"), "--K": "150,150,79.5,59.5", "--mesh": [str(tmp_path / "box.ply")],
+            "--pose": [str(tmp_path / "box_pose.txt")], "--weights": weights, "--overlay": ""}
+
+    def run(**change):
+        opts = {**base, **{k.replace("_", "-", 1) if False else k: v for k, v in change.items()}}
+        argv = ["refine", "--out", str(tmp_path / "x.json"), "--device", "cpu"]
+        for k, v in opts.items():
+            argv += [k, *v] if isinstance(v, list) else [k, v]
+        return main(argv)
+
+    (tmp_path / "bad.json").write_text(json.dumps({"rotation": [1, 0, 0]}))
+    cases = [({"--K": "150,150,79.5,59.5,3"}, "--K: expected 4 numbers"),
+             ({"--pose": [str(tmp_path / "box_pose.txt")] * 2}, "--pose: expected one pose per --mesh"),
+             ({"--image": str(tmp_path / "none.png")}, "--image: no image file"),
+             ({"--pose": [str(tmp_path / "bad.json")]}, "--pose: the JSON"),
+             ({"--pose": [str(tmp_path / "missing.txt")]}, "--pose: no file"),
+             ({"--weights": str(tmp_path / "none.safetensors")}, "--weights: no weights file")]
+    for change, message in cases:
+        with pytest.raises(SystemExit, match=message):
+            run(**change)
+    assert run() == 0 and not (tmp_path / "refine.png").exists()
