@@ -111,8 +111,8 @@ def test_refine_command_names_bad_inputs(tmp_path, weights):
     base = {"--image": str(tmp_path / "image.png"), "--K": "150,150,79.5,59.5", "--mesh": [str(tmp_path / "box.ply")],
             "--pose": [str(tmp_path / "box_pose.txt")], "--weights": weights, "--overlay": ""}
 
-    def run(**change):
-        opts = {**base, **{k.replace("_", "-", 1) if False else k: v for k, v in change.items()}}
+    def run(change=None):
+        opts = {**base, **(change or {})}
         argv = ["refine", "--out", str(tmp_path / "x.json"), "--device", "cpu"]
         for k, v in opts.items():
             argv += [k, *v] if isinstance(v, list) else [k, v]
@@ -127,5 +127,5 @@ def test_refine_command_names_bad_inputs(tmp_path, weights):
              ({"--weights": str(tmp_path / "none.safetensors")}, "--weights: no weights file")]
     for change, message in cases:
         with pytest.raises(SystemExit, match=message):
-            run(**change)
+            run(change)
     assert run() == 0 and not (tmp_path / "refine.png").exists()
