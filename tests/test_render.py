@@ -501,3 +501,21 @@ def test_outputs_subset_gives_the_same_fields_and_none_for_the_rest(device, diff
 def test_bad_outputs_are_named(outputs, exc):
     with pytest.raises(exc, match="outputs"):
         render(make_box((0.05, 0.05, 0.05)), random_poses(1, seed=0), K0, (H, W), outputs=outputs)
+
+
+def test_warp_setup_drops_only_the_no_driver_line(capfd):
+    """A CPU machine gets no "could not load the CUDA driver" line from warp's native start; anything else
+    written to file descriptor 2 in the filtered block still reaches stderr."""
+    import os
+    import subprocess
+    import sys
+
+    from deepim_warp.warp_runtime import _dropping_stderr_lines
+
+    with _dropping_stderr_lines("NVIDIA CUDA driver"):
+        os.write(2, b"Warp CUDA warning: Could not find or load the NVIDIA CUDA driver. GPU execution...\n")
+        os.write(2, b"a real problem\n")
+    assert capfd.readouterr().err == "a real problem\n"
+    run = subprocess.run([sys.executable, "-c", "from deepim_warp.warp_runtime import init; init(); init()"],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0 and "NVIDIA CUDA driver" not in run.stderr, run.stderr
