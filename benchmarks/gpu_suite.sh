@@ -6,10 +6,11 @@
 #   4. benchmarks/train_throughput.py --device cuda (the training throughput and phase shares).
 # Each step gets what is left of the budget (a step cut short keeps what it wrote); outputs go to OUT_DIR.
 #
-# Usage: bash benchmarks/gpu_suite.sh OUT_DIR [SECONDS] (default 540). The package must be importable as
-# installed (pip install -e ., or PYTHONPATH at a tree laid out as installed: deepim_warp/ with kernels/
-# and training/ inside). PYTHON (default python3) runs everything; ASSETS=bundle.npz trains on a packed
-# bundle instead of the bundled demo one.
+# Usage: bash benchmarks/gpu_suite.sh OUT_DIR [SECONDS] (default 540). Where the package is not installed
+# (a GPU host with warp, kornia and trimesh on PYTHONPATH only), this checkout is laid out as installed
+# (deepim_warp/ with kernels/ and training/ inside) in a temporary folder put first on PYTHONPATH, and
+# Python runs with -P so the checkout itself does not shadow it. PYTHON (default python3) runs everything;
+# ASSETS=bundle.npz trains on a packed bundle instead of the bundled demo one.
 set -u
 out=${1:?usage: gpu_suite.sh OUT_DIR [SECONDS]}
 budget=${2:-540}
@@ -18,33 +19,43 @@ here=$(cd "$(dirname "$0")" && pwd)
 repo=$(dirname "$here")
 mkdir -p "$out"
 t0=$(date +%s)
+if ! (cd / && $py -c "import deepim_warp.kernels" 2>/dev/null); then
+  layout=$(mktemp -d)
+  mkdir -p "$layout/deepim_warp"
+  cp -r "$repo/deepim_warp/." "$layout/deepim_warp/"
+  cp -r "$repo/kernels" "$layout/deepim_warp/kernels"
+  cp -r "$repo/training" "$layout/deepim_warp/training"
+  export PYTHONPATH="$layout${PYTHONPATH:+:$PYTHONPATH}"
+  py="$py -P"
+  echo "package laid out in $layout"
+fi
 left() { echo $(( budget - ($(date +%s) - t0) )); }
 # cap WANT: seconds for the next step, at most WANT and what is left (earlier steps come first).
 cap() { local c=$1 l=$(( $(left) - 5 )); (( l < c )) && c=$l; (( c < 1 )) && c=1; echo "$c"; }
 step() { echo "[$(( $(date +%s) - t0 ))s] $*" | tee -a "$out/timeline.txt"; }
 
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$out/gpu.txt" 2>&1
-"$py" -c "import torch, warp, kornia; print('torch', torch.__version__, '| warp', warp.__version__, '| kornia', \
+$py -c "import torch, warp, kornia; print('torch', torch.__version__, '| warp', warp.__version__, '| kornia', \
 kornia.__version__)" >> "$out/gpu.txt" 2>&1
 cat "$out/gpu.txt"
 
 step "tests (CUDA cases)"
-(cd "$repo" && timeout "$(cap 120)" "$py" -m pytest -q -p no:cacheprovider tests/test_render.py \
+(cd "$repo" && timeout "$(cap 120)" $py -m pytest -q -p no:cacheprovider tests/test_render.py \
   tests/test_refine.py tests/test_network.py -k "cuda or coverage or outputs or raycast or graph or channels") \
   > "$out/tests_cuda.txt" 2>&1
 echo "rc=$?" >> "$out/tests_cuda.txt"; tail -n 6 "$out/tests_cuda.txt"
 
 step "render table"
-timeout "$(cap 90)" "$py" "$here/render.py" --device cuda --json "$out/render_cuda.json" > "$out/render_cuda.txt" 2>&1
+timeout "$(cap 90)" $py "$here/render.py" --device cuda --json "$out/render_cuda.json" > "$out/render_cuda.txt" 2>&1
 echo "rc=$?" >> "$out/render_cuda.txt"; tail -n 40 "$out/render_cuda.txt"
 
 step "refine tables"
-timeout "$(cap 120)" "$py" "$here/refine.py" --device cuda --repeats 10 --batch 1,16,64 --cuda-graph \
+timeout "$(cap 120)" $py "$here/refine.py" --device cuda --repeats 10 --batch 1,16,64 --cuda-graph \
   --kernel-profile "$out/refine_kernels.txt" --json "$out/refine_cuda.json" > "$out/refine_cuda.txt" 2>&1
 echo "rc=$?" >> "$out/refine_cuda.txt"; tail -n 30 "$out/refine_cuda.txt"
 
 step "training throughput"
-timeout "$(cap 150)" "$py" "$here/train_throughput.py" --device cuda --steps 20 ${ASSETS:+--assets "$ASSETS"} \
+timeout "$(cap 150)" $py "$here/train_throughput.py" --device cuda --steps 20 ${ASSETS:+--assets "$ASSETS"} \
   --json "$out/train_throughput.json" > "$out/train_throughput.txt" 2>&1
 echo "rc=$?" >> "$out/train_throughput.txt"; tail -n 15 "$out/train_throughput.txt"
 step "done"
