@@ -319,7 +319,7 @@ def cmd_refine(args: argparse.Namespace) -> int:
     if not weights.is_file():
         raise SystemExit(f"--weights: no weights file at {weights}")
     image = np.array(Image.open(args.image).convert("RGB"))
-    K = _intrinsics(args.K)
+    K = _intrinsics(" ".join(args.K))
     T0 = torch.stack([_pose(p) for p in args.pose])
     meshes = []
     for path in args.mesh:
@@ -466,7 +466,8 @@ def build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser("refine", help="refine your own initial poses in an image", description=cmd_refine.__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     f.add_argument("--image", required=True, help="the observed image (PNG, JPEG, ...; RGB)")
-    f.add_argument("--K", required=True, help="intrinsics: fx,fy,cx,cy or 9 numbers, inline or a file (BOP cam_K)")
+    f.add_argument("--K", required=True, nargs="+",
+                   help="intrinsics: fx fy cx cy (or fx,fy,cx,cy) or the 9 entries of K, or a file (BOP cam_K)")
     f.add_argument("--mesh", nargs="+", required=True, help="mesh files (trimesh-readable), one per object")
     f.add_argument("--units", default="auto", choices=["auto", "m", "mm", "cm"], help="units of the mesh files")
     f.add_argument("--pose", nargs="+", required=True, help="initial pose files, one per --mesh (see above)")

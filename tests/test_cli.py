@@ -98,10 +98,10 @@ def test_refine_command_matches_the_library_call(tmp_path, weights, capsys):
     assert (np.abs(pic.astype(float) - np.array(green) * 255).max(axis=-1) < 1).sum() > 50  # refined contours
     assert "can" in capsys.readouterr().out
 
-    inline = [*args[:3], "--K", "150,150,79.5,59.5", *args[5:]]  # fx,fy,cx,cy inline gives the same
-    assert main(inline) == 0
-    again = json.loads((tmp_path / "r.json").read_text())
-    assert again["objects"][0]["pose_refined"] == got["objects"][0]["pose_refined"]
+    for K_args in (["150,150,79.5,59.5"], ["150", "150", "79.5", "59.5"]):  # fx fy cx cy inline: the same
+        assert main([*args[:3], "--K", *K_args, *args[5:]]) == 0
+        again = json.loads((tmp_path / "r.json").read_text())
+        assert again["objects"][0]["pose_refined"] == got["objects"][0]["pose_refined"]
 
 
 def test_refine_command_names_bad_inputs(tmp_path, weights):
