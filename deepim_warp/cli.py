@@ -329,8 +329,11 @@ def cmd_refine(args: argparse.Namespace) -> int:
             raise SystemExit(f"--mesh: {path}: {e}") from None
     device = _device(args.device)
     iters = args.iters if args.iters is not None else (trained_iterations(weights) or 4)
-    model = load_model(weights, device)
-    T, res = refine(image, K, meshes, T0, iters=iters, model=model, device=device, return_history=True)
+    try:
+        model = load_model(weights, device)
+        T, res = refine(image, K, meshes, T0, iters=iters, model=model, device=device, return_history=True)
+    except (ValueError, TypeError) as e:  # refine names the argument (K, pose0, iters, ...) in its message
+        raise SystemExit(f"deepim-warp refine: {e}") from None
     T, res_poses = T.cpu(), res.poses.cpu()
 
     print(f"{len(meshes)} object(s) in {args.image} ({image.shape[1]}x{image.shape[0]}), {iters} iterations, "

@@ -124,7 +124,9 @@ def test_refine_command_names_bad_inputs(tmp_path, weights):
              ({"--image": str(tmp_path / "none.png")}, "--image: no image file"),
              ({"--pose": [str(tmp_path / "bad.json")]}, "--pose: the JSON"),
              ({"--pose": [str(tmp_path / "missing.txt")]}, "--pose: no file"),
-             ({"--weights": str(tmp_path / "none.safetensors")}, "--weights: no weights file")]
+             ({"--weights": str(tmp_path / "none.safetensors")}, "--weights: no weights file"),
+             ({"--K": "150,-150,79.5,59.5"}, "deepim-warp refine: K"),
+             ({"--iters": "0"}, "deepim-warp refine: iters")]
     for change, message in cases:
         with pytest.raises(SystemExit, match=message):
             run(change)
