@@ -29,6 +29,7 @@ __all__ = [
     "check_same_device",
     "check_shape",
     "checking_values",
+    "finite",
     "trusted",
 ]
 
@@ -109,6 +110,13 @@ def check_float(x: torch.Tensor, name: str) -> None:
     if not isinstance(x, torch.Tensor) or not x.is_floating_point():
         got = x.dtype if isinstance(x, torch.Tensor) else type(x).__name__
         raise TypeError(f"{name}: expected a floating-point tensor, got {got}")
+
+
+def finite(x: torch.Tensor) -> torch.Tensor:
+    """``torch.isfinite(x)`` for floating-point ``x`` in two kernels: ``x - x`` is 0 exactly where ``x`` is
+    finite and NaN at NaN and +-inf. (``torch.isfinite`` is composed of four on every device; inside
+    refine's loop each one is a launch.)"""
+    return (x - x) == 0
 
 
 def check_finite(x: torch.Tensor, name: str) -> None:

@@ -43,6 +43,7 @@ from deepim_warp.checks import (
     check_same_device,
     check_shape,
     checking_values,
+    finite,
 )
 
 __all__ = [
@@ -524,7 +525,7 @@ def sanitize_delta(quat: torch.Tensor, trans: torch.Tensor) -> tuple[torch.Tenso
         whose quaternion has norm <= 1e-12, set to the identity quaternion and zero translation, and the
         ``(B,)`` bool mask of the samples that were fine.
     """
-    ok = torch.isfinite(quat).all(-1) & torch.isfinite(trans).all(-1) & (quat.norm(dim=-1) > 1e-12)
+    ok = finite(torch.cat([quat, trans], dim=-1)).all(-1) & (quat.norm(dim=-1) > 1e-12)
     identity = torch.zeros_like(quat)
     identity[:, 0].fill_(1.0)  # (no host-to-device copy: CUDA-graph safe)
     quat = torch.where(ok[:, None], quat, identity)
@@ -569,9 +570,10 @@ def delta_to_pose(
     check_same_device({"T_src": T_src, "quat": quat, "trans": trans})
     check_finite(quat, "quat")
     check_finite(trans, "trans")
-    norm = quat.norm(dim=-1)
-    if checking_values() and norm.numel() and bool((norm < 1e-12).any()):
-        raise ValueError(f"quat: expected a non-zero quaternion, got norm {norm.min().item():.3g}")
+    if checking_values() and quat.numel():
+        norm = quat.norm(dim=-1)
+        if bool((norm < 1e-12).any()):
+            raise ValueError(f"quat: expected a non-zero quaternion, got norm {norm.min().item():.3g}")
     lead = _broadcast_leading({"T_src": T_src.shape[:-2], "quat": quat.shape[:-1], "trans": trans.shape[:-1]})
     if mode == "disentangled":
         _check_positive_depth(T_src, "T_src")

@@ -57,7 +57,7 @@ from typing import Literal, get_args
 import numpy as np
 import torch
 
-from deepim_warp.checks import ShapeError, check_finite, check_intrinsics, check_shape, trusted
+from deepim_warp.checks import ShapeError, check_finite, check_intrinsics, check_shape, finite, trusted
 from deepim_warp.geometry import DeltaMode, check_pose, delta_to_pose, sanitize_delta
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.network import WEIGHTS_ENV, DeepIMNet, default_weights_path, load_model, stack_input
@@ -457,7 +457,7 @@ def _iterate(ctx: _Context, T_prev: torch.Tensor, box: torch.Tensor, K: torch.Te
         # A non-finite or zero prediction (a broken model) flags its object instead of raising.
         quat, trans, sane = sanitize_delta(quat, trans)
         T_new = delta_to_pose(T_prev, quat.to(T_prev.dtype), trans.to(T_prev.dtype), mode=ctx.mode)
-        ok = sane & torch.isfinite(T_new).flatten(1).all(dim=1) & (T_new[:, 2, 3] > 0)
+        ok = sane & finite(T_new).flatten(1).all(dim=1) & (T_new[:, 2, 3] > 0)
         T_new = torch.where(ok[:, None, None], T_new, T_prev)
         # The angle between R_prev and R_new is that of R_d (R_new = R_d R_prev, or R_prev R_d in the
         # "model" mode): 2 atan2(|v|, |w|) of its quaternion (any scale: atan2 needs no normalising), no
@@ -603,7 +603,7 @@ def rendered_masks(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids
     # (b, V, 2) slice made them slower than the two separate passes they replace).
     uv, z = verts_pix[:, 0, :, :2].transpose(1, 2).contiguous(), verts_pix[:, 0, :, 2]  # (b, 2, V), (b, V)
     real = torch.arange(z.shape[1], device=dev)[None] < vertex_count[ids[:, 0]][:, None]  # not padding
-    ok = (real & (z >= _NEAR) & (z <= _FAR) & torch.isfinite(uv).all(dim=1))[:, None]  # (b, 1, V)
+    ok = (real & (z >= _NEAR) & (z <= _FAR) & finite(uv).all(dim=1))[:, None]  # (b, 1, V)
     lo = torch.where(ok, uv, float("inf")).amin(dim=-1)  # (b, 2) bounding box of the usable vertices
     hi = torch.where(ok, uv, float("-inf")).amax(dim=-1)
     last = torch.arange(2, device=dev) * (H - W) + (W - 1)  # (W - 1, H - 1), made on the device (no copy)

@@ -58,3 +58,14 @@ def test_check_number():
             check_number(bad, "lr")
     with pytest.raises(ValueError, match=r"beta: expected a finite number >= 0, got -0.1"):
         check_number(-0.1, "beta", strict=False)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32, torch.float64])
+def test_finite_is_isfinite(dtype):
+    from deepim_warp.checks import finite
+
+    info = torch.finfo(dtype)
+    x = torch.tensor([0.0, -0.0, 1.0, -2.5, info.max, -info.max, info.tiny, info.tiny / 4, float("nan"),
+                      float("inf"), float("-inf")], dtype=dtype)
+    x = torch.cat([x, torch.randn(1000, generator=torch.Generator().manual_seed(0)).to(dtype) * 1e3])
+    assert torch.equal(finite(x), torch.isfinite(x))
