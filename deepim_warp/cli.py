@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -242,10 +243,10 @@ def _numbers(text: str, flag: str) -> list[float] | dict:
             value = json.loads(raw)
         except json.JSONDecodeError:
             value = raw.replace(",", " ").split()
-    elif path.suffix in (".json", ".txt") or not any(c.isdigit() for c in text):
-        raise SystemExit(f"{flag}: no file {text!r} (and not a list of numbers)")
-    else:
+    elif re.fullmatch(r"\s*[-+0-9.eE]+(?:[\s,]+[-+0-9.eE]+)*\s*", text):
         value = text.replace(",", " ").split()
+    else:
+        raise SystemExit(f"{flag}: no file {text!r} (and not a list of numbers)")
     if isinstance(value, dict):
         return value
     try:
