@@ -234,8 +234,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def _numbers(text: str, flag: str) -> list[float] | dict:
     """Numbers given inline (``"572.4,573.6,325.3,242"``) or in a file: JSON (a list, nested lists, or a dict,
     returned for the caller to read) or text separated by spaces, commas or new lines."""
-    import numpy as np
-
     path = Path(text)
     if path.is_file():
         raw = path.read_text()
@@ -247,8 +245,13 @@ def _numbers(text: str, flag: str) -> list[float] | dict:
         value = text.replace(",", " ").split()
     else:
         raise SystemExit(f"{flag}: no file {text!r} (and not a list of numbers)")
-    if isinstance(value, dict):
-        return value
+    return value if isinstance(value, dict) else _flat(value, flag, text)
+
+
+def _flat(value, flag: str, text: str) -> list[float]:
+    """A (nested) list of numbers as a flat list of floats; anything else ends the command, naming ``flag``."""
+    import numpy as np
+
     try:
         return [float(v) for v in np.asarray(value, dtype=np.float64).ravel()]
     except (TypeError, ValueError) as e:
@@ -262,7 +265,7 @@ def _intrinsics(text: str) -> torch.Tensor:
         key = next((k for k in ("cam_K", "K") if k in v), None)
         if key is None:
             raise SystemExit(f"--K: the JSON in {text!r} has no 'cam_K' or 'K' entry (keys: {sorted(v)})")
-        v = [float(x) for x in torch.as_tensor(v[key], dtype=torch.float64).flatten().tolist()]
+        v = _flat(v[key], "--K", text)
     if len(v) == 4:
         fx, fy, cx, cy = v
         return torch.tensor([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=torch.float64)
@@ -283,12 +286,11 @@ def _pose(text: str) -> torch.Tensor:
         else:
             raise SystemExit(f"--pose: the JSON in {text!r} needs 'R' and 't' (metres) or BOP's 'cam_R_m2c' and "
                              f"'cam_t_m2c' (mm); keys: {sorted(v)}")
-        R = torch.as_tensor(R, dtype=torch.float64).flatten()
-        t = torch.as_tensor(t, dtype=torch.float64).flatten() * scale
-        if R.numel() != 9 or t.numel() != 3:
-            raise SystemExit(f"--pose: expected R with 9 and t with 3 numbers in {text!r}, got {R.numel()} and "
-                             f"{t.numel()}")
-        v = torch.cat([R.view(3, 3), t.view(3, 1)], dim=1).flatten().tolist()
+        R, t = _flat(R, "--pose", text), [scale * x for x in _flat(t, "--pose", text)]
+        if len(R) != 9 or len(t) != 3:
+            raise SystemExit(f"--pose: expected R with 9 and t with 3 numbers in {text!r}, got {len(R)} and "
+                             f"{len(t)}")
+        v = R[0:3] + t[0:1] + R[3:6] + t[1:2] + R[6:9] + t[2:3]  # the 3x4 [R | t], row-major
     if len(v) not in (12, 16):
         raise SystemExit(f"--pose: expected 16 (4x4) or 12 (3x4) numbers, row-major, metres, got {len(v)} in "
                          f"{text!r}")
@@ -308,7 +310,8 @@ def cmd_refine(args: argparse.Namespace) -> int:
     from PIL import Image
 
     from deepim_warp.evaluate import GREEN, RED, pose_contours
-    from deepim_warp.mesh import load_mesh
+    from deepim_warp.mesh import as_mesh_set, load_mesh
+    from deepim_warp.metrics import rotation_error, translation_error
     from deepim_warp.network import default_weights_path, load_model, trained_iterations
     from deepim_warp.refine import refine
 
@@ -341,12 +344,10 @@ def cmd_refine(args: argparse.Namespace) -> int:
           f"weights {weights.name}")
     print(f"{'mesh':<28} {'refined':>7} {'moved cm':>9} {'turned deg':>10}   t refined (m)")
     rows = []
+    moved, turned = translation_error(T, T0).tolist(), rotation_error(T, T0).tolist()
     for i, m in enumerate(meshes):
-        moved = float((T[i, :3, 3] - T0[i, :3, 3]).norm()) * 100
-        R_rel = T[i, :3, :3] @ T0[i, :3, :3].T
-        turned = float(torch.rad2deg(torch.arccos(((R_rel.trace() - 1) / 2).clamp(-1, 1))))
         flag = "no" if bool(res.outside[i]) else "yes"
-        print(f"{m.name[:28]:<28} {flag:>7} {moved:>9.2f} {turned:>10.2f}   "
+        print(f"{m.name[:28]:<28} {flag:>7} {moved[i]:>9.2f} {turned[i]:>10.2f}   "
               + " ".join(f"{x:+.4f}" for x in T[i, :3, 3].tolist()))
         rows.append({"mesh": str(args.mesh[i]), "pose_init": T0[i].tolist(), "pose_refined": T[i].tolist(),
                      "poses": res_poses[:, i].tolist(), "refined": not bool(res.outside[i]),
@@ -358,10 +359,10 @@ def cmd_refine(args: argparse.Namespace) -> int:
                                "weights": str(weights), "objects": rows}, indent=1) + "\n")
     print(f"wrote {out} (T_co in metres, row-major)")
     if args.overlay:
-        n, size = len(meshes), image.shape[:2]
+        n, size, mesh_set = len(meshes), image.shape[:2], as_mesh_set(meshes)
         pic = torch.from_numpy(image).permute(2, 0, 1).float() / 255
         for poses, colour in ((T0, RED), (T, GREEN)):  # every object's initial contour, then the refined on top
-            edge = pose_contours(meshes, poses, K.float().expand(n, 3, 3), torch.arange(n), size).any(dim=0)[0]
+            edge = pose_contours(mesh_set, poses, K.float().expand(n, 3, 3), torch.arange(n), size).any(dim=0)[0]
             pic[:, edge] = torch.tensor(colour)[:, None]
         ov = Path(args.overlay)
         ov.parent.mkdir(parents=True, exist_ok=True)

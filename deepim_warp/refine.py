@@ -365,9 +365,10 @@ def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: tor
                 done[keep] = ~ok  # (index tensors, not boolean masks: no host sync)
                 iterations[keep] += ok.long()
                 T[keep] = T_new
-                r_it, t_it, box_it = _scattered(b, keep, r, t, box)
-        if r_it is None:
-            r_it, t_it, box_it = _scattered(b, active[:0], None, None, None)
+                r_it, t_it, box_it = _blank_history(b, dev)
+                r_it[keep], t_it[keep], box_it[keep] = r, t, box.float()
+        if r_it is None:  # no object was refined in this iteration
+            r_it, t_it, box_it = _blank_history(b, dev)
         poses.append(T.clone())
         rot_deg.append(r_it)
         trans_cm.append(t_it)
@@ -375,15 +376,11 @@ def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: tor
     return _histories(poses, rot_deg, trans_cm, boxes, done, iterations)
 
 
-def _scattered(b: int, keep: torch.Tensor, r, t, box) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The ``(b,)``, ``(b,)``, ``(b, 4)`` histories of one iteration: 0 / 0 / NaN but at ``keep``."""
-    dev = keep.device
-    r_it = torch.zeros(b, dtype=torch.float32, device=dev)
-    t_it = torch.zeros(b, dtype=torch.float32, device=dev)
-    box_it = torch.full((b, 4), float("nan"), dtype=torch.float32, device=dev)
-    if keep.numel():
-        r_it[keep], t_it[keep], box_it[keep] = r, t, box.float()
-    return r_it, t_it, box_it
+def _blank_history(b: int, dev: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One iteration's ``(b,)`` update angles, ``(b,)`` update lengths and ``(b, 4)`` boxes of objects that
+    were not refined: 0, 0 and NaN."""
+    return (torch.zeros(b, dtype=torch.float32, device=dev), torch.zeros(b, dtype=torch.float32, device=dev),
+            torch.full((b, 4), float("nan"), dtype=torch.float32, device=dev))
 
 
 def _refine_static(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor,
