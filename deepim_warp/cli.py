@@ -310,7 +310,7 @@ def cmd_refine(args: argparse.Namespace) -> int:
     from PIL import Image
 
     from deepim_warp.evaluate import GREEN, RED, pose_contours
-    from deepim_warp.mesh import as_mesh_set, load_mesh
+    from deepim_warp.mesh import load_mesh
     from deepim_warp.metrics import rotation_error, translation_error
     from deepim_warp.network import default_weights_path, load_model, trained_iterations
     from deepim_warp.refine import refine
@@ -359,10 +359,10 @@ def cmd_refine(args: argparse.Namespace) -> int:
                                "weights": str(weights), "objects": rows}, indent=1) + "\n")
     print(f"wrote {out} (T_co in metres, row-major)")
     if args.overlay:
-        n, size, mesh_set = len(meshes), image.shape[:2], as_mesh_set(meshes)
+        n, size = len(meshes), image.shape[:2]
         pic = torch.from_numpy(image).permute(2, 0, 1).float() / 255
         for poses, colour in ((T0, RED), (T, GREEN)):  # every object's initial contour, then the refined on top
-            edge = pose_contours(mesh_set, poses, K.float().expand(n, 3, 3), torch.arange(n), size).any(dim=0)[0]
+            edge = pose_contours(meshes, poses, K.float().expand(n, 3, 3), torch.arange(n), size).any(dim=0)[0]
             pic[:, edge] = torch.tensor(colour)[:, None]
         ov = Path(args.overlay)
         ov.parent.mkdir(parents=True, exist_ok=True)

@@ -353,7 +353,7 @@ def pose_contours(meshes: Sequence[Mesh] | MeshSet, T: torch.Tensor, K: torch.Te
     (``(n, 4, 4)``) seen by ``K`` (``(n, 3, 3)``); empty for an object less than 1 cm in front of the camera.
     ``obj`` (n,) indexes ``meshes``. On the device of ``K``."""
     dev = K.device
-    mesh_set = as_mesh_set(meshes if isinstance(meshes, MeshSet) else list(meshes))
+    mesh_set = as_mesh_set(meshes)
     T, ids = T.to(dev).float(), obj.to(dev).long()
     edge = torch.zeros(T.shape[0], 1, *size, dtype=torch.bool, device=dev)
     front = T[:, 2, 3] > 0.01
