@@ -3,7 +3,8 @@
 #   1. the CUDA tests of the renderer, refine and the network (pytest, CPU cases skip where warp has no CPU);
 #   2. benchmarks/render.py --device cuda (the rendering table; JSON rewritten after every row);
 #   3. benchmarks/refine.py --device cuda --cuda-graph --kernel-profile (the refinement tables);
-#   4. benchmarks/train_throughput.py --device cuda (the training throughput and phase shares).
+#   4. benchmarks/train_throughput.py --device cuda (the training throughput and phase shares, at the
+#      target's 480x640 network input and at the h100_20min preset's 192x256).
 # Each step gets what is left of the budget (a step cut short keeps what it wrote); outputs go to OUT_DIR.
 #
 # Usage: bash benchmarks/gpu_suite.sh OUT_DIR [SECONDS] (default 540). Where the package is not installed
@@ -14,21 +15,11 @@
 set -u
 out=${1:?usage: gpu_suite.sh OUT_DIR [SECONDS]}
 budget=${2:-540}
-py=${PYTHON:-python3}
 here=$(cd "$(dirname "$0")" && pwd)
 repo=$(dirname "$here")
 mkdir -p "$out"
 t0=$(date +%s)
-if ! (cd / && $py -c "import deepim_warp.kernels" 2>/dev/null); then
-  layout=$(mktemp -d)
-  mkdir -p "$layout/deepim_warp"
-  cp -r "$repo/deepim_warp/." "$layout/deepim_warp/"
-  cp -r "$repo/kernels" "$layout/deepim_warp/kernels"
-  cp -r "$repo/training" "$layout/deepim_warp/training"
-  export PYTHONPATH="$layout${PYTHONPATH:+:$PYTHONPATH}"
-  py="$py -P"
-  echo "package laid out in $layout"
-fi
+. "$here/gpu_layout.sh"
 left() { echo $(( budget - ($(date +%s) - t0) )); }
 # cap WANT: seconds for the next step, at most WANT and what is left (earlier steps come first).
 cap() { local c=$1 l=$(( $(left) - 5 )); (( l < c )) && c=$l; (( c < 1 )) && c=1; echo "$c"; }
@@ -55,7 +46,7 @@ timeout "$(cap 120)" $py "$here/refine.py" --device cuda --repeats 10 --batch 1,
 echo "rc=$?" >> "$out/refine_cuda.txt"; tail -n 30 "$out/refine_cuda.txt"
 
 step "training throughput"
-timeout "$(cap 150)" $py "$here/train_throughput.py" --device cuda --steps 20 ${ASSETS:+--assets "$ASSETS"} \
+timeout "$(cap 150)" $py "$here/train_throughput.py" --device cuda --steps 20 --input-sizes 480x640 192x256 ${ASSETS:+--assets "$ASSETS"} \
   --json "$out/train_throughput.json" > "$out/train_throughput.txt" 2>&1
 echo "rc=$?" >> "$out/train_throughput.txt"; tail -n 15 "$out/train_throughput.txt"
 step "done"

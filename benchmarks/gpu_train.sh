@@ -1,0 +1,43 @@
+#!/bin/bash
+# One resumable training chunk on a GPU host, then the exported weights evaluated next to the bundled ones.
+#
+# Usage: bash benchmarks/gpu_train.sh OUT_DIR MINUTES [RUN_DIR] [-- extra `deepim-warp train` arguments]
+#   MINUTES    wall-clock budget of the training command (it checkpoints and exits before it runs out);
+#   RUN_DIR    the run folder (default runs/h100; kept between calls while the host stays warm): continued
+#              with --resume where it holds a checkpoint, else started from the h100_20min preset plus the
+#              extra arguments (e.g. --time-budget-minutes 8 to fit the learning-rate schedule to one call).
+# ASSETS (default out/assets.npz, else the bundled demo set) is the asset bundle; EVAL_N (default 96) the scenes
+# per split of `deepim-warp eval`. OUT_DIR receives the log, the curves, config.json, the exported weights
+# (model.safetensors + model.json) and eval_run/ and eval_bundled/ (eval.json and the overlays).
+set -u
+out=${1:?usage: gpu_train.sh OUT_DIR MINUTES [RUN_DIR] [-- train arguments]}
+minutes=${2:?usage: gpu_train.sh OUT_DIR MINUTES [RUN_DIR] [-- train arguments]}
+shift 2
+run=runs/h100
+if (( $# )) && [[ $1 != -- ]]; then run=$1; shift; fi
+[[ ${1:-} == -- ]] && shift
+here=$(cd "$(dirname "$0")" && pwd)
+repo=$(dirname "$here")
+mkdir -p "$out"
+. "$here/gpu_layout.sh"
+cd "$repo"
+assets=${ASSETS:-out/assets.npz}
+[[ -f $assets ]] && a=(--assets "$assets") || { echo "no $assets: the bundled demo assets"; a=(); }
+cli="$py -m deepim_warp.cli"
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/gpu.txt"
+if [[ -f $run/checkpoint.pt ]]; then
+  $cli train --out-dir "$run" --resume --max-minutes "$minutes" "${a[@]}" --no-progress 2>&1 | tee "$out/train.txt"
+else
+  $cli train --out-dir "$run" --max-minutes "$minutes" "${a[@]}" --no-progress "$@" 2>&1 | tee "$out/train.txt"
+fi
+echo "rc=${PIPESTATUS[0]}" >> "$out/train.txt"
+cp "$run"/log.csv "$run"/curves.png "$run"/config.json "$out"/ 2>/dev/null
+$cli train --out-dir "$run" --export-only --export-to "$out/model.safetensors" > "$out/export.txt" 2>&1
+n=${EVAL_N:-96}
+if [[ -f $out/model.safetensors ]]; then
+  $cli eval --weights "$out/model.safetensors" "${a[@]}" --train-config "$run/config.json" --n "$n" \
+    --out-dir "$out/eval_run" --no-progress > "$out/eval_run.txt" 2>&1
+  $cli eval "${a[@]}" --train-config "$run/config.json" --n "$n" --out-dir "$out/eval_bundled" --no-progress \
+    > "$out/eval_bundled.txt" 2>&1
+  tail -n 30 "$out/eval_run.txt" "$out/eval_bundled.txt"
+fi
