@@ -5,7 +5,8 @@
 #   3. benchmarks/refine.py --device cuda --cuda-graph --kernel-profile (the refinement tables);
 #   4. benchmarks/train_throughput.py --device cuda (the training throughput and phase shares, at the
 #      target's 480x640 network input and at the h100_20min preset's 192x256).
-# Each step gets what is left of the budget (a step cut short keeps what it wrote); outputs go to OUT_DIR.
+# Each step gets what is left of the budget (a step cut short keeps what it wrote; the tests at most a quarter
+# of it, so a short call still reaches the tables); outputs go to OUT_DIR.
 #
 # Usage: bash benchmarks/gpu_suite.sh OUT_DIR [SECONDS] (default 540). Where the package is not installed
 # (a GPU host with warp, kornia and trimesh on PYTHONPATH only), this checkout is laid out as installed
@@ -31,7 +32,7 @@ kornia.__version__)" >> "$out/gpu.txt" 2>&1
 cat "$out/gpu.txt"
 
 step "tests (CUDA cases)"
-(cd "$repo" && timeout "$(cap 120)" $py -m pytest -q -p no:cacheprovider tests/test_render.py \
+(cd "$repo" && timeout "$(cap $(( budget / 4 < 120 ? budget / 4 : 120 )))" $py -m pytest -q -p no:cacheprovider tests/test_render.py \
   tests/test_refine.py tests/test_network.py -k "cuda or coverage or outputs or raycast or graph or channels") \
   > "$out/tests_cuda.txt" 2>&1
 echo "rc=$?" >> "$out/tests_cuda.txt"; tail -n 6 "$out/tests_cuda.txt"
