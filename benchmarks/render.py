@@ -17,11 +17,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 
 import torch
 
 from deepim_warp.bench import SIZE, bench_render, format_render_table, machine
+from deepim_warp.files import atomic_write
 
 
 def main() -> None:
@@ -43,14 +43,9 @@ def main() -> None:
 
     def write(complete: bool) -> None:
         """The JSON so far, rewritten after every row (atomically): a run cut short keeps what it measured."""
-        if not args.json:
-            return
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        tmp = f"{args.json}.tmp"
-        with open(tmp, "w") as f:
-            json.dump({"machine": machine(device), "size": SIZE, "repeat": repeat, "complete": complete,
-                       "rows": done}, f, indent=1)
-        os.replace(tmp, args.json)
+        if args.json:
+            doc = {"machine": machine(device), "size": SIZE, "repeat": repeat, "complete": complete, "rows": done}
+            atomic_write(args.json, lambda tmp: tmp.write_text(json.dumps(doc, indent=1)))
 
     def on_row(row: dict) -> None:
         done.append(row)

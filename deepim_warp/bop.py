@@ -37,6 +37,7 @@ from PIL import Image
 from torch.utils.data import Dataset
 
 from deepim_warp.checks import check_finite, check_shape
+from deepim_warp.files import atomic_write
 
 if TYPE_CHECKING:
     from deepim_warp.mesh import Mesh
@@ -73,11 +74,11 @@ def _read_json(path: Path) -> Any:
 
 
 def _write_json(path: Path, data: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(data, f, indent=2)
-    os.replace(tmp, path)
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(data, f, indent=2)
+
+    atomic_write(path, write)
 
 
 def _field(entry: dict, key: str, n: int | None, where: str) -> Any:
@@ -445,11 +446,7 @@ def write_bop_results(path: PathLike, rows: Iterable[BopResult]) -> Path:
         R = " ".join(_num(x) for x in T[:3, :3].reshape(-1).tolist())
         t = " ".join(_num(x * 1000.0) for x in T[:3, 3].tolist())
         lines.append(f"{int(r.scene_id)},{int(r.im_id)},{int(r.obj_id)},{_num(r.score)},{R},{t},{_num(r.time)}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
-    return path
+    return atomic_write(path, lambda tmp: tmp.write_text("\n".join(lines) + "\n", encoding="utf-8"))
 
 
 def read_bop_results(path: PathLike, dtype: torch.dtype = torch.float32) -> list[BopResult]:

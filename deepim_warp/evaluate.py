@@ -36,6 +36,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from deepim_warp.files import atomic_write
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.metrics import Evaluator
 from deepim_warp.network import DeepIMNet, load_model
@@ -560,10 +561,7 @@ def run_evaluation(
             print_fn(f"\n== {res.name}: {res.n} objects, {iters} iterations "
                      f"({res.outside} flagged by refine); overlays: {png}")
             print_fn(res.evaluator.format_tables())
-    path = out / "eval.json"
-    tmp = path.with_name(".eval.json.tmp")
-    tmp.write_text(json.dumps(_jsonable(doc), indent=1) + "\n")
-    os.replace(tmp, path)
+    path = atomic_write(out / "eval.json", lambda tmp: tmp.write_text(json.dumps(_jsonable(doc), indent=1) + "\n"))
     if print_fn is not None:
         print_fn(f"\nwrote {path}")
     return doc

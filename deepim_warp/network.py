@@ -85,7 +85,6 @@ import functools
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -97,6 +96,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from deepim_warp.checks import ShapeError, check_float, check_number, check_shape, checking_values
+from deepim_warp.files import atomic_write
 
 __all__ = [
     "DEFAULT_WEIGHTS",
@@ -516,8 +516,7 @@ def save_model(model: DeepIMNet, path: str | os.PathLike, dtype: torch.dtype | N
     metadata = {"format": _FORMAT, "format_version": _FORMAT_VERSION, "config": config_json}
     if train_iter is not None:
         metadata["train_iter"] = str(train_iter)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=metadata))
+    atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=metadata))
     beside = {
         "format": _FORMAT,
         "format_version": _FORMAT_VERSION,
@@ -527,7 +526,7 @@ def save_model(model: DeepIMNet, path: str | os.PathLike, dtype: torch.dtype | N
         "config": model.config.to_dict(),
         **({"train_iter": train_iter} if train_iter is not None else {}),
     }
-    _atomic_write(path.with_suffix(".json"), lambda tmp: Path(tmp).write_text(json.dumps(beside, indent=2) + "\n"))
+    atomic_write(path.with_suffix(".json"), lambda tmp: tmp.write_text(json.dumps(beside, indent=2) + "\n"))
     return path
 
 
@@ -580,20 +579,6 @@ def load_model(path: str | os.PathLike, device: torch.device | str | None = None
     if device is not None:
         model = model.to(device)
     return model.eval()
-
-
-def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes the file private; a weights file is for sharing
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 def _is_int(v: object) -> bool:

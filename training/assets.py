@@ -49,6 +49,7 @@ import torch
 import trimesh
 from PIL import Image
 
+from deepim_warp.files import atomic_write
 from deepim_warp.mesh import Mesh, MeshSet, corner_normals, mesh_from_trimesh
 
 __all__ = [
@@ -796,12 +797,12 @@ def pack_assets(
         "background_jpeg": np.frombuffer(b"".join(b.jpeg for b in bgs), dtype=np.uint8),
         "background_offsets": offsets([len(b.jpeg) for b in bgs]),
     }
-    out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        np.savez_compressed(fh, **arrays)
-    os.replace(tmp, out)
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:  # a file object: given a name, numpy would add ".npz" to it
+            np.savez_compressed(fh, **arrays)
+
+    atomic_write(out_path, write)
     return manifest
 
 

@@ -31,6 +31,7 @@ from typing import Any, Literal
 from deepim_warp.training.synth import SynthConfig
 
 from deepim_warp.checks import check_number
+from deepim_warp.files import atomic_write
 from deepim_warp.geometry import DeltaMode
 from deepim_warp.losses import LossConfig
 from deepim_warp.network import NetworkConfig
@@ -221,11 +222,7 @@ class TrainConfig:
         """The config as JSON text; written to ``path`` too when given (atomically)."""
         text = json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n"
         if path is not None:
-            path = Path(path)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.tmp")
-            tmp.write_text(text)
-            os.replace(tmp, path)
+            atomic_write(path, lambda tmp: tmp.write_text(text))
         return text
 
     @classmethod

@@ -20,6 +20,8 @@ from pathlib import Path
 
 from PIL import Image, ImageDraw, ImageFont
 
+from deepim_warp.files import atomic_write
+
 __all__ = ["CURVES_NAME", "INIT_COLOR", "PANELS", "iteration_color", "plot_curves", "read_log"]
 
 CURVES_NAME = "curves.png"
@@ -203,13 +205,5 @@ def plot_curves(log_path: str | os.PathLike, out_path: str | os.PathLike,
         t, series, log_y, ref = specs[name]
         origin = ((k % 3) * _PANEL[0], _TITLE_H + (k // 3) * _PANEL[1])
         boxes[name] = tuple(round(v) for v in _panel(draw, origin, t, steps, series, log_y, ref))
-    out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-    try:
-        img.save(tmp, format="PNG")
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    atomic_write(out_path, lambda tmp: img.save(tmp, format="PNG"))
     return boxes

@@ -86,6 +86,7 @@ from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
 from deepim_warp.checks import trusted
+from deepim_warp.files import atomic_write
 from deepim_warp.flow import flow_target
 from deepim_warp.geometry import delta_to_pose, sanitize_delta
 from deepim_warp.losses import deepim_loss, point_matching_loss
@@ -361,14 +362,7 @@ def _next_pose(T: torch.Tensor, T_pred: torch.Tensor) -> torch.Tensor:
 
 
 def _atomic_torch_save(obj, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    atomic_write(path, lambda tmp: torch.save(obj, tmp))
 
 
 def _rng_state(state: _State) -> dict:
@@ -477,14 +471,7 @@ def _write_snapshot(model: DeepIMNet, config: TrainConfig, step: int, train_seco
     aux = {k: v.detach().to("cpu", torch.bfloat16).contiguous() for k, v in state.items() if k.startswith("aux.")}
     meta = {"format": _SNAPSHOT_FORMAT, "step": str(step), "train_seconds": repr(float(train_seconds)),
             "config": json.dumps(config.to_dict(), sort_keys=True)}
-    path = out_dir / SNAPSHOT_AUX_NAME
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        save_file(aux, str(tmp), metadata=meta)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    atomic_write(out_dir / SNAPSHOT_AUX_NAME, lambda tmp: save_file(aux, str(tmp), metadata=meta))
 
 
 def load_snapshot(out_dir: str | os.PathLike) -> dict:
@@ -578,12 +565,14 @@ def _prepare_log(path: Path, columns: list[str], keep_until: int) -> None:
             reader = csv.DictReader(f)
             if reader.fieldnames == columns:
                 rows = [r for r in reader if int(r["step"]) <= keep_until]
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=columns)
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, path)
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=columns)
+            writer.writeheader()
+            writer.writerows(rows)
+
+    atomic_write(path, write)
 
 
 def _append_log(path: Path, columns: list[str], row: dict) -> None:

@@ -1,0 +1,38 @@
+"""deepim_warp.files.atomic_write: the file appears whole or not at all."""
+
+import os
+import stat
+
+import pytest
+
+from deepim_warp.files import atomic_write
+
+
+def test_writes_the_file_creating_folders(tmp_path):
+    path = tmp_path / "a" / "b" / "out.txt"
+    assert atomic_write(path, lambda tmp: tmp.write_text("hello")) == path
+    assert path.read_text() == "hello"
+    assert os.listdir(path.parent) == ["out.txt"]  # no temporary file left beside it
+
+
+def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
+    path = tmp_path / "out.txt"
+    path.write_text("old")
+
+    def broken(tmp):
+        tmp.write_text("half")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write(path, broken)
+    assert path.read_text() == "old"
+    assert os.listdir(tmp_path) == ["out.txt"]
+
+
+def test_permissions_follow_the_umask_not_mkstemp(tmp_path):
+    old = os.umask(0o022)
+    try:
+        path = atomic_write(tmp_path / "w.bin", lambda tmp: tmp.write_bytes(b"\0"))
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644  # mkstemp alone would give 0o600
