@@ -120,7 +120,7 @@ def _panel(draw: ImageDraw.ImageDraw, origin: tuple[int, int], title: str, steps
         label = _fmt(10**t if log_y else t)
         draw.text((x0 - 6 - draw.textlength(label, font=font), yy - 5), label, fill=_FG, font=font)
     for t in _ticks(xlo, xhi):
-        xx = x0 + (t - xlo) / (xhi - xlo) * (x1 - x0)
+        xx = px(t)
         label = f"{t:,.0f}"
         draw.line((xx, y1, xx, y1 + 3), fill=_FG)
         draw.text((xx - draw.textlength(label, font=font) / 2, y1 + 6), label, fill=_FG, font=font)
