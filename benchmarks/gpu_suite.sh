@@ -8,7 +8,8 @@
 # Each step gets what is left of the budget (a step cut short keeps what it wrote; the tests at most a quarter
 # of it, so a short call still reaches the tables); outputs go to OUT_DIR.
 #
-# Usage: bash benchmarks/gpu_suite.sh OUT_DIR [SECONDS] (default 540). Where the package is not installed
+# Usage: bash benchmarks/gpu_suite.sh OUT_DIR [SECONDS] (default 540). STEPS (default "tests render refine
+# throughput") picks the steps, so a host that may be taken back mid-call can run them as several short calls. Where the package is not installed
 # (a GPU host with warp, kornia and trimesh on PYTHONPATH only), this checkout is laid out as installed
 # (deepim_warp/ with kernels/ and training/ inside) in a temporary folder put first on PYTHONPATH, and
 # Python runs with -P so the checkout itself does not shadow it. PYTHON (default python3) runs everything;
@@ -25,29 +26,42 @@ left() { echo $(( budget - ($(date +%s) - t0) )); }
 # cap WANT: seconds for the next step, at most WANT and what is left (earlier steps come first).
 cap() { local c=$1 l=$(( $(left) - 5 )); (( l < c )) && c=$l; (( c < 1 )) && c=1; echo "$c"; }
 step() { echo "[$(( $(date +%s) - t0 ))s] $*" | tee -a "$out/timeline.txt"; }
+steps=" ${STEPS:-tests render refine throughput} "
+for s in $steps; do
+  case $s in tests|render|refine|throughput) ;; *) echo "gpu_suite.sh: STEPS: unknown step '$s' (expected tests, render, refine, throughput)" >&2; exit 2;; esac
+done
+want() { [[ $steps == *" $1 "* ]]; }
 
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$out/gpu.txt" 2>&1
 $py -c "import torch, warp, kornia; print('torch', torch.__version__, '| warp', warp.__version__, '| kornia', \
 kornia.__version__)" >> "$out/gpu.txt" 2>&1
 cat "$out/gpu.txt"
 
+if want tests; then
 step "tests (CUDA cases)"
 (cd "$repo" && timeout "$(cap $(( budget / 4 < 120 ? budget / 4 : 120 )))" $py -m pytest -q -p no:cacheprovider tests/test_render.py \
   tests/test_refine.py tests/test_network.py -k "cuda or coverage or outputs or raycast or graph or channels") \
   > "$out/tests_cuda.txt" 2>&1
 echo "rc=$?" >> "$out/tests_cuda.txt"; tail -n 6 "$out/tests_cuda.txt"
+fi
 
+if want render; then
 step "render table"
 timeout "$(cap 90)" $py "$here/render.py" --device cuda --json "$out/render_cuda.json" > "$out/render_cuda.txt" 2>&1
 echo "rc=$?" >> "$out/render_cuda.txt"; tail -n 40 "$out/render_cuda.txt"
+fi
 
+if want refine; then
 step "refine tables"
 timeout "$(cap 120)" $py "$here/refine.py" --device cuda --repeats 10 --batch 1,16,64 --cuda-graph \
   --kernel-profile "$out/refine_kernels.txt" --json "$out/refine_cuda.json" > "$out/refine_cuda.txt" 2>&1
 echo "rc=$?" >> "$out/refine_cuda.txt"; tail -n 30 "$out/refine_cuda.txt"
+fi
 
+if want throughput; then
 step "training throughput"
 timeout "$(cap 150)" $py "$here/train_throughput.py" --device cuda --steps 20 --input-sizes 480x640 192x256 ${ASSETS:+--assets "$ASSETS"} \
   --json "$out/train_throughput.json" > "$out/train_throughput.txt" 2>&1
 echo "rc=$?" >> "$out/train_throughput.txt"; tail -n 15 "$out/train_throughput.txt"
+fi
 step "done"
