@@ -2,6 +2,11 @@
 # the package is not installed (a GPU host with warp, kornia and trimesh on PYTHONPATH only), lays this checkout
 # out as installed (deepim_warp/ with kernels/ and training/ inside) in a temporary folder put first on
 # PYTHONPATH; Python then runs with -P so the checkout itself does not shadow it. Needs `repo` set.
+#
+# `pack`: the device tool brings back at most 8 files of 16 MiB, so with PACK=FILE.tgz set, each script calls
+# this after every step to rewrite FILE.tgz with everything in `out` but the weights (*.safetensors), which
+# travel as their own file. A step cut short or killed still leaves the last complete archive (the new one
+# is written beside it and then renamed over it).
 py=${PYTHON:-python3}
 if ! (cd / && $py -c "import deepim_warp.kernels" 2>/dev/null); then
   layout=$(mktemp -d)
@@ -13,3 +18,7 @@ if ! (cd / && $py -c "import deepim_warp.kernels" 2>/dev/null); then
   py="$py -P"
   echo "package laid out in $layout"
 fi
+pack() {
+  [[ -n ${PACK:-} ]] || return 0
+  tar -czf "$PACK.part" --exclude='*.safetensors' -C "$out" . && mv -f "$PACK.part" "$PACK"
+}

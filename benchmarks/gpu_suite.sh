@@ -9,7 +9,8 @@
 # of it, so a short call still reaches the tables); outputs go to OUT_DIR.
 #
 # Usage: bash benchmarks/gpu_suite.sh OUT_DIR [SECONDS] (default 540). STEPS (default "tests render refine
-# throughput") picks the steps, so a host that may be taken back mid-call can run them as several short calls. Where the package is not installed
+# throughput") picks the steps, so a host that may be taken back mid-call can run them as several short calls;
+# PACK=FILE.tgz keeps an archive of OUT_DIR up to date after every step (see gpu_layout.sh). Where the package is not installed
 # (a GPU host with warp, kornia and trimesh on PYTHONPATH only), this checkout is laid out as installed
 # (deepim_warp/ with kernels/ and training/ inside) in a temporary folder put first on PYTHONPATH, and
 # Python runs with -P so the checkout itself does not shadow it. PYTHON (default python3) runs everything;
@@ -25,7 +26,7 @@ t0=$(date +%s)
 left() { echo $(( budget - ($(date +%s) - t0) )); }
 # cap WANT: seconds for the next step, at most WANT and what is left (earlier steps come first).
 cap() { local c=$1 l=$(( $(left) - 5 )); (( l < c )) && c=$l; (( c < 1 )) && c=1; echo "$c"; }
-step() { echo "[$(( $(date +%s) - t0 ))s] $*" | tee -a "$out/timeline.txt"; }
+step() { pack; echo "[$(( $(date +%s) - t0 ))s] $*" | tee -a "$out/timeline.txt"; }
 steps=" ${STEPS:-tests render refine throughput} "
 for s in $steps; do
   case $s in tests|render|refine|throughput) ;; *) echo "gpu_suite.sh: STEPS: unknown step '$s' (expected tests, render, refine, throughput)" >&2; exit 2;; esac
@@ -65,3 +66,4 @@ timeout "$(cap 150)" $py "$here/train_throughput.py" --device cuda --steps 20 --
 echo "rc=$?" >> "$out/train_throughput.txt"; tail -n 15 "$out/train_throughput.txt"
 fi
 step "done"
+pack

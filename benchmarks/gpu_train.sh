@@ -8,7 +8,9 @@
 #              extra arguments (e.g. --time-budget-minutes 8 to fit the learning-rate schedule to one call).
 # ASSETS (default out/assets.npz, else the bundled demo set) is the asset bundle; EVAL_N (default 96) the scenes
 # per split of `deepim-warp eval`. OUT_DIR receives the log, the curves, config.json, the exported weights
-# (model.safetensors + model.json) and eval_run/ and eval_bundled/ (eval.json and the overlays).
+# (model.safetensors + model.json) and eval_run/ and eval_bundled/ (eval.json and the overlays). PACK=FILE.tgz
+# keeps an archive of OUT_DIR but the weights up to date after every step, and copies the weights beside it
+# (see gpu_layout.sh).
 set -u
 out=${1:?usage: gpu_train.sh OUT_DIR MINUTES [RUN_DIR] [-- train arguments]}
 minutes=${2:?usage: gpu_train.sh OUT_DIR MINUTES [RUN_DIR] [-- train arguments]}
@@ -32,12 +34,17 @@ else
 fi
 echo "rc=${PIPESTATUS[0]}" >> "$out/train.txt"
 cp "$run"/log.csv "$run"/curves.png "$run"/config.json "$out"/ 2>/dev/null
+pack
 $cli train --out-dir "$run" --export-only --export-to "$out/model.safetensors" > "$out/export.txt" 2>&1
+[[ -n ${PACK:-} && -f $out/model.safetensors ]] && cp "$out/model.safetensors" "$(dirname "$PACK")/"
+pack
 n=${EVAL_N:-96}
 if [[ -f $out/model.safetensors ]]; then
   $cli eval --weights "$out/model.safetensors" "${a[@]}" --train-config "$run/config.json" --n "$n" \
     --out-dir "$out/eval_run" --no-progress > "$out/eval_run.txt" 2>&1
+  pack
   $cli eval "${a[@]}" --train-config "$run/config.json" --n "$n" --out-dir "$out/eval_bundled" --no-progress \
     > "$out/eval_bundled.txt" 2>&1
+  pack
   tail -n 30 "$out/eval_run.txt" "$out/eval_bundled.txt"
 fi
