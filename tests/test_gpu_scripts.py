@@ -1,0 +1,85 @@
+"""The GPU-host scripts of benchmarks/: step selection and the result archive (run here on CPU, where every CUDA
+step fails fast, which is all these tests need)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import tarfile
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+BENCH = REPO / "benchmarks"
+SCRIPTS = ["gpu_layout.sh", "gpu_suite.sh", "gpu_train.sh"]
+
+pytestmark = pytest.mark.skipif(shutil.which("bash") is None or shutil.which("tar") is None, reason="needs bash, tar")
+
+
+def _env(**extra: str) -> dict[str, str]:
+    env = dict(os.environ, PYTHON=sys.executable)
+    env.update(extra)
+    return env
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_scripts_parse(name):
+    subprocess.run(["bash", "-n", str(BENCH / name)], check=True)
+
+
+def test_suite_rejects_an_unknown_step(tmp_path):
+    r = subprocess.run(
+        ["bash", str(BENCH / "gpu_suite.sh"), str(tmp_path / "out"), "30"],
+        env=_env(STEPS="render tset"),
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 2
+    assert "STEPS" in r.stderr and "'tset'" in r.stderr and "throughput" in r.stderr
+
+
+def test_pack_archives_everything_but_the_weights(tmp_path):
+    out = tmp_path / "out"
+    (out / "sub").mkdir(parents=True)
+    (out / "a.txt").write_text("one")
+    (out / "sub" / "b.json").write_text("{}")
+    (out / "model.safetensors").write_bytes(b"\0" * 64)
+    pack = tmp_path / "ret" / "res.tgz"
+    pack.parent.mkdir()
+    script = f'repo={REPO}; out={out}; . {BENCH / "gpu_layout.sh"}; pack; echo two > "$out/a.txt"; pack'
+    subprocess.run(["bash", "-c", script], env=_env(PACK=str(pack)), check=True, capture_output=True)
+    with tarfile.open(pack) as tar:
+        names = {n.lstrip("./") for n in tar.getnames()} - {""}
+        assert names == {"a.txt", "sub", "sub/b.json"}
+        assert tar.extractfile("./a.txt").read() == b"two\n"  # the second pack replaced the first
+    assert sorted(p.name for p in pack.parent.iterdir()) == ["res.tgz"]  # no partial archive left
+
+
+def test_pack_is_off_without_PACK(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "a.txt").write_text("one")
+    env = _env()
+    env.pop("PACK", None)
+    subprocess.run(["bash", "-c", f"repo={REPO}; out={out}; . {BENCH / 'gpu_layout.sh'}; pack"], env=env, check=True)
+    assert sorted(p.name for p in out.iterdir()) == ["a.txt"]
+
+
+def test_suite_runs_only_the_chosen_steps_and_packs(tmp_path):
+    out, pack = tmp_path / "out", tmp_path / "suite.tgz"
+    subprocess.run(
+        ["bash", str(BENCH / "gpu_suite.sh"), str(out), "40"],
+        env=_env(STEPS="render", PACK=str(pack)),
+        check=True,
+        capture_output=True,
+        timeout=120,
+    )
+    timeline = (out / "timeline.txt").read_text().splitlines()
+    assert [line.split("] ", 1)[1] for line in timeline] == ["render table", "done"]
+    assert not (out / "tests_cuda.txt").exists() and not (out / "refine_cuda.txt").exists()
+    with tarfile.open(pack) as tar:
+        names = {n.lstrip("./") for n in tar.getnames()}
+    assert {"timeline.txt", "render_cuda.txt", "gpu.txt"} <= names
