@@ -10,10 +10,10 @@
 #
 # Usage: bash benchmarks/gpu_suite.sh OUT_DIR [SECONDS] (default 540). STEPS (default "tests render refine
 # throughput") picks the steps, so a host that may be taken back mid-call can run them as several short calls;
-# PACK=FILE.tgz keeps an archive of OUT_DIR up to date after every step (see gpu_layout.sh). Where the package is not installed
-# (a GPU host with warp, kornia and trimesh on PYTHONPATH only), this checkout is laid out as installed
-# (deepim_warp/ with kernels/ and training/ inside) in a temporary folder put first on PYTHONPATH, and
-# Python runs with -P so the checkout itself does not shadow it. PYTHON (default python3) runs everything;
+# PACK=FILE.tgz keeps an archive of OUT_DIR up to date after every step (see gpu_layout.sh).
+# Where the package is not installed (a GPU host with warp, kornia and trimesh on PYTHONPATH only), this
+# checkout is laid out as installed (deepim_warp/ with kernels/ and training/ inside) in a temporary folder
+# put first on PYTHONPATH, and Python runs with -P so the checkout itself does not shadow it. PYTHON (default python3) runs everything;
 # ASSETS=bundle.npz trains on a packed bundle instead of the bundled demo one.
 set -u
 out=${1:?usage: gpu_suite.sh OUT_DIR [SECONDS]}
