@@ -13,8 +13,8 @@
 # PACK=FILE.tgz keeps an archive of OUT_DIR up to date after every step (see gpu_layout.sh).
 # Where the package is not installed (a GPU host with warp, kornia and trimesh on PYTHONPATH only), this
 # checkout is laid out as installed (deepim_warp/ with kernels/ and training/ inside) in a temporary folder
-# put first on PYTHONPATH, and Python runs with -P so the checkout itself does not shadow it. PYTHON (default python3) runs everything;
-# ASSETS=bundle.npz trains on a packed bundle instead of the bundled demo one.
+# put first on PYTHONPATH, and Python runs with -P so the checkout itself does not shadow it. PYTHON (default
+# python3) runs everything; ASSETS=bundle.npz trains on a packed bundle instead of the bundled demo one.
 set -u
 out=${1:?usage: gpu_suite.sh OUT_DIR [SECONDS]}
 budget=${2:-540}
@@ -38,32 +38,27 @@ $py -c "import torch, warp, kornia; print('torch', torch.__version__, '| warp', 
 kornia.__version__)" >> "$out/gpu.txt" 2>&1
 cat "$out/gpu.txt"
 
-if want tests; then
-step "tests (CUDA cases)"
-(cd "$repo" && timeout "$(cap $(( budget / 4 < 120 ? budget / 4 : 120 )))" $py -m pytest -q -p no:cacheprovider tests/test_render.py \
-  tests/test_refine.py tests/test_network.py -k "cuda or coverage or outputs or raycast or graph or channels") \
-  > "$out/tests_cuda.txt" 2>&1
-echo "rc=$?" >> "$out/tests_cuda.txt"; tail -n 6 "$out/tests_cuda.txt"
-fi
+# run NAME LABEL SECONDS LOG TAIL CMD...: where STEPS has NAME, CMD under `timeout` (at most SECONDS of what is
+# left), its output and exit status in OUT_DIR/LOG, the last TAIL lines of it echoed.
+run() {
+  local name=$1 label=$2 secs=$3 log=$out/$4 n=$5
+  shift 5
+  want "$name" || return 0
+  step "$label"
+  timeout "$(cap "$secs")" "$@" > "$log" 2>&1
+  echo "rc=$?" >> "$log"; tail -n "$n" "$log"
+}
 
-if want render; then
-step "render table"
-timeout "$(cap 90)" $py "$here/render.py" --device cuda --json "$out/render_cuda.json" > "$out/render_cuda.txt" 2>&1
-echo "rc=$?" >> "$out/render_cuda.txt"; tail -n 40 "$out/render_cuda.txt"
-fi
-
-if want refine; then
-step "refine tables"
-timeout "$(cap 120)" $py "$here/refine.py" --device cuda --repeats 10 --batch 1,16,64 --cuda-graph \
-  --kernel-profile "$out/refine_kernels.txt" --json "$out/refine_cuda.json" > "$out/refine_cuda.txt" 2>&1
-echo "rc=$?" >> "$out/refine_cuda.txt"; tail -n 30 "$out/refine_cuda.txt"
-fi
-
-if want throughput; then
-step "training throughput"
-timeout "$(cap 150)" $py "$here/train_throughput.py" --device cuda --steps 20 --input-sizes 480x640 192x256 ${ASSETS:+--assets "$ASSETS"} \
-  --json "$out/train_throughput.json" > "$out/train_throughput.txt" 2>&1
-echo "rc=$?" >> "$out/train_throughput.txt"; tail -n 15 "$out/train_throughput.txt"
-fi
+run tests "tests (CUDA cases)" $(( budget / 4 < 120 ? budget / 4 : 120 )) tests_cuda.txt 6 \
+  env -C "$repo" $py -m pytest -q -p no:cacheprovider tests/test_render.py tests/test_refine.py \
+  tests/test_network.py -k "cuda or coverage or outputs or raycast or graph or channels"
+run render "render table" 90 render_cuda.txt 40 \
+  $py "$here/render.py" --device cuda --json "$out/render_cuda.json"
+run refine "refine tables" 120 refine_cuda.txt 30 \
+  $py "$here/refine.py" --device cuda --repeats 10 --batch 1,16,64 --cuda-graph \
+  --kernel-profile "$out/refine_kernels.txt" --json "$out/refine_cuda.json"
+run throughput "training throughput" 150 train_throughput.txt 15 \
+  $py "$here/train_throughput.py" --device cuda --steps 20 --input-sizes 480x640 192x256 \
+  ${ASSETS:+--assets "$ASSETS"} --json "$out/train_throughput.json"
 step "done"
 pack

@@ -64,8 +64,10 @@ def test_pack_is_off_without_PACK(tmp_path):
     (out / "a.txt").write_text("one")
     env = _env()
     env.pop("PACK", None)
-    subprocess.run(["bash", "-c", f"repo={REPO}; out={out}; . {BENCH / 'gpu_layout.sh'}; pack"], env=env, check=True)
+    script = f"repo={REPO}; out={out}; . {BENCH / 'gpu_layout.sh'}; pack"
+    subprocess.run(["bash", "-c", script], env=env, check=True, cwd=tmp_path)
     assert sorted(p.name for p in out.iterdir()) == ["a.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no archive written anywhere else either
 
 
 def test_suite_runs_only_the_chosen_steps_and_packs(tmp_path):
