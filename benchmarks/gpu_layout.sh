@@ -20,5 +20,5 @@ if ! (cd / && $py -c "import deepim_warp.kernels" 2>/dev/null); then
 fi
 pack() {
   [[ -n ${PACK:-} ]] || return 0
-  tar -czf "$PACK.part" --exclude='*.safetensors' -C "$out" . && mv -f "$PACK.part" "$PACK"
+  mkdir -p "$(dirname "$PACK")" && tar -czf "$PACK.part" --exclude='*.safetensors' -C "$out" . && mv -f "$PACK.part" "$PACK"
 }

@@ -47,8 +47,7 @@ def test_pack_archives_everything_but_the_weights(tmp_path):
     (out / "a.txt").write_text("one")
     (out / "sub" / "b.json").write_text("{}")
     (out / "model.safetensors").write_bytes(b"\0" * 64)
-    pack = tmp_path / "ret" / "res.tgz"
-    pack.parent.mkdir()
+    pack = tmp_path / "ret" / "res.tgz"  # its folder is made by pack
     script = f'repo={REPO}; out={out}; . {BENCH / "gpu_layout.sh"}; pack; echo two > "$out/a.txt"; pack'
     subprocess.run(["bash", "-c", script], env=_env(PACK=str(pack)), check=True, capture_output=True)
     with tarfile.open(pack) as tar:
