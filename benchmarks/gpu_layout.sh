@@ -5,8 +5,10 @@
 #
 # `pack`: the device tool brings back at most 8 files of 16 MiB, so with PACK=FILE.tgz set, each script calls
 # this after every step to rewrite FILE.tgz with everything in `out` but the weights (*.safetensors), which
-# travel as their own file. A step cut short or killed still leaves the last complete archive (the new one
-# is written beside it and then renamed over it).
+# travel as their own file, and `deepim-warp eval`'s overlay grids (overlays_*.png, about 12 MB each at --n 96:
+# with them the archive of gpu_train.sh outgrew 16 MiB and did not come back; `deepim-warp eval` with the weights
+# that did come back draws the same overlays anywhere). A step cut short or killed still leaves the last
+# complete archive (the new one is written beside it and then renamed over it).
 py=${PYTHON:-python3}
 if ! (cd / && $py -c "import deepim_warp.kernels" 2>/dev/null); then
   layout=$(mktemp -d)
@@ -20,5 +22,5 @@ if ! (cd / && $py -c "import deepim_warp.kernels" 2>/dev/null); then
 fi
 pack() {
   [[ -n ${PACK:-} ]] || return 0
-  mkdir -p "$(dirname "$PACK")" && tar -czf "$PACK.part" --exclude='*.safetensors' -C "$out" . && mv -f "$PACK.part" "$PACK"
+  mkdir -p "$(dirname "$PACK")" && tar -czf "$PACK.part" --exclude='*.safetensors' --exclude='overlays_*.png' -C "$out" . && mv -f "$PACK.part" "$PACK"
 }

@@ -41,18 +41,20 @@ def test_suite_rejects_an_unknown_step(tmp_path):
     assert "STEPS" in r.stderr and "'tset'" in r.stderr and "throughput" in r.stderr
 
 
-def test_pack_archives_everything_but_the_weights(tmp_path):
+def test_pack_archives_everything_but_the_weights_and_overlays(tmp_path):
     out = tmp_path / "out"
     (out / "sub").mkdir(parents=True)
     (out / "a.txt").write_text("one")
     (out / "sub" / "b.json").write_text("{}")
     (out / "model.safetensors").write_bytes(b"\0" * 64)
+    (out / "sub" / "overlays_seen.png").write_bytes(b"\0" * 64)  # eval's grids: too large to come back
+    (out / "curves.png").write_bytes(b"\0" * 64)  # other pictures stay
     pack = tmp_path / "ret" / "res.tgz"  # its folder is made by pack
     script = f'repo={REPO}; out={out}; . {BENCH / "gpu_layout.sh"}; pack; echo two > "$out/a.txt"; pack'
     subprocess.run(["bash", "-c", script], env=_env(PACK=str(pack)), check=True, capture_output=True)
     with tarfile.open(pack) as tar:
         names = {n.lstrip("./") for n in tar.getnames()} - {""}
-        assert names == {"a.txt", "sub", "sub/b.json"}
+        assert names == {"a.txt", "curves.png", "sub", "sub/b.json"}
         assert tar.extractfile("./a.txt").read() == b"two\n"  # the second pack replaced the first
     assert sorted(p.name for p in pack.parent.iterdir()) == ["res.tgz"]  # no partial archive left
 
