@@ -9,8 +9,8 @@
 # ASSETS (default out/assets.npz, else the bundled demo set) is the asset bundle; EVAL_N (default 96) the scenes
 # per split of `deepim-warp eval`. OUT_DIR receives the log, the curves, config.json, the exported weights
 # (model.safetensors + model.json) and eval_run/ and eval_bundled/ (eval.json and the overlays). PACK=FILE.tgz
-# keeps an archive of OUT_DIR but the weights up to date after every step, and copies the weights beside it
-# (see gpu_layout.sh).
+# keeps an archive of OUT_DIR, without the weights and the overlay PNGs, up to date after every step, and copies
+# the weights beside it (see gpu_layout.sh).
 set -u
 out=${1:?usage: gpu_train.sh OUT_DIR MINUTES [RUN_DIR] [-- train arguments]}
 minutes=${2:?usage: gpu_train.sh OUT_DIR MINUTES [RUN_DIR] [-- train arguments]}
