@@ -7,7 +7,7 @@
 #              with --resume where it holds a checkpoint, else started from the h100_20min preset plus the
 #              extra arguments (e.g. --time-budget-minutes 8 to fit the learning-rate schedule to one call).
 # ASSETS (default out/assets.npz, else the bundled demo set) is the asset bundle; EVAL_N (default 96) the scenes
-# per split of `deepim-warp eval`. OUT_DIR receives the log, the curves, config.json, the exported weights
+# per split of `deepim-warp eval`, 0 for none (a chunk that is not the last: train and export only). OUT_DIR receives the log, the curves, config.json, the exported weights
 # (model.safetensors + model.json) and eval_run/ and eval_bundled/ (eval.json and the overlays). PACK=FILE.tgz
 # keeps an archive of OUT_DIR, without the weights and the overlay PNGs, up to date after every step, and copies
 # the weights beside it (see gpu_layout.sh).
@@ -18,6 +18,8 @@ shift 2
 run=runs/h100
 if (( $# )) && [[ $1 != -- ]]; then run=$1; shift; fi
 [[ ${1:-} == -- ]] && shift
+n=${EVAL_N:-96}
+[[ $n =~ ^[0-9]+$ ]] || { echo "gpu_train.sh: EVAL_N: expected a whole number of scenes (0: no eval), got '$n'" >&2; exit 2; }
 here=$(cd "$(dirname "$0")" && pwd)
 repo=$(dirname "$here")
 mkdir -p "$out"
@@ -38,8 +40,7 @@ pack
 $cli train --out-dir "$run" --export-only --export-to "$out/model.safetensors" > "$out/export.txt" 2>&1
 [[ -n ${PACK:-} && -f $out/model.safetensors ]] && cp "$out/model.safetensors" "$(dirname "$PACK")/"
 pack
-n=${EVAL_N:-96}
-if [[ -f $out/model.safetensors ]]; then
+if (( n > 0 )) && [[ -f $out/model.safetensors ]]; then
   $cli eval --weights "$out/model.safetensors" "${a[@]}" --train-config "$run/config.json" --n "$n" \
     --out-dir "$out/eval_run" --no-progress > "$out/eval_run.txt" 2>&1
   pack

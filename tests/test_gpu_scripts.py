@@ -86,3 +86,16 @@ def test_suite_runs_only_the_chosen_steps_and_packs(tmp_path):
     with tarfile.open(pack) as tar:
         names = {n.lstrip("./") for n in tar.getnames()}
     assert {"timeline.txt", "render_cuda.txt", "gpu.txt"} <= names
+
+
+def test_train_rejects_a_bad_EVAL_N_before_training(tmp_path):
+    r = subprocess.run(
+        ["bash", str(BENCH / "gpu_train.sh"), str(tmp_path / "out"), "1", str(tmp_path / "run")],
+        env=_env(EVAL_N="some"),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2
+    assert "EVAL_N" in r.stderr and "'some'" in r.stderr
+    assert not (tmp_path / "out").exists() and not (tmp_path / "run").exists()  # nothing started
