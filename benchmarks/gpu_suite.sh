@@ -1,6 +1,6 @@
 #!/bin/bash
 # The GPU figures of benchmarks/RESULTS.md in one command, most needed first, within a time budget:
-#   1. the CUDA tests of the renderer, refine and the network (pytest, CPU cases skip where warp has no CPU);
+#   1. the CUDA tests of the renderer, refine, the network and its fused kernels (pytest, CPU cases skip where warp has no CPU);
 #   2. benchmarks/render.py --device cuda (the rendering table; JSON rewritten after every row);
 #   3. benchmarks/refine.py --device cuda --cuda-graph --kernel-profile (the refinement tables);
 #   4. benchmarks/train_throughput.py --device cuda (the training throughput and phase shares, at the
@@ -51,7 +51,7 @@ run() {
 
 run tests "tests (CUDA cases)" $(( budget / 4 < 120 ? budget / 4 : 120 )) tests_cuda.txt 6 \
   env -C "$repo" $py -m pytest -q -p no:cacheprovider tests/test_render.py tests/test_refine.py \
-  tests/test_network.py -k "cuda or coverage or outputs or raycast or graph or channels"
+  tests/test_network.py tests/test_fused.py -k "cuda or coverage or outputs or raycast or graph or channels"
 run render "render table" 90 render_cuda.txt 40 \
   $py "$here/render.py" --device cuda --json "$out/render_cuda.json"
 run refine "refine tables" 120 refine_cuda.txt 30 \

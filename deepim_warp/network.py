@@ -97,6 +97,7 @@ from torch import nn
 
 from deepim_warp.checks import ShapeError, check_float, check_number, check_shape, checking_values
 from deepim_warp.files import atomic_write
+from deepim_warp.fused import conv_leaky_relu
 
 __all__ = [
     "DEFAULT_WEIGHTS",
@@ -359,7 +360,7 @@ class DeepIMNet(nn.Module):
         return count_parameters(self)
 
     def forward(
-        self, x: torch.Tensor, obj_idx: torch.Tensor | None = None, aux: bool = False
+        self, x: torch.Tensor, obj_idx: torch.Tensor | None = None, aux: bool = False, centered: bool = False
     ) -> dict[str, torch.Tensor]:
         """Predict the relative pose (and, with ``aux``, flow and observed-mask logits) of a crop stack.
 
@@ -369,6 +370,8 @@ class DeepIMNet(nn.Module):
             obj_idx: (B,) int64 object index in [0, num_objects). Required with ``regressor="separate"``
                 and more than one object; otherwise optional (checked if given, unused when shared).
             aux: also run the auxiliary heads (needs ``config.aux_heads``).
+            centered: ``x`` comes from :meth:`make_input`, centred already (``center_input``), so ``forward``
+                does not subtract 0.5 again.
 
         Returns:
             dict with ``"quat"`` (B, 4) unit quaternion (w, x, y, z) of the rotation update, ``"trans"``
@@ -397,15 +400,15 @@ class DeepIMNet(nn.Module):
 
         feats: dict[str, torch.Tensor] = {}
         f = x
-        if cfg.center_input:  # RGB x2 and the two masks; the depth channels stay as they are
+        if cfg.center_input and not centered:  # RGB x2 and the two masks; the depth channels stay as they are
             f = x - 0.5 if not cfg.use_depth else torch.cat([x[:, :8] - 0.5, x[:, 8:]], dim=1)
         for name, *_ in _ENCODER:
-            f = F.leaky_relu(self.encoder[name](f), _LEAK)
+            f = conv_leaky_relu(self.encoder[name], f, _LEAK)
             feats[name] = f
         c6 = f
 
         if self.reduce is not None:
-            f = F.leaky_relu(self.reduce(f), _LEAK)
+            f = conv_leaky_relu(self.reduce, f, _LEAK)
         hid = F.leaky_relu(self.fc1(f.flatten(1)), _LEAK)
         hid = F.leaky_relu(self.fc2(hid), _LEAK)
         q = self.quat_head(hid, idx)
@@ -417,14 +420,38 @@ class DeepIMNet(nn.Module):
 
         if aux:
             c5, c4 = feats["conv5_1"], feats["conv4_1"]
-            d5 = F.leaky_relu(self.aux["deconv5"](c6), _LEAK)[..., : c5.shape[-2], : c5.shape[-1]]
-            d4 = F.leaky_relu(self.aux["deconv4"](torch.cat([c5, d5], 1)), _LEAK)
+            d5 = conv_leaky_relu(self.aux["deconv5"], c6, _LEAK)[..., : c5.shape[-2], : c5.shape[-1]]
+            d4 = conv_leaky_relu(self.aux["deconv4"], torch.cat([c5, d5], 1), _LEAK)
             g = torch.cat([c4, d4[..., : c4.shape[-2], : c4.shape[-1]]], 1)
             flow = F.interpolate(self.aux["flow"](g), size=(h, w), mode="bilinear", align_corners=False)
             mask = F.interpolate(self.aux["mask"](g), size=(h, w), mode="bilinear", align_corners=False)
             out["flow"] = flow
             out["mask_logits"] = mask
         return out
+
+    def make_input(self, parts: list[torch.Tensor], dtype: torch.dtype | None = None) -> torch.Tensor:
+        """The network input from its parts, for ``forward(x, centered=True)``: stacked along channels in the
+        order of :data:`INPUT_CHANNELS`, in the memory format of the network's weights and in ``dtype`` (default:
+        the parts' promoted float type; bfloat16 under autocast saves the cast), with ``center_input``'s
+        ``- 0.5`` applied, all in one write per part.
+
+        Args:
+            parts: ``(B, C_i, H, W)`` tensors (float or bool) whose channels add up to ``config.in_channels``; a
+                part may not straddle the RGB/mask channels (0 - 7) and the depth ones (8, 9).
+        """
+        cfg = self.config
+        shifts, c = [], 0
+        for i, p in enumerate(parts):
+            k = p.shape[1]
+            if c < 8 < c + k:
+                raise ValueError(f"parts[{i}]: channels {c} - {c + k - 1} straddle the RGB/mask channels (0 - 7) "
+                                 "and the depth ones (8, 9); split it there")
+            shifts.append(-0.5 if cfg.center_input and c < 8 else 0.0)
+            c += k
+        if c != cfg.in_channels:
+            raise ShapeError(f"parts: expected {cfg.in_channels} channels in all, got {c}")
+        fmt = self.encoder["conv1"].weight.is_contiguous(memory_format=torch.channels_last)
+        return stack_input(parts, channels_last=fmt, dtype=dtype, shifts=shifts)
 
     def _check_obj_idx(self, obj_idx: torch.Tensor | None, B: int, device: torch.device) -> torch.Tensor | None:
         cfg = self.config
@@ -447,16 +474,27 @@ class DeepIMNet(nn.Module):
         return obj_idx.to(device=device, dtype=torch.long)
 
 
-def stack_input(parts: list[torch.Tensor], channels_last: bool = False) -> torch.Tensor:
+def stack_input(parts: list[torch.Tensor], channels_last: bool = False, dtype: torch.dtype | None = None,
+                shifts: list[float] | None = None) -> torch.Tensor:
     """The network input: ``(B, C_i, H, W)`` parts stacked along channels (``torch.cat(parts, 1)``), written
-    once straight into channels_last memory where asked (a cat followed by a layout copy is two passes)."""
+    once straight into channels_last memory where asked (a cat followed by a layout copy is two passes), in
+    ``dtype`` (default: the parts' promoted type, at least float32 where a part is bool), each part plus its
+    ``shifts[i]`` (default 0) in the same pass."""
     b, _, h, w = parts[0].shape
     fmt = torch.channels_last if channels_last else torch.contiguous_format
-    dtype = functools.reduce(torch.promote_types, (p.dtype for p in parts))
+    if dtype is None:
+        dtype = functools.reduce(torch.promote_types, (p.dtype for p in parts))
+        if not dtype.is_floating_point:
+            dtype = torch.promote_types(dtype, torch.get_default_dtype())
     x = torch.empty(b, sum(p.shape[1] for p in parts), h, w, dtype=dtype, device=parts[0].device, memory_format=fmt)
     c = 0
-    for p in parts:
-        x[:, c : c + p.shape[1]].copy_(p)
+    for i, p in enumerate(parts):
+        out = x[:, c : c + p.shape[1]]
+        shift = shifts[i] if shifts is not None else 0.0
+        if shift:
+            torch.add(p, shift, out=out)
+        else:
+            out.copy_(p)
         c += p.shape[1]
     return x
 

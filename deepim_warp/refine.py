@@ -60,7 +60,7 @@ import torch
 from deepim_warp.checks import ShapeError, check_finite, check_intrinsics, check_shape, finite, trusted
 from deepim_warp.geometry import DeltaMode, check_pose, delta_to_pose, sanitize_delta
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
-from deepim_warp.network import WEIGHTS_ENV, DeepIMNet, default_weights_path, load_model, stack_input
+from deepim_warp.network import WEIGHTS_ENV, DeepIMNet, default_weights_path, load_model
 from deepim_warp.render import Light, coverage, project_vertices, render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
@@ -654,13 +654,14 @@ def _per_object(x: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
 
 def _network_input(ctx: _Context, obs: dict[str, torch.Tensor], rend, T: torch.Tensor) -> torch.Tensor:
     """The ``(b, 8 or 10, h, w)`` stack in the order of :data:`deepim_warp.network.INPUT_CHANNELS`."""
-    mask = rend.mask.float()
-    parts = [obs["rgb"], rend.rgb.float(), mask, mask]  # no observed mask at test time: the rendered one
+    mask = rend.mask
+    parts = [obs["rgb"], rend.rgb, mask, mask]  # no observed mask at test time: the rendered one
     if ctx.net.config.use_depth:
         tz = T[:, 2, 3].float()[:, None, None, None]
         d_r, d_o = rend.depth.float(), obs["depth"]
         parts += [torch.where(d_r > 0, d_r - tz, 0.0), torch.where(d_o > 0, d_o - tz, 0.0)]
-    return stack_input(parts, ctx.net.encoder["conv1"].weight.is_contiguous(memory_format=torch.channels_last))
+    # written once, centred and (under autocast) in bfloat16: for forward(..., centered=True)
+    return ctx.net.make_input(parts, dtype=torch.bfloat16 if ctx.amp else torch.float32)
 
 
 def _predict(ctx: _Context, x: torch.Tensor, obj: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -668,7 +669,7 @@ def _predict(ctx: _Context, x: torch.Tensor, obj: torch.Tensor | None) -> tuple[
     amp = (torch.autocast(device_type=ctx.device.type, dtype=torch.bfloat16, cache_enabled=False)
            if ctx.amp else nullcontext())
     with amp:
-        out = ctx.net(x, obj_idx=obj, aux=False)
+        out = ctx.net(x, obj_idx=obj, aux=False, centered=True)
     return out["quat"].float(), out["trans"].float()
 
 

@@ -402,3 +402,37 @@ def test_stack_input_is_cat_in_the_asked_layout(channels_last):
     assert torch.equal(x, torch.cat([p.float() for p in parts], dim=1))
     fmt = torch.channels_last if channels_last else torch.contiguous_format
     assert x.is_contiguous(memory_format=fmt)
+
+
+@pytest.mark.parametrize("use_depth", [False, True])
+def test_make_input_is_the_centred_stack_forward_would_make(use_depth):
+    net = _net(use_depth=use_depth).to(memory_format=torch.channels_last)
+    g = torch.Generator().manual_seed(3)
+    b, (h, w) = 2, net.config.input_size
+    mask = torch.rand(b, 1, h, w, generator=g) > 0.5  # bool, as a mask may come
+    parts = [torch.rand(b, 3, h, w, generator=g), torch.rand(b, 3, h, w, generator=g), mask, mask.float()]
+    if use_depth:
+        parts.append(torch.randn(b, 2, h, w, generator=g) * 0.05)
+    x = net.make_input(parts)
+    assert x.dtype == torch.float32 and x.is_contiguous(memory_format=torch.channels_last)
+    plain = stack_input([p.float() for p in parts])
+    torch.testing.assert_close(x[:, :8], plain[:, :8] - 0.5, rtol=0, atol=0)
+    torch.testing.assert_close(x[:, 8:], plain[:, 8:], rtol=0, atol=0)  # depth channels are not shifted
+    with torch.no_grad():
+        a, c = net(x, centered=True), net(plain)
+    torch.testing.assert_close(a["quat"], c["quat"], rtol=0, atol=0)
+    torch.testing.assert_close(a["trans"], c["trans"], rtol=0, atol=0)
+    # in bfloat16: the same values autocast would have cast, rounded once
+    xb = net.make_input(parts, dtype=torch.bfloat16)
+    assert xb.dtype == torch.bfloat16
+    torch.testing.assert_close(xb, x.bfloat16(), rtol=0, atol=0)
+
+
+def test_make_input_checks_its_parts():
+    net = _net(use_depth=True)
+    b, (h, w) = 1, net.config.input_size
+    p = lambda c: torch.zeros(b, c, h, w)  # noqa: E731
+    with pytest.raises(ValueError, match=r"parts\[2\]: channels 6 - 9 straddle"):
+        net.make_input([p(3), p(3), p(4)])
+    with pytest.raises(ShapeError, match="expected 10 channels in all, got 8"):
+        net.make_input([p(3), p(3), p(1), p(1)])

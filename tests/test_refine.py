@@ -225,14 +225,18 @@ def test_millimetre_translations_warn_and_are_flagged(gen, box):
 def test_network_input_is_the_documented_stack(device, gen, box):
     net = _net(input_size=(64, 96), device=device)
     seen = []
-    hook = net.register_forward_pre_hook(lambda module, args: seen.append(args[0].clone()))
+    hook = net.register_forward_pre_hook(lambda module, args, kwargs: seen.append((args[0].clone(), kwargs)),
+                                         with_kwargs=True)
     img, K, T0 = _image(gen, device=device), _K(device), _pose(t=(0.02, -0.01, 0.5), device=device)
     try:
         _, res = refine(img, K, box, T0, iters=1, model=net, return_history=True, amp=False)
     finally:
         hook.remove()
-    (x,) = seen
-    assert x.shape == (1, 8, 64, 96)
+    ((x, kwargs),) = seen
+    assert x.shape == (1, 8, 64, 96) and x.dtype == torch.float32
+    # made by make_input: centred already (center_input), so forward is told not to centre it again
+    assert net.config.center_input and kwargs["centered"] is True
+    x = x + 0.5
     # Box from the full-size rendered mask only (rendered at the pose with K), aspect of the network input.
     full = render(box, T0[None], K, (H, W))
     want_box = zoom_box(full.mask, T0[None], K, aspect=96 / 64)

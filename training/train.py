@@ -91,7 +91,7 @@ from deepim_warp.flow import flow_target
 from deepim_warp.geometry import delta_to_pose, sanitize_delta
 from deepim_warp.losses import deepim_loss, point_matching_loss
 from deepim_warp.mesh import MeshSet
-from deepim_warp.network import DeepIMNet, count_parameters, load_model, save_model, stack_input
+from deepim_warp.network import DeepIMNet, count_parameters, load_model, save_model
 from deepim_warp.refine import rendered_masks
 from deepim_warp.render import render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
@@ -267,6 +267,11 @@ def _autocast(state: _State):
     return torch.autocast(device_type=state.ctx.device.type, dtype=torch.bfloat16)
 
 
+def _input_dtype(state: _State) -> torch.dtype | None:
+    """The network input's dtype: bfloat16 under autocast (the first convolution would cast it anyway)."""
+    return torch.bfloat16 if state.amp else None
+
+
 def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
     """Synthesise a batch and run ``train_iter`` iterations, each with one update; returns the loss terms."""
     cfg = state.config
@@ -308,11 +313,11 @@ def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
             flow_tgt, flow_valid = flow_target(rend.depth, K_crop, T, T_gt, depth_obs_crop=obs["depth"])
             mask_tgt = (obs["mask"] > 0.5).float()
             mask_in = rend.mask if cfg.observed_mask_input == "rendered" else obs["mask_dilated"]
-            x = stack_input([obs["rgb"], rend.rgb, mask_in, rend.mask], channels_last=cfg.channels_last)
+            x = state.model.make_input([obs["rgb"], rend.rgb, mask_in, rend.mask], dtype=_input_dtype(state))
 
         with timer("forward"):
             with _autocast(state):
-                out = state.net(x, aux=cfg.network.aux_heads)
+                out = state.net(x, aux=cfg.network.aux_heads, centered=True)
             quat, trans = out["quat"].float(), out["trans"].float()
             # A non-finite or zero output: keep delta_to_pose away from it (its value checks are off in the
             # step) and report it below, with the loss, in one host sync.
