@@ -1,10 +1,12 @@
 #!/bin/bash
 # The GPU figures of benchmarks/RESULTS.md in one command, most needed first, within a time budget:
-#   1. the CUDA tests of the renderer, refine, the network and its fused kernels (pytest, CPU cases skip where warp has no CPU);
+#   1. the CUDA tests of the renderer, refine, the network and its fused kernels (pytest; CPU cases skip where
+#      warp has no CPU);
 #   2. benchmarks/render.py --device cuda (the rendering table; JSON rewritten after every row);
 #   3. benchmarks/refine.py --device cuda --cuda-graph --kernel-profile (the refinement tables);
 #   4. benchmarks/train_throughput.py --device cuda (the training throughput and phase shares, at the
-#      target's 480x640 network input and at the h100_20min preset's 192x256).
+#      target's 480x640 network input and at the h100_20min preset's 192x256; and a kernel profile of three
+#      steps at 480x640, per phase).
 # Each step gets what is left of the budget (a step cut short keeps what it wrote; the tests at most a quarter
 # of it, so a short call still reaches the tables); outputs go to OUT_DIR.
 #
@@ -59,6 +61,6 @@ run refine "refine tables" 120 refine_cuda.txt 30 \
   --kernel-profile "$out/refine_kernels.txt" --json "$out/refine_cuda.json"
 run throughput "training throughput" 150 train_throughput.txt 15 \
   $py "$here/train_throughput.py" --device cuda --steps 20 --input-sizes 480x640 192x256 \
-  ${ASSETS:+--assets "$ASSETS"} --json "$out/train_throughput.json"
+  ${ASSETS:+--assets "$ASSETS"} --json "$out/train_throughput.json" --kernel-profile "$out/train_kernels.txt"
 step "done"
 pack

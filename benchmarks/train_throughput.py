@@ -45,17 +45,23 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=60, help="steps per input size (one step = train_iter updates)")
     ap.add_argument("--log-interval", type=int, default=10)
     ap.add_argument("--json", default=None, help="write the rows here")
+    ap.add_argument("--kernel-profile", default=None,
+                    help="also write a torch.profiler table of --profile-steps steps at the first input size: "
+                         "the phases (rows phase:NAME) and the kernels, by own device time")
+    ap.add_argument("--profile-steps", type=int, default=3)
     args = ap.parse_args()
     if args.steps < 2 * args.log_interval:
         ap.error(f"--steps: expected at least 2 x --log-interval = {2 * args.log_interval}, got {args.steps}")
 
     device = torch.device(args.device)
     rows = []
-    for h, w in args.input_sizes:
+    for n, (h, w) in enumerate(args.input_sizes):
         cfg = PRESETS[args.preset]()
         cfg = replace_path(cfg, "network.input_size", (h, w))
         if args.batch_size is not None:
             cfg = replace_path(cfg, "batch_size", args.batch_size)
+        if args.kernel_profile and n == 0:
+            _kernel_profile(cfg, device, args)
         with tempfile.TemporaryDirectory() as tmp:
             cfg = dataclasses.replace(cfg, out_dir=tmp, log_interval=args.log_interval,
                                       checkpoint_interval=10**9, time_budget_minutes=None,
@@ -96,6 +102,45 @@ def main() -> None:
             json.dump({"machine": machine(device), "preset": args.preset, "steps": args.steps, "rows": rows}, f,
                       indent=1)
         print(f"wrote {args.json}")
+
+
+def _kernel_profile(cfg, device: torch.device, args, rows: int = 50) -> None:
+    """Profile ``--profile-steps`` training steps after one warm-up step (a run of its own) and write the table.
+
+    The run's first step compiles and autotunes, so the profiler starts at the second (``schedule``); the
+    training loop names each phase with ``record_function("phase:NAME")``.
+    """
+    from torch.profiler import ProfilerActivity, profile, schedule
+
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    sort = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    steps = args.profile_steps
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = dataclasses.replace(cfg, out_dir=tmp, log_interval=1, checkpoint_interval=10**9,
+                                  time_budget_minutes=None, total_steps=max(cfg.total_steps, steps + 1))
+        try:
+            ready: list = []  # the active window's averages, taken when it closes
+            with profile(activities=activities, schedule=schedule(wait=0, warmup=1, active=steps, repeat=1),
+                         on_trace_ready=lambda p: ready.append(p.key_averages())) as prof:
+                train(cfg, device=device, max_steps=steps + 1, assets_path=args.assets, progress=False,
+                      export=False, on_step=prof.step)
+        except Exception as e:  # a profiler without device support must not cost the timing rows
+            print(f"--kernel-profile failed: {type(e).__name__}: {e}")
+            return
+    if not ready:
+        print("--kernel-profile: the profiler returned no trace")
+        return
+    averages = ready[0]
+    table = averages.table(sort_by=sort, row_limit=rows, max_name_column_width=70)
+    phases = ["| phase | calls | CPU total ms | device total ms |", "| --- | ---: | ---: | ---: |"]
+    for e in sorted((e for e in averages if e.key.startswith("phase:")), key=lambda e: e.key):
+        dev_us = getattr(e, "device_time_total", getattr(e, "cuda_time_total", 0.0))
+        phases.append(f"| {e.key[6:]} | {e.count} | {e.cpu_time_total / 1e3:.1f} | {dev_us / 1e3:.1f} |")
+    os.makedirs(os.path.dirname(os.path.abspath(args.kernel_profile)), exist_ok=True)
+    with open(args.kernel_profile, "w") as f:
+        f.write(f"## {steps} training steps, input {cfg.network.input_size}, batch {cfg.batch_size}, "
+                f"{cfg.train_iter} iterations ({machine(device)})\n\n" + "\n".join(phases) + f"\n\n{table}\n")
+    print(f"wrote {args.kernel_profile}")
 
 
 if __name__ == "__main__":

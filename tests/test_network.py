@@ -431,7 +431,7 @@ def test_make_input_is_the_centred_stack_forward_would_make(use_depth):
 def test_make_input_checks_its_parts():
     net = _net(use_depth=True)
     b, (h, w) = 1, net.config.input_size
-    p = lambda c: torch.zeros(b, c, h, w)  # noqa: E731
+    p = lambda c: torch.zeros(b, c, h, w)
     with pytest.raises(ValueError, match=r"parts\[2\]: channels 6 - 9 straddle"):
         net.make_input([p(3), p(3), p(4)])
     with pytest.raises(ShapeError, match="expected 10 channels in all, got 8"):

@@ -68,6 +68,7 @@ import os
 import signal
 import threading
 import time
+import typing
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager, nullcontext
@@ -83,6 +84,7 @@ from deepim_warp.training.synth import synthesize
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 from torch.nn.parallel import DistributedDataParallel
+from torch.profiler import record_function
 from tqdm import tqdm
 
 from deepim_warp.checks import trusted
@@ -196,6 +198,12 @@ class _Timer:
 
     @contextmanager
     def __call__(self, phase: str) -> Iterator[None]:
+        with record_function(f"phase:{phase}"):  # names the phase in a torch.profiler trace
+            with self._timed(phase):
+                yield
+
+    @contextmanager
+    def _timed(self, phase: str) -> Iterator[None]:
         if not self.active:
             yield
             return
@@ -632,6 +640,7 @@ def train(
     progress: bool = True,
     export: bool = True,
     export_path: str | os.PathLike | None = None,
+    on_step: typing.Callable[[], None] | None = None,
 ) -> TrainResult:
     """Train a DeepIM network with on-the-fly synthetic scenes (see the module docstring).
 
@@ -654,6 +663,8 @@ def train(
         progress: show a tqdm progress bar (rank 0).
         export: export the weights (:func:`export_weights`) when the run finishes.
         export_path: where to export them; None: ``out_dir/model.safetensors``.
+        on_step: called after every step (e.g. a ``torch.profiler.profile``'s ``step``; the loop names its
+            phases with ``record_function("phase:NAME")``).
 
     Returns:
         A :class:`TrainResult`.
@@ -679,13 +690,14 @@ def train(
     try:
         export_to = Path(export_path) if export_path is not None else (out_dir / MODEL_NAME if export else None)
         return _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, export_to, t_start,
-                    out_dir, ckpt_path)
+                    out_dir, ckpt_path, on_step)
     finally:
         torch.backends.cudnn.benchmark = cudnn_benchmark
         shutdown_distributed(ctx)
 
 
-def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, export_to, t_start, out_dir, ckpt_path):
+def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, export_to, t_start, out_dir, ckpt_path,
+         on_step):
     dev = ctx.device
     ckpt, snap = None, None
     has_snapshot = (out_dir / SNAPSHOT_NAME).is_file() and (out_dir / SNAPSHOT_AUX_NAME).is_file()
@@ -798,6 +810,8 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
                     sums = _step(state, step + 1, timer)
                 step += 1
                 steps_in_interval += 1
+                if on_step is not None:
+                    on_step()
                 dt = time.perf_counter() - t_step
                 if config.time_budget_minutes is not None:
                     dt = ctx.max(dt)  # every rank counts the same time, so all stop at the same step
