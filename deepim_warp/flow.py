@@ -4,13 +4,21 @@ The flow of a rendered foreground pixel is where the surface point it shows move
 from the rendered pose to the observed (target) pose: back-project the pixel with its rendered depth and
 ``K_crop``, apply ``T_obs @ inv(T_rend)``, project again with ``K_crop``. Both crops are cut with the same box
 (:func:`deepim_warp.zoom.zoom_box` uses the rendered and observed masks), so one ``K_crop`` serves both.
+
+On CUDA, in float32 (training's case) and without a gradient to carry, the target is one warp kernel pass
+over the pixels (``deepim_warp.kernels.flow``) instead of some twenty full-size torch operations. Otherwise
+(the CPU, where warp's kernels run on one thread and the torch operations on all cores; float64; inputs that
+require grad) the same arithmetic runs as torch operations, the reference the kernel is tested against.
 """
 
 from __future__ import annotations
 
 import torch
+import warp as wp
 
 from deepim_warp.checks import check_finite, check_float, check_intrinsics, check_shape
+from deepim_warp.kernels.flow import flow_target_kernel
+from deepim_warp.warp_runtime import warp_device, warp_stream
 
 __all__ = ["flow_target"]
 
@@ -76,6 +84,11 @@ def flow_target(
     z = depth_rend_crop[:, 0].to(work)  # (B, h, w)
     K = K_crop.to(dtype=work, device=device)
     T_rel = T_obs.to(dtype=work, device=device) @ _rigid_inverse(T_rend.to(dtype=work, device=device))
+    inputs = (depth_rend_crop, K_crop, T_rend, T_obs, depth_obs_crop)
+    if device.type == "cuda" and work == torch.float32 and not (torch.is_grad_enabled() and any(
+            x is not None and x.requires_grad for x in inputs)):
+        flow, valid = _flow_kernel(z, K, T_rel, depth_obs_crop, occlusion_tol)
+        return flow.to(dtype), valid
 
     v, u = torch.meshgrid(
         torch.arange(h, dtype=work, device=device), torch.arange(w, dtype=work, device=device), indexing="ij"
@@ -103,6 +116,39 @@ def flow_target(
     dv = torch.where(valid, v2 - pix[..., 1], torch.zeros_like(v2))
     flow = torch.stack([du, dv], dim=1).reshape(B, 2, h, w).to(dtype)
     return flow, valid.reshape(B, 1, h, w)
+
+
+def _flow_kernel(z: torch.Tensor, K: torch.Tensor, T_rel: torch.Tensor, depth_obs: torch.Tensor | None,
+                 tol: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``flow_target`` in one kernel launch: ``z`` (B, h, w) float32, ``K`` and ``T_rel`` float32."""
+    B, h, w = z.shape
+    device = z.device
+    wdev = warp_device(device)  # initialises warp
+    f32 = torch.float32
+    z = z.contiguous()
+    obs = depth_obs[:, 0].to(device=device, dtype=f32).contiguous() if depth_obs is not None else z
+    flow = torch.empty(B, 2, h, w, dtype=f32, device=device)
+    valid = torch.empty(B, 1, h, w, dtype=torch.uint8, device=device)
+    if B * h * w:
+        wp.launch(
+            flow_target_kernel,
+            dim=(B, h, w),
+            inputs=[
+                wp.from_torch(z),
+                wp.from_torch(K.contiguous(), dtype=wp.mat33),
+                wp.from_torch(torch.linalg.inv(K).contiguous(), dtype=wp.mat33),
+                wp.from_torch(T_rel[:, :3, :3].contiguous(), dtype=wp.mat33),
+                wp.from_torch(T_rel[:, :3, 3].contiguous(), dtype=wp.vec3),
+                wp.from_torch(obs),
+                int(depth_obs is not None),
+                float(tol),
+                wp.from_torch(flow),
+                wp.from_torch(valid[:, 0]),
+            ],
+            device=wdev,
+            stream=warp_stream(device),
+        )
+    return flow, valid.view(torch.bool)
 
 
 def _rigid_inverse(T: torch.Tensor) -> torch.Tensor:

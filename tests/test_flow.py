@@ -244,3 +244,47 @@ def _pixels_of(h_, w_, device):
         indexing="ij",
     )
     return u, v
+
+
+def test_the_kernel_matches_the_torch_path_in_float64(device, gen):
+    """The float32 kernel (CUDA's path; run here on the device under test) against the torch operations in
+    float64 on a tilted, rotated surface with an occluder in the observed depth."""
+    from deepim_warp.flow import _flow_kernel, _rigid_inverse
+
+    B = 3
+    u, v = _pixels("cpu")
+    depth = (1.0 + 0.004 * u + 0.002 * v).expand(B, 1, h, w).clone()
+    depth[:, :, :4] = 0.0  # background rows
+    depth[1, :, :, 30:] = 0.0
+    obs = depth.clone() + 0.005 * torch.rand(B, 1, h, w, generator=gen, dtype=torch.float64)
+    obs[2, :, 10:20, 10:20] = 0.6  # an occluder in front
+    obs[0, :, 20:, :] = 0.0  # no observed depth there
+    K = _K(B, "cpu")
+    T_rend = _T(t=(0.0, 0.0, 1.0)).repeat(B, 1, 1)
+    T_obs = torch.cat([_T(_rot_z(0.05), (0.01, -0.02, 1.03)), _T(_rot_y(-0.08), (0.0, 0.01, 0.97)),
+                       _T(_rot_z(-0.1), (-0.02, 0.0, 1.0))])
+    ref_flow, ref_valid = flow_target(depth, K, T_rend, T_obs, depth_obs_crop=obs)
+    T_rel = (T_obs @ _rigid_inverse(T_rend)).float()
+    flow, valid = _flow_kernel(depth[:, 0].float().to(device), K.float().to(device), T_rel.to(device),
+                               obs.float().to(device), 0.01)
+    assert flow.dtype == torch.float32 and valid.dtype == torch.bool and valid.shape == (B, 1, h, w)
+    flow, valid = flow.cpu(), valid.cpu()
+    mismatch = (valid != ref_valid).float().mean().item()
+    assert mismatch < 2e-3  # float32 rounding may move a pixel across a border or the occlusion test
+    assert ref_valid.float().mean() > 0.3 and (~ref_valid & (depth > 0)).any()  # both outcomes occur
+    both = valid & ref_valid
+    torch.testing.assert_close(flow[both.expand(-1, 2, -1, -1)], ref_flow.float()[both.expand(-1, 2, -1, -1)],
+                               rtol=0, atol=1e-3)
+    assert torch.equal(flow[~valid.expand(-1, 2, -1, -1)], torch.zeros_like(flow[~valid.expand(-1, 2, -1, -1)]))
+
+
+def test_float32_on_cuda_takes_the_kernel_and_agrees_with_the_cpu(cuda_device):
+    u, _ = _pixels("cpu")
+    depth = (1.0 + 0.003 * u).expand(2, 1, h, w).float().contiguous()
+    T_obs = torch.cat([_T(_rot_z(0.04), (0.01, 0.0, 1.02)), _T(_rot_y(0.05), (0.0, -0.01, 1.0))]).float()
+    args = (depth, _K(2, "cpu", torch.float32), _T(t=(0.0, 0.0, 1.0), dtype=torch.float32).repeat(2, 1, 1), T_obs)
+    cpu_flow, cpu_valid = flow_target(*args, depth_obs_crop=depth)
+    gpu_flow, gpu_valid = flow_target(*(a.to(cuda_device) for a in args), depth_obs_crop=depth.to(cuda_device))
+    assert (gpu_valid.cpu() != cpu_valid).float().mean() < 2e-3
+    both = (gpu_valid.cpu() & cpu_valid).expand(-1, 2, -1, -1)
+    torch.testing.assert_close(gpu_flow.cpu()[both], cpu_flow[both], rtol=0, atol=1e-3)
