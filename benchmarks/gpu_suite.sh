@@ -59,7 +59,7 @@ run render "render table" 90 render_cuda.txt 40 \
 run refine "refine tables" 120 refine_cuda.txt 30 \
   $py "$here/refine.py" --device cuda --repeats 10 --batch 1,16,64 --cuda-graph \
   --kernel-profile "$out/refine_kernels.txt" --json "$out/refine_cuda.json"
-run throughput "training throughput" 150 train_throughput.txt 15 \
+run throughput "training throughput" 200 train_throughput.txt 15 \
   $py "$here/train_throughput.py" --device cuda --steps 20 --input-sizes 480x640 192x256 \
   ${ASSETS:+--assets "$ASSETS"} --json "$out/train_throughput.json" --kernel-profile "$out/train_kernels.txt"
 step "done"

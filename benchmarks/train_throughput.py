@@ -55,13 +55,14 @@ def main() -> None:
 
     device = torch.device(args.device)
     rows = []
+    first = None
     for n, (h, w) in enumerate(args.input_sizes):
         cfg = PRESETS[args.preset]()
         cfg = replace_path(cfg, "network.input_size", (h, w))
         if args.batch_size is not None:
             cfg = replace_path(cfg, "batch_size", args.batch_size)
-        if args.kernel_profile and n == 0:
-            _kernel_profile(cfg, device, args)
+        if n == 0:
+            first = cfg
         with tempfile.TemporaryDirectory() as tmp:
             cfg = dataclasses.replace(cfg, out_dir=tmp, log_interval=args.log_interval,
                                       checkpoint_interval=10**9, time_budget_minutes=None,
@@ -102,6 +103,8 @@ def main() -> None:
             json.dump({"machine": machine(device), "preset": args.preset, "steps": args.steps, "rows": rows}, f,
                       indent=1)
         print(f"wrote {args.json}")
+    if args.kernel_profile:  # last, so a call cut short keeps the rows above
+        _kernel_profile(first, device, args)
 
 
 def _kernel_profile(cfg, device: torch.device, args, rows: int = 50) -> None:
@@ -116,7 +119,7 @@ def _kernel_profile(cfg, device: torch.device, args, rows: int = 50) -> None:
     sort = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
     steps = args.profile_steps
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = dataclasses.replace(cfg, out_dir=tmp, log_interval=1, checkpoint_interval=10**9,
+        cfg = dataclasses.replace(cfg, out_dir=tmp, log_interval=10**6, checkpoint_interval=10**9,
                                   time_budget_minutes=None, total_steps=max(cfg.total_steps, steps + 1))
         try:
             ready: list = []  # the active window's averages, taken when it closes
