@@ -21,18 +21,19 @@ from deepim_warp.warp_runtime import warp_device, warp_stream
 __all__ = ["bias_leaky_relu", "conv_leaky_relu"]
 
 _WP = {torch.float32: wp.float32, torch.float64: wp.float64, torch.float16: wp.float16, torch.bfloat16: wp.bfloat16}
-_OVERLOADS: dict[tuple, object] = {}
 
 
-def _kernel(x_dtype: torch.dtype, b_dtype: torch.dtype):
-    """The kernel's overload for these dtypes (made once; launched with raw array descriptors)."""
-    key = (x_dtype, b_dtype)
-    k = _OVERLOADS.get(key)
-    if k is None:
-        xa, ba = wp.array(dtype=_WP[x_dtype]), wp.array(dtype=_WP[b_dtype])
-        k = wp.overload(bias_leaky_relu_kernel, {"x": xa, "bias": ba, "y": xa})
-        _OVERLOADS[key] = k
-    return k
+def _bias_dtype(x_dtype: torch.dtype) -> torch.dtype:
+    """The arithmetic (and bias) type for activations of ``x_dtype``."""
+    return torch.float64 if x_dtype == torch.float64 else torch.float32
+
+
+# Every overload declared up front, so the kernel module compiles once (a later overload would rebuild it).
+_OVERLOADS = {
+    dt: wp.overload(bias_leaky_relu_kernel, {"x": wp.array(dtype=_WP[dt]), "bias": wp.array(dtype=_WP[_bias_dtype(dt)]),
+                                             "y": wp.array(dtype=_WP[dt])})
+    for dt in _WP
+}
 
 
 def _flat(x: torch.Tensor) -> tuple[torch.Tensor, int] | None:
@@ -55,11 +56,10 @@ def _launch(x: torch.Tensor, bias: torch.Tensor, slope: float) -> torch.Tensor:
         fx = _flat(x)
     xf, inner = fx
     yf, _ = _flat(y)
-    b_dtype = torch.float64 if x.dtype == torch.float64 else torch.float32
-    b = bias.detach().to(b_dtype).contiguous()
+    b = bias.detach().to(_bias_dtype(x.dtype)).contiguous()
     if xf.numel():
         wp.launch(
-            _kernel(x.dtype, b_dtype),
+            _OVERLOADS[x.dtype],
             dim=xf.numel(),
             inputs=[
                 wp.from_torch(xf, return_ctype=True),
