@@ -196,10 +196,10 @@ class NetworkConfig:
     """Build the auxiliary flow and observed-mask heads (used in training; ``forward(..., aux=True)``)."""
 
     center_input: bool = True
-    """Subtract 0.5 from the RGB and mask channels inside ``forward`` (depth channels are already centred on
-    the object), so the first layer sees zero-centred inputs, as FlowNet subtracts the image mean. In two
-    otherwise identical 12-minute CPU runs (benchmarks/RESULTS.md) it reached the same pose loss about 200
-    steps earlier and ended 4% lower."""
+    """Subtract 0.5 from the RGB and mask channels inside ``forward``, or in :meth:`DeepIMNet.make_input` for
+    ``forward(..., centered=True)`` (depth channels are already centred on the object), so the first layer
+    sees zero-centred inputs, as FlowNet subtracts the image mean. In two otherwise identical 12-minute CPU
+    runs (benchmarks/RESULTS.md) it reached the same pose loss about 200 steps earlier and ended 4% lower."""
 
     def __post_init__(self) -> None:
         for name in ("use_depth", "aux_heads", "center_input"):

@@ -285,6 +285,9 @@ def test_windowed_visibility_masks_are_the_full_renders_masks(device, box, spher
     for windowed in (True, False):
         got = rendered_masks(mesh_set, T, K, ids, (H, W), windowed=windowed)
         assert got.dtype == torch.bool and torch.equal(got, want), windowed
+    # all in view (no index read) and none in view: the same masks
+    for sl in (slice(0, 6), slice(6, 8)):
+        assert torch.equal(rendered_masks(mesh_set, T[sl], K[sl], ids[sl], (H, W)), want[sl]), sl
     counts = want.flatten(1).sum(1).tolist()
     assert counts[6] == 0 and counts[7] == 0 and all(c > 0 for c in counts[:6])  # the cases are what they say
     assert bool(want[1, 0, :, -1].any() and want[2, 0, :, 0].any() and want[3, 0, -1].any() and want[4, 0, 0].any())
