@@ -6,7 +6,7 @@ from the rendered pose to the observed (target) pose: back-project the pixel wit
 (:func:`deepim_warp.zoom.zoom_box` uses the rendered and observed masks), so one ``K_crop`` serves both.
 
 On CUDA, in float32 (training's case) and without a gradient to carry, the target is one warp kernel pass
-over the pixels (``deepim_warp.kernels.flow``) instead of some twenty full-size torch operations. Otherwise
+over the pixels (``deepim_warp.kernels.flow``) instead of some thirty full-size torch operations. Otherwise
 (the CPU, where warp's kernels run on one thread and the torch operations on all cores; float64; inputs that
 require grad) the same arithmetic runs as torch operations, the reference the kernel is tested against.
 """
