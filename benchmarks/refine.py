@@ -36,6 +36,7 @@ import time
 import torch
 import warp as wp
 
+from deepim_warp.bench import profiler_options
 from deepim_warp.geometry import euler_to_rotation_matrix
 from deepim_warp.mesh import load_mesh, make_sphere
 from deepim_warp.network import DeepIMNet, NetworkConfig, count_parameters
@@ -167,10 +168,9 @@ def _write_cprofile(call, device: torch.device, path: str) -> None:
 
 def _write_kernel_profile(calls: dict, device: torch.device, path: str, rows: int = 40) -> None:
     """Profile one (warm) call of each entry of ``calls`` and write its kernels by own device time."""
-    from torch.profiler import ProfilerActivity, profile
+    from torch.profiler import profile
 
-    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
-    sort = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    activities, sort = profiler_options(device)
     with open(path, "w") as f:
         for name, call in calls.items():
             call()  # warm: the profile shows a steady-state call (a graph replay, not its capture)

@@ -24,7 +24,7 @@ import torch
 from deepim_warp.training.config import PRESETS, replace_path
 from deepim_warp.training.train import LOG_NAME, PHASES, train
 
-from deepim_warp.bench import machine
+from deepim_warp.bench import machine, profiler_options
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -55,14 +55,8 @@ def main() -> None:
 
     device = torch.device(args.device)
     rows = []
-    first = None
-    for n, (h, w) in enumerate(args.input_sizes):
-        cfg = PRESETS[args.preset]()
-        cfg = replace_path(cfg, "network.input_size", (h, w))
-        if args.batch_size is not None:
-            cfg = replace_path(cfg, "batch_size", args.batch_size)
-        if n == 0:
-            first = cfg
+    for h, w in args.input_sizes:
+        cfg = _config(args, h, w)
         with tempfile.TemporaryDirectory() as tmp:
             cfg = dataclasses.replace(cfg, out_dir=tmp, log_interval=args.log_interval,
                                       checkpoint_interval=10**9, time_budget_minutes=None,
@@ -104,7 +98,13 @@ def main() -> None:
                       indent=1)
         print(f"wrote {args.json}")
     if args.kernel_profile:  # last, so a call cut short keeps the rows above
-        _kernel_profile(first, device, args)
+        _kernel_profile(_config(args, *args.input_sizes[0]), device, args)
+
+
+def _config(args, h: int, w: int):
+    """The preset at network input ``h x w``, with ``--batch-size`` where given."""
+    cfg = replace_path(PRESETS[args.preset](), "network.input_size", (h, w))
+    return cfg if args.batch_size is None else replace_path(cfg, "batch_size", args.batch_size)
 
 
 def _kernel_profile(cfg, device: torch.device, args, rows: int = 50) -> None:
@@ -113,10 +113,9 @@ def _kernel_profile(cfg, device: torch.device, args, rows: int = 50) -> None:
     The run's first step compiles and autotunes, so the profiler starts at the second (``schedule``); the
     training loop names each phase with ``record_function("phase:NAME")``.
     """
-    from torch.profiler import ProfilerActivity, profile, schedule
+    from torch.profiler import profile, schedule
 
-    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
-    sort = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    activities, sort = profiler_options(device)
     steps = args.profile_steps
     with tempfile.TemporaryDirectory() as tmp:
         cfg = dataclasses.replace(cfg, out_dir=tmp, log_interval=10**6, checkpoint_interval=10**9,

@@ -96,6 +96,16 @@ def machine(device: torch.device) -> str:
     return f"{cpu} CPU, {os.cpu_count()} cores (warp CPU kernels single-threaded)"
 
 
+def profiler_options(device: torch.device) -> tuple[list, str]:
+    """torch.profiler activities for ``device`` and the ``key_averages().table`` column to sort kernels by
+    (their own device time on CUDA, their own CPU time otherwise)."""
+    from torch.profiler import ProfilerActivity
+
+    if device.type == "cuda":
+        return [ProfilerActivity.CPU, ProfilerActivity.CUDA], "self_cuda_time_total"
+    return [ProfilerActivity.CPU], "self_cpu_time_total"
+
+
 def bench_render(
     device: torch.device,
     batches: Sequence[int],

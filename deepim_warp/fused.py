@@ -48,13 +48,12 @@ def _flat(x: torch.Tensor) -> tuple[torch.Tensor, int] | None:
 
 
 def _launch(x: torch.Tensor, bias: torch.Tensor, slope: float) -> torch.Tensor:
-    y = torch.empty_like(x)  # keeps x's memory format
     fx = _flat(x)
     if fx is None:  # an odd layout: make it NCHW first
         x = x.contiguous()
-        y = torch.empty_like(x)
         fx = _flat(x)
     xf, inner = fx
+    y = torch.empty_like(x)  # keeps x's memory format
     yf, _ = _flat(y)
     b = bias.detach().to(_bias_dtype(x.dtype)).contiguous()
     if xf.numel():

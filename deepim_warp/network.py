@@ -141,6 +141,7 @@ INPUT_CHANNELS: tuple[str, ...] = (
 """Names of the input channels in order; the first 8 for the RGB network, all 10 for the depth variant."""
 
 _LEAK = 0.1
+_CENTRED = 8  # channels 0 - 7 (RGB x2, masks) are what center_input shifts; the depth ones are not
 # (name, kernel, stride, width at width_mult=1): FlowNetSimple's ten encoder convolutions.
 _ENCODER = (
     ("conv1", 7, 2, 64),
@@ -401,7 +402,7 @@ class DeepIMNet(nn.Module):
         feats: dict[str, torch.Tensor] = {}
         f = x
         if cfg.center_input and not centered:  # RGB x2 and the two masks; the depth channels stay as they are
-            f = x - 0.5 if not cfg.use_depth else torch.cat([x[:, :8] - 0.5, x[:, 8:]], dim=1)
+            f = x - 0.5 if not cfg.use_depth else torch.cat([x[:, :_CENTRED] - 0.5, x[:, _CENTRED:]], dim=1)
         for name, *_ in _ENCODER:
             f = conv_leaky_relu(self.encoder[name], f, _LEAK)
             feats[name] = f
@@ -443,10 +444,10 @@ class DeepIMNet(nn.Module):
         shifts, c = [], 0
         for i, p in enumerate(parts):
             k = p.shape[1]
-            if c < 8 < c + k:
+            if c < _CENTRED < c + k:
                 raise ValueError(f"parts[{i}]: channels {c} - {c + k - 1} straddle the RGB/mask channels (0 - 7) "
                                  "and the depth ones (8, 9); split it there")
-            shifts.append(-0.5 if cfg.center_input and c < 8 else 0.0)
+            shifts.append(-0.5 if cfg.center_input and c < _CENTRED else 0.0)
             c += k
         if c != cfg.in_channels:
             raise ShapeError(f"parts: expected {cfg.in_channels} channels in all, got {c}")
