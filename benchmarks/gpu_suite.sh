@@ -53,7 +53,8 @@ run() {
 
 run tests "tests (CUDA cases)" $(( budget / 4 < 120 ? budget / 4 : 120 )) tests_cuda.txt 6 \
   env -C "$repo" $py -m pytest -q -p no:cacheprovider tests/test_render.py tests/test_refine.py \
-  tests/test_network.py tests/test_fused.py tests/test_flow.py -k "cuda or coverage or outputs or raycast or graph or channels"
+  tests/test_network.py tests/test_fused.py tests/test_flow.py \
+  -k "cuda or coverage or outputs or raycast or graph or channels"
 run render "render table" 90 render_cuda.txt 40 \
   $py "$here/render.py" --device cuda --json "$out/render_cuda.json"
 run refine "refine tables" 120 refine_cuda.txt 30 \

@@ -7,10 +7,11 @@
 #              with --resume where it holds a checkpoint, else started from the h100_20min preset plus the
 #              extra arguments (e.g. --time-budget-minutes 8 to fit the learning-rate schedule to one call).
 # ASSETS (default out/assets.npz, else the bundled demo set) is the asset bundle; EVAL_N (default 96) the scenes
-# per split of `deepim-warp eval`, 0 for none (a chunk that is not the last: train and export only). OUT_DIR receives the log, the curves, config.json, the exported weights
-# (model.safetensors + model.json) and eval_run/ and eval_bundled/ (eval.json and the overlays). PACK=FILE.tgz
-# keeps an archive of OUT_DIR, without the weights and the overlay PNGs, up to date after every step, and copies
-# the weights beside it (see gpu_layout.sh).
+# per split of `deepim-warp eval`, 0 for none (a chunk that is not the last: train and export only). OUT_DIR
+# receives the log, the curves, config.json, the exported weights (model.safetensors + model.json) and
+# eval_run/ and eval_bundled/ (eval.json and the overlays). PACK=FILE.tgz keeps an archive of OUT_DIR, without
+# the weights and the overlay PNGs, up to date after every step, and copies the weights beside it (see
+# gpu_layout.sh).
 set -u
 out=${1:?usage: gpu_train.sh OUT_DIR MINUTES [RUN_DIR] [-- train arguments]}
 minutes=${2:?usage: gpu_train.sh OUT_DIR MINUTES [RUN_DIR] [-- train arguments]}
