@@ -2,17 +2,18 @@
 # The GPU figures of benchmarks/RESULTS.md in one command, most needed first, within a time budget:
 #   1. the CUDA tests of the renderer, refine, the network and its fused kernels (pytest; CPU cases skip where
 #      warp has no CPU);
-#   2. benchmarks/render.py --device cuda (the rendering table; JSON rewritten after every row);
-#   3. benchmarks/refine.py --device cuda --cuda-graph --kernel-profile (the refinement tables);
-#   4. benchmarks/train_throughput.py --device cuda (the training throughput and phase shares, at the
+#   2. benchmarks/conv1.py --device cuda (conv1 direct and as a space-to-depth convolution, on its own);
+#   3. benchmarks/render.py --device cuda (the rendering table; JSON rewritten after every row);
+#   4. benchmarks/refine.py --device cuda --cuda-graph --kernel-profile (the refinement tables);
+#   5. benchmarks/train_throughput.py --device cuda (the training throughput and phase shares, at the
 #      target's 480x640 network input and at the h100_20min preset's 192x256; and a kernel profile of three
 #      steps at 480x640, per phase).
 # Each step gets what is left of the budget (a step cut short keeps what it wrote; the tests at most a quarter
 # of it, so a short call still reaches the tables); outputs go to OUT_DIR.
 #
-# Usage: bash benchmarks/gpu_suite.sh OUT_DIR [SECONDS] (default 540). STEPS (default "tests render refine
-# throughput") picks the steps, so a host that may be taken back mid-call can run them as several short calls;
-# PACK=FILE.tgz keeps an archive of OUT_DIR up to date after every step (see gpu_layout.sh).
+# Usage: bash benchmarks/gpu_suite.sh OUT_DIR [SECONDS] (default 540). STEPS (default "tests conv1 render
+# refine throughput") picks the steps, so a host that may be taken back mid-call can run them as several short
+# calls; PACK=FILE.tgz keeps an archive of OUT_DIR up to date after every step (see gpu_layout.sh).
 # Where the package is not installed (a GPU host with warp, kornia and trimesh on PYTHONPATH only), this
 # checkout is laid out as installed (deepim_warp/ with kernels/ and training/ inside) in a temporary folder
 # put first on PYTHONPATH, and Python runs with -P so the checkout itself does not shadow it. PYTHON (default
@@ -29,9 +30,11 @@ left() { echo $(( budget - ($(date +%s) - t0) )); }
 # cap WANT: seconds for the next step, at most WANT and what is left (earlier steps come first).
 cap() { local c=$1 l=$(( $(left) - 5 )); (( l < c )) && c=$l; (( c < 1 )) && c=1; echo "$c"; }
 step() { pack; echo "[$(( $(date +%s) - t0 ))s] $*" | tee -a "$out/timeline.txt"; }
-steps=" ${STEPS:-tests render refine throughput} "
+steps=" ${STEPS:-tests conv1 render refine throughput} "
 for s in $steps; do
-  case $s in tests|render|refine|throughput) ;; *) echo "gpu_suite.sh: STEPS: unknown step '$s' (expected tests, render, refine, throughput)" >&2; exit 2;; esac
+  case $s in tests|conv1|render|refine|throughput) ;;
+    *) echo "gpu_suite.sh: STEPS: unknown step '$s' (expected tests, conv1, render, refine, throughput)" >&2; exit 2;;
+  esac
 done
 want() { [[ $steps == *" $1 "* ]]; }
 
@@ -55,6 +58,8 @@ run tests "tests (CUDA cases)" $(( budget / 4 < 120 ? budget / 4 : 120 )) tests_
   env -C "$repo" $py -m pytest -q -p no:cacheprovider tests/test_render.py tests/test_refine.py \
   tests/test_network.py tests/test_fused.py tests/test_flow.py \
   -k "cuda or coverage or outputs or raycast or graph or channels"
+run conv1 "conv1 table" 60 conv1_cuda.txt 20 \
+  $py "$here/conv1.py" --device cuda --json "$out/conv1_cuda.json"
 run render "render table" 90 render_cuda.txt 40 \
   $py "$here/render.py" --device cuda --json "$out/render_cuda.json"
 run refine "refine tables" 120 refine_cuda.txt 30 \

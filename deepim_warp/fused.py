@@ -18,7 +18,7 @@ from torch import nn
 from deepim_warp.kernels.pointwise import bias_leaky_relu_kernel
 from deepim_warp.warp_runtime import warp_device, warp_stream
 
-__all__ = ["bias_leaky_relu", "conv_leaky_relu"]
+__all__ = ["bias_leaky_relu", "conv_leaky_relu", "space_to_depth_conv", "space_to_depth_input", "space_to_depth_weight"]
 
 _WP = {torch.float32: wp.float32, torch.float64: wp.float64, torch.float16: wp.float16, torch.bfloat16: wp.bfloat16}
 
@@ -118,3 +118,56 @@ def conv_leaky_relu(conv: nn.Conv2d | nn.ConvTranspose2d, x: torch.Tensor, slope
     else:
         out = conv._conv_forward(x, conv.weight, None)
     return bias_leaky_relu(out, conv.bias, slope)
+
+
+
+def space_to_depth_input(x: torch.Tensor, kernel: int) -> torch.Tensor:
+    """``(b, c, h, w)`` -> ``(b, 4c, (h + k - 1) / 2, (w + k - 1) / 2)``: ``x`` padded by ``k // 2 + 1`` before
+    and ``k // 2 - 1`` after, each 2x2 block of pixels made one pixel of 4x the channels (channel ``4c + 2p + q``
+    holds row offset ``p``, column offset ``q`` of channel ``c``, ``F.pixel_unshuffle``'s order), in the memory
+    format of ``x``: the input of :func:`space_to_depth_conv`'s stride-1 convolution."""
+    b, c, h, w = x.shape
+    if h % 2 or w % 2:
+        raise ValueError(f"x: expected an even height and width, got {h} x {w}")
+    r = kernel // 2
+    xp = F.pad(x, (r + 1, r - 1, r + 1, r - 1))  # (b, c, h + 2r, w + 2r), both even
+    if not _channels_last(x):
+        return F.pixel_unshuffle(xp, 2)
+    hh, wh = (h + 2 * r) // 2, (w + 2 * r) // 2
+    # NHWC memory: (b, hh, 2, wh, 2, c) -> (b, hh, wh, c, 2, 2), i.e. channels_last (b, 4c, hh, wh)
+    nhwc = xp.permute(0, 2, 3, 1).contiguous().view(b, hh, 2, wh, 2, c)
+    return nhwc.permute(0, 1, 3, 5, 2, 4).reshape(b, hh, wh, 4 * c).permute(0, 3, 1, 2)
+
+
+def space_to_depth_weight(weight: torch.Tensor) -> torch.Tensor:
+    """``(o, c, k, k)`` (odd ``k``) -> ``(o, 4c, (k + 1) / 2, (k + 1) / 2)``: zero-padded in front to ``k + 1`` and
+    rearranged as :func:`space_to_depth_input` rearranges the input (differentiable), in ``weight``'s memory
+    format."""
+    o, c, k, _ = weight.shape
+    kh = (k + 1) // 2
+    wt = F.pad(weight, (1, 0, 1, 0)).view(o, c, kh, 2, kh, 2).permute(0, 1, 3, 5, 2, 4).reshape(o, 4 * c, kh, kh)
+    return wt.contiguous(memory_format=torch.channels_last) if _channels_last(weight) else wt
+
+
+def _channels_last(x: torch.Tensor) -> bool:
+    return x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
+
+
+def space_to_depth_conv(conv: nn.Conv2d, x: torch.Tensor, bias: bool = True) -> torch.Tensor:
+    """``conv(x)`` for a stride-2 convolution with an odd kernel ``k`` and "same" padding ``k // 2`` (conv1's
+    7x7/2), computed as a stride-1 convolution with a ``(k + 1) / 2`` kernel over ``4 * C`` channels.
+
+    The input is padded and rearranged by :func:`space_to_depth_input` (each 2x2 block of pixels one pixel of 4x
+    the channels) and the weight the same way by :func:`space_to_depth_weight`. The two convolutions are the
+    same sum over the same products, so the result equals ``conv(x)`` to rounding, with gradients for ``x``,
+    the weight and the bias. It exists because cuDNN runs a few-channel stride-2 convolution far below the
+    GPU's rate (``benchmarks/conv1.py`` times the two); the result has the memory format of ``x``.
+    ``bias=False`` leaves the bias out (for :func:`conv_leaky_relu`'s fused pass).
+    """
+    k, pad = conv.kernel_size[0], conv.padding
+    if (conv.kernel_size != (k, k) or k % 2 == 0 or conv.stride != (2, 2) or pad != (k // 2, k // 2)
+            or conv.dilation != (1, 1) or conv.groups != 1 or conv.padding_mode != "zeros"):
+        raise ValueError(f"conv: expected an odd square kernel, stride 2, padding k // 2, no dilation or groups; got "
+                         f"kernel {conv.kernel_size}, stride {conv.stride}, padding {pad}, dilation {conv.dilation}, "
+                         f"groups {conv.groups}, padding_mode {conv.padding_mode!r}")
+    return F.conv2d(space_to_depth_input(x, k), space_to_depth_weight(conv.weight), conv.bias if bias else None)

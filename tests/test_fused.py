@@ -1,5 +1,6 @@
 """deepim_warp.fused: the bias + LeakyReLU kernel against torch's separate add and LeakyReLU (float64 for the
-gradient), on warp's CPU kernels here and on CUDA where a GPU is present."""
+gradient), on warp's CPU kernels here and on CUDA where a GPU is present; the space-to-depth form of a
+stride-2 convolution against the convolution itself (float64, values and gradients)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from deepim_warp.fused import bias_leaky_relu, conv_leaky_relu
+from deepim_warp.fused import bias_leaky_relu, conv_leaky_relu, space_to_depth_conv, space_to_depth_input
 
 
 def _reference(x: torch.Tensor, b: torch.Tensor, slope: float) -> torch.Tensor:
@@ -68,3 +69,48 @@ def test_conv_leaky_relu_on_cuda_matches_the_modules(cuda_device, gen, kind):
         y, ref = conv_leaky_relu(conv, x, 0.1), F.leaky_relu(conv(x), 0.1)
     assert y.dtype == torch.bfloat16
     torch.testing.assert_close(y.float(), ref.float(), rtol=2e-2, atol=2e-2)  # torch adds the bias in bf16
+
+
+@pytest.mark.parametrize("k", [7, 5, 3])
+@pytest.mark.parametrize("fmt", [torch.contiguous_format, torch.channels_last])
+def test_space_to_depth_conv_equals_the_strided_conv_in_float64(gen, k, fmt):
+    conv = nn.Conv2d(8, 6, k, stride=2, padding=k // 2).double().to(memory_format=fmt)
+    nn.init.normal_(conv.bias)
+    x = torch.randn(2, 8, 10, 14, generator=gen, dtype=torch.float64).contiguous(memory_format=fmt).requires_grad_()
+    g = torch.randn(2, 6, 5, 7, generator=gen, dtype=torch.float64)
+    y = space_to_depth_conv(conv, x)
+    assert y.shape == (2, 6, 5, 7) and y.is_contiguous(memory_format=fmt)
+    ref = conv(x)
+    torch.testing.assert_close(y, ref, rtol=1e-12, atol=1e-12)
+    got = torch.autograd.grad(y, (x, conv.weight, conv.bias), g)
+    want = torch.autograd.grad(ref, (x, conv.weight, conv.bias), g)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    no_bias = space_to_depth_conv(conv, x, bias=False)
+    torch.testing.assert_close(no_bias, ref - conv.bias[:, None, None], rtol=1e-12, atol=1e-12)
+
+
+def test_space_to_depth_input_layout(gen):
+    """Channel 4c + 2p + q of output pixel (m, n) is input pixel (2m + p - r - 1, 2n + q - r - 1) of channel c."""
+    x = torch.randn(1, 2, 4, 6, generator=gen)
+    z = space_to_depth_input(x, 3)  # r = 1: padded 2 before, 0 after
+    assert z.shape == (1, 8, 3, 4)
+    for c in range(2):
+        for p in range(2):
+            for q in range(2):
+                for m in range(3):
+                    for n in range(4):
+                        i, j = 2 * m + p - 2, 2 * n + q - 2
+                        want = x[0, c, i, j] if 0 <= i < 4 and 0 <= j < 6 else 0.0
+                        assert z[0, 4 * c + 2 * p + q, m, n] == want
+    torch.testing.assert_close(space_to_depth_input(x.contiguous(memory_format=torch.channels_last), 3), z)
+
+
+def test_space_to_depth_bad_input_is_named():
+    x = torch.zeros(1, 8, 10, 14)
+    with pytest.raises(ValueError, match=r"conv: expected an odd square kernel, stride 2"):
+        space_to_depth_conv(nn.Conv2d(8, 4, 3, stride=1, padding=1), x)
+    with pytest.raises(ValueError, match=r"conv: expected an odd square kernel"):
+        space_to_depth_conv(nn.Conv2d(8, 4, 4, stride=2, padding=2), x)
+    with pytest.raises(ValueError, match=r"x: expected an even height and width, got 9 x 14"):
+        space_to_depth_conv(nn.Conv2d(8, 4, 7, stride=2, padding=3), x[..., :9, :])
