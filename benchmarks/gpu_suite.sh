@@ -4,7 +4,7 @@
 #      warp has no CPU);
 #   2. benchmarks/conv1.py --device cuda (conv1 direct and as a space-to-depth convolution, on its own);
 #   3. benchmarks/render.py --device cuda (the rendering table; JSON rewritten after every row);
-#   4. benchmarks/refine.py --device cuda --cuda-graph --kernel-profile (the refinement tables);
+#   4. benchmarks/refine.py --device cuda --cuda-graph --conv1-s2d --kernel-profile (the refinement tables);
 #   5. benchmarks/train_throughput.py --device cuda (the training throughput and phase shares, at the
 #      target's 480x640 network input and at the h100_20min preset's 192x256; and a kernel profile of three
 #      steps at 480x640, per phase).
@@ -63,7 +63,7 @@ run conv1 "conv1 table" 60 conv1_cuda.txt 20 \
 run render "render table" 90 render_cuda.txt 40 \
   $py "$here/render.py" --device cuda --json "$out/render_cuda.json"
 run refine "refine tables" 120 refine_cuda.txt 30 \
-  $py "$here/refine.py" --device cuda --repeats 10 --batch 1,16,64 --cuda-graph \
+  $py "$here/refine.py" --device cuda --repeats 10 --batch 1,16,64 --cuda-graph --conv1-s2d \
   --kernel-profile "$out/refine_kernels.txt" --json "$out/refine_cuda.json"
 run throughput "training throughput" 200 train_throughput.txt 15 \
   $py "$here/train_throughput.py" --device cuda --steps 20 --input-sizes 480x640 192x256 \

@@ -91,6 +91,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--cuda-graph", action="store_true",
                    help="also time refine(..., cuda_graph=True) (the loop captured as one CUDA graph and replayed; "
                         "on the CPU the same fixed-shape loop runs eagerly): the 'graph' columns")
+    p.add_argument("--conv1-s2d", action="store_true",
+                   help="with --cuda-graph: time the graph path again with conv1 computed as a space-to-depth "
+                        "convolution (DeepIMNet.conv1_space_to_depth; the same result, see benchmarks/conv1.py)")
     p.add_argument("--cprofile", default=None,
                    help="also write a Python profile (cProfile, by cumulative and by own time) of one call at "
                         "the smallest batch to this text file: where host-side overhead goes")
@@ -219,6 +222,8 @@ def main(argv: list[str] | None = None) -> dict:
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda: torch sees no CUDA device")
+    if args.conv1_s2d and not args.cuda_graph:
+        raise SystemExit("--conv1-s2d: times the graph path, so it needs --cuda-graph")
     if args.iters < 1 or args.repeats < 1 or args.warmup < 0:
         raise SystemExit("--iters and --repeats must be >= 1, --warmup >= 0")
     amp = {"auto": None, "on": True, "off": False}[args.amp]
@@ -284,6 +289,15 @@ def main(argv: list[str] | None = None) -> dict:
             except Exception as e:  # keep the default path's rows; report why the graph path failed
                 graph = {"error": f"{type(e).__name__}: {e}"}
                 print(f"batch {B}: cuda_graph=True failed: {graph['error']}")
+            if args.conv1_s2d and "error" not in graph:
+                net.conv1_space_to_depth = True
+                try:
+                    graph["conv1_s2d"] = _time_graph(args, device, image, K, T0, mesh, net, amp)
+                except Exception as e:
+                    graph["conv1_s2d"] = {"error": f"{type(e).__name__}: {e}"}
+                    print(f"batch {B}: cuda_graph=True with conv1_space_to_depth failed: {graph['conv1_s2d']['error']}")
+                finally:
+                    net.conv1_space_to_depth = False
         phase_ms = {k: statistics.median(p.get(k, 0.0) for p in phase_runs) * 1e3 for k in PHASES}
         prof_ms = statistics.median(prof_times) * 1e3
         phase_ms["other"] = max(0.0, prof_ms - sum(phase_ms.values()))
@@ -302,8 +316,10 @@ def main(argv: list[str] | None = None) -> dict:
             **({"graph": graph} if graph else {}),
         })
         g_ms = graph.get("latency_ms_median") if graph else None
+        s2d_ms = graph.get("conv1_s2d", {}).get("latency_ms_median") if graph else None
         print(f"batch {B}: {median_ms:.2f} ms/call, {B * args.iters / (median_ms / 1e3):.0f} object-iterations/s"
-              + (f"; cuda_graph=True {g_ms:.2f} ms/call" if g_ms is not None else ""), flush=True)
+              + (f"; cuda_graph=True {g_ms:.2f} ms/call" if g_ms is not None else "")
+              + (f"; with conv1 as space-to-depth {s2d_ms:.2f} ms/call" if s2d_ms is not None else ""), flush=True)
         if ops:
             print(f"batch {B}: {ops['compute_ops']} compute operators per call ({ops['compute_ops'] / args.iters:.0f} "
                   f"per iteration), {ops['host_syncs']} host reads (item / nonzero), {ops['all_aten_ops']} aten "
@@ -332,6 +348,18 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"| {r['batch']} | {g['latency_ms_median']:.2f} | {g['latency_ms_min']:.2f} | "
                   f"{g['first_call_s']:.2f} | {g['object_iters_per_s']:.1f} | "
                   f"{r['latency_ms_median'] / g['latency_ms_median']:.2f}x |")
+        if args.conv1_s2d:
+            print("\nThe graph path with conv1 as a space-to-depth convolution (DeepIMNet.conv1_space_to_depth):\n")
+            print("| batch | graph ms/call | graph min ms | obj*it/s | vs direct conv1 |")
+            print("|---:|---:|---:|---:|---:|")
+            for r in rows:
+                g = r["graph"]
+                s2d = g.get("conv1_s2d", {"error": g.get("error", "not run")})
+                if "error" in s2d:
+                    print(f"| {r['batch']} | failed: {s2d['error'][:80]} | | | |")
+                    continue
+                print(f"| {r['batch']} | {s2d['latency_ms_median']:.2f} | {s2d['latency_ms_min']:.2f} | "
+                      f"{s2d['object_iters_per_s']:.1f} | {g['latency_ms_median'] / s2d['latency_ms_median']:.2f}x |")
     if args.input_size == (480, 640) and args.width_mult == 1.0:
         print(f"issue 4 targets (480x640, full width, H100): 1 object x 4 iters < {TARGET_LATENCY_MS_1x4} ms; "
               f">= {TARGET_OBJECT_ITERS_PER_S} object-iterations/s batched.")

@@ -108,11 +108,15 @@ def bias_leaky_relu(x: torch.Tensor, bias: torch.Tensor, slope: float) -> torch.
     return _BiasLeakyReLU.apply(x, bias, float(slope))
 
 
-def conv_leaky_relu(conv: nn.Conv2d | nn.ConvTranspose2d, x: torch.Tensor, slope: float) -> torch.Tensor:
-    """``F.leaky_relu(conv(x), slope)``; on CUDA with the bias added in the activation pass."""
+def conv_leaky_relu(conv: nn.Conv2d | nn.ConvTranspose2d, x: torch.Tensor, slope: float,
+                    space_to_depth: bool = False) -> torch.Tensor:
+    """``F.leaky_relu(conv(x), slope)``; on CUDA with the bias added in the activation pass. ``space_to_depth``:
+    compute the convolution (a stride-2 ``nn.Conv2d``) with :func:`space_to_depth_conv`."""
     if not x.is_cuda or conv.bias is None:
-        return F.leaky_relu(conv(x), slope)
-    if isinstance(conv, nn.ConvTranspose2d):
+        return F.leaky_relu(space_to_depth_conv(conv, x) if space_to_depth else conv(x), slope)
+    if space_to_depth:
+        out = space_to_depth_conv(conv, x, bias=False)
+    elif isinstance(conv, nn.ConvTranspose2d):
         out = F.conv_transpose2d(x, conv.weight, None, conv.stride, conv.padding, conv.output_padding, conv.groups,
                                  conv.dilation)
     else:

@@ -288,6 +288,12 @@ class DeepIMNet(nn.Module):
     See the module docstring for layers, initialisation and parameter counts.
     """
 
+    conv1_space_to_depth: bool = False
+    """Compute conv1 (7x7/2) as the equal stride-1 4x4 convolution over 4x the channels
+    (:func:`deepim_warp.fused.space_to_depth_conv`): the same result to rounding, from the same weights (so
+    nothing saved changes); a choice of speed on CUDA, where cuDNN runs the few-channel strided form slowly
+    (``benchmarks/conv1.py``). Set it on an instance."""
+
     def __init__(self, config: NetworkConfig | None = None) -> None:
         super().__init__()
         if config is None:
@@ -404,7 +410,8 @@ class DeepIMNet(nn.Module):
         if cfg.center_input and not centered:  # RGB x2 and the two masks; the depth channels stay as they are
             f = x - 0.5 if not cfg.use_depth else torch.cat([x[:, :_CENTRED] - 0.5, x[:, _CENTRED:]], dim=1)
         for name, *_ in _ENCODER:
-            f = conv_leaky_relu(self.encoder[name], f, _LEAK)
+            s2d = name == "conv1" and self.conv1_space_to_depth
+            f = conv_leaky_relu(self.encoder[name], f, _LEAK, space_to_depth=s2d)
             feats[name] = f
         c6 = f
 

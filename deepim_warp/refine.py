@@ -507,6 +507,7 @@ def _refine_graphed(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: t
                          "cannot be baked into a graph; pass meshes without requires_grad, or cuda_graph=False")
     params = tuple(t.data_ptr() for t in (*ctx.net.parameters(), *ctx.net.buffers()))
     key = (str(ctx.device), id(ctx.mesh_set), iters, ctx.mode, ctx.amp, shininess, ctx.size,
+           ctx.net.conv1_space_to_depth,  # a different conv1 computation is a different graph
            *((k, tuple(v.shape), v.dtype) for k, v in inputs.items()))
     cache = _graphs.setdefault(ctx.net, OrderedDict())
     entry = cache.get(key)

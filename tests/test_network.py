@@ -405,6 +405,24 @@ def test_stack_input_is_cat_in_the_asked_layout(channels_last):
 
 
 @pytest.mark.parametrize("use_depth", [False, True])
+def test_space_to_depth_conv1_gives_the_same_outputs_and_gradients(device, gen, use_depth):
+    net = _net(device=device, use_depth=use_depth).double()
+    _randomise_heads(net, gen)
+    x = _input(net.config, 2, gen, device).double()
+    out = net(x, aux=True)
+    grads = torch.autograd.grad(out["trans"].sum() + out["flow"].sum(), list(net.encoder["conv1"].parameters()))
+    net.conv1_space_to_depth = True
+    s2d = net(x, aux=True)
+    s2d_grads = torch.autograd.grad(s2d["trans"].sum() + s2d["flow"].sum(), list(net.encoder["conv1"].parameters()))
+    for k in ("quat", "trans", "flow", "mask_logits"):
+        torch.testing.assert_close(s2d[k], out[k], rtol=1e-10, atol=1e-10)
+    for a, b in zip(s2d_grads, grads, strict=True):
+        assert b.abs().max() > 0  # the gradient reaches conv1
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+    assert not DeepIMNet.conv1_space_to_depth  # set on the instance, not the class
+
+
+@pytest.mark.parametrize("use_depth", [False, True])
 def test_make_input_is_the_centred_stack_forward_would_make(use_depth):
     net = _net(use_depth=use_depth).to(memory_format=torch.channels_last)
     g = torch.Generator().manual_seed(3)

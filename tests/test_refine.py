@@ -523,6 +523,22 @@ def test_cuda_graph_replays_new_inputs_and_sees_weight_changes(cuda_device, gen,
     torch.testing.assert_close(T_bf16, refine(img, K, meshes, T0, **kw)[0], rtol=0, atol=5e-3)
 
 
+def test_cuda_graph_of_the_space_to_depth_conv1_is_its_own_and_agrees(cuda_device, gen, box, sphere):
+    import importlib
+
+    mod = importlib.import_module("deepim_warp.refine")
+    net = _sensitive(_net(device=cuda_device))
+    img, K, meshes, T0 = _mixed_scene(gen, cuda_device, box, sphere)
+    kw = dict(iters=2, model=net, return_history=True, amp=False)
+    want = refine(img, K, meshes, T0, cuda_graph=True, **kw)
+    net.conv1_space_to_depth = True  # another computation: captured anew, not replayed from the first graph
+    try:
+        _assert_same_refinement(refine(img, K, meshes, T0, cuda_graph=True, **kw), want, scale=20)
+        assert len(mod._graphs[net]) == 2
+    finally:
+        net.conv1_space_to_depth = False
+
+
 # --------------------------------------------------------------------------------------------------------------
 # bad input
 
