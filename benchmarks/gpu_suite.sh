@@ -6,8 +6,8 @@
 #   3. benchmarks/render.py --device cuda (the rendering table; JSON rewritten after every row);
 #   4. benchmarks/refine.py --device cuda --cuda-graph --conv1-s2d --kernel-profile (the refinement tables);
 #   5. benchmarks/train_throughput.py --device cuda (the training throughput and phase shares, at the
-#      target's 480x640 network input and at the h100_20min preset's 192x256; and a kernel profile of three
-#      steps at 480x640, per phase).
+#      target's 480x640 network input and at the h100_20min preset's 192x256, then at 480x640 with conv1 as a
+#      space-to-depth convolution; and a kernel profile of three steps at 480x640, per phase).
 # Each step gets what is left of the budget (a step cut short keeps what it wrote; the tests at most a quarter
 # of it, so a short call still reaches the tables); outputs go to OUT_DIR.
 #
@@ -67,6 +67,7 @@ run refine "refine tables" 120 refine_cuda.txt 30 \
   --kernel-profile "$out/refine_kernels.txt" --json "$out/refine_cuda.json"
 run throughput "training throughput" 200 train_throughput.txt 15 \
   $py "$here/train_throughput.py" --device cuda --steps 20 --input-sizes 480x640 192x256 \
-  ${ASSETS:+--assets "$ASSETS"} --json "$out/train_throughput.json" --kernel-profile "$out/train_kernels.txt"
+  ${ASSETS:+--assets "$ASSETS"} --json "$out/train_throughput.json" --kernel-profile "$out/train_kernels.txt" \
+  --conv1-s2d
 step "done"
 pack

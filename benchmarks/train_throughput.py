@@ -49,14 +49,20 @@ def main() -> None:
                     help="also write a torch.profiler table of --profile-steps steps at the first input size: "
                          "the phases (rows phase:NAME) and the kernels, by own device time")
     ap.add_argument("--profile-steps", type=int, default=3)
+    ap.add_argument("--conv1-s2d", action="store_true",
+                    help="also time the first input size with conv1 as a space-to-depth convolution "
+                         "(conv1_space_to_depth: the same network, see benchmarks/conv1.py)")
     args = ap.parse_args()
     if args.steps < 2 * args.log_interval:
         ap.error(f"--steps: expected at least 2 x --log-interval = {2 * args.log_interval}, got {args.steps}")
 
     device = torch.device(args.device)
     rows = []
-    for h, w in args.input_sizes:
-        cfg = _config(args, h, w)
+    runs = [(h, w, False) for h, w in args.input_sizes]
+    if args.conv1_s2d:
+        runs.append((*args.input_sizes[0], True))
+    for h, w, s2d in runs:
+        cfg = replace_path(_config(args, h, w), "conv1_space_to_depth", s2d)
         with tempfile.TemporaryDirectory() as tmp:
             cfg = dataclasses.replace(cfg, out_dir=tmp, log_interval=args.log_interval,
                                       checkpoint_interval=10**9, time_budget_minutes=None,
@@ -72,6 +78,7 @@ def main() -> None:
             "train_iter": cfg.train_iter,
             "width_mult": cfg.network.width_mult,
             "aux_heads": cfg.network.aux_heads,
+            "conv1_space_to_depth": s2d,
             "image_size": list(cfg.synth.image_size),
             "intervals": len(log),
             "samples_per_s": med("samples_per_s"),
@@ -83,11 +90,13 @@ def main() -> None:
 
     print(f"machine: {machine(device)}; preset {args.preset}; {args.steps} steps per row, medians of "
           f"{args.log_interval}-step intervals after the first")
-    head = ["input", "batch", "iters", "width", "samples/s", "sample-iters/s", "step ms"] + [f"{p} %" for p in PHASES]
+    head = ["input", "conv1", "batch", "iters", "width", "samples/s", "sample-iters/s", "step ms"]
+    head += [f"{p} %" for p in PHASES]
     print("| " + " | ".join(head) + " |")
     print("|" + "---:|" * len(head))
     for r in rows:
-        cells = [f"{r['input_size'][0]}x{r['input_size'][1]}", r["batch_size"], r["train_iter"], r["width_mult"],
+        conv1 = "space-to-depth" if r["conv1_space_to_depth"] else "direct"
+        cells = [f"{r['input_size'][0]}x{r['input_size'][1]}", conv1, r["batch_size"], r["train_iter"], r["width_mult"],
                  f"{r['samples_per_s']:.1f}", f"{r['sample_iters_per_s']:.1f}", f"{r['step_ms']:.1f}"]
         cells += [f"{100 * r['shares'][p]:.1f}" for p in PHASES]
         print("| " + " | ".join(str(c) for c in cells) + " |")

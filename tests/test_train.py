@@ -115,6 +115,21 @@ def test_resume_continues_with_identical_next_step(tmp_path, bundle):
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
 
 
+def test_conv1_space_to_depth_trains_the_same_network(tmp_path, bundle):
+    direct = train(_cfg(tmp_path, "a", total_steps=2), device="cpu", assets_path=bundle, progress=False)
+    s2d = train(_cfg(tmp_path, "b", total_steps=2, conv1_space_to_depth=True), device="cpu", assets_path=bundle,
+                progress=False)
+    assert s2d.model.conv1_space_to_depth and not direct.model.conv1_space_to_depth
+    for ra, rb in zip(direct.rows, s2d.rows, strict=True):  # the same sums, rounded in another order
+        for k in LOSS_KEYS:
+            assert math.isclose(ra[k], rb[k], rel_tol=1e-4, abs_tol=1e-6), k
+    sa, sb = direct.model.state_dict(), s2d.model.state_dict()
+    for k in sa:
+        torch.testing.assert_close(sb[k], sa[k], rtol=1e-3, atol=1e-5)
+    with pytest.raises(TypeError, match="conv1_space_to_depth"):
+        replace_path(tiny(), "conv1_space_to_depth", 1)
+
+
 def test_warm_restart_from_the_portable_snapshot(tmp_path, bundle):
     cfg = _cfg(tmp_path, "run", total_steps=3)
     first = train(cfg, device="cpu", assets_path=bundle, progress=False, max_steps=2)

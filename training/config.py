@@ -120,6 +120,10 @@ class TrainConfig:
     channels_last: bool = True
     """Keep the network and its input in channels_last memory format (faster convolutions on GPUs)."""
 
+    conv1_space_to_depth: bool = False
+    """Compute conv1 as the equal stride-1 convolution over 4x the channels
+    (``DeepIMNet.conv1_space_to_depth``): the same network and gradients, a choice of speed only."""
+
     seed: int = 0
     """Seed of the run: the network initialisation, and (plus the rank) each process's scenes."""
 
@@ -176,8 +180,9 @@ class TrainConfig:
         _check_choice(self.observed_mask_input, "observed_mask_input", ("rendered", "observed"))
         _check_choice(self.amp, "amp", ("auto", "bf16", "off"))
         _check_choice(self.export_dtype, "export_dtype", ("auto", "float32", "bfloat16"))
-        if not isinstance(self.channels_last, bool):
-            raise TypeError(f"channels_last: expected a bool, got {self.channels_last!r}")
+        for name in ("channels_last", "conv1_space_to_depth"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"{name}: expected a bool, got {getattr(self, name)!r}")
         if self.init_weights is not None and (not isinstance(self.init_weights, str) or not self.init_weights):
             raise ValueError(f"init_weights: expected None or a non-empty path string, got {self.init_weights!r}")
         if not isinstance(self.out_dir, str) or not self.out_dir:

@@ -727,6 +727,7 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
     model = DeepIMNet(config.network).to(dev)
     if config.channels_last:
         model = model.to(memory_format=torch.channels_last)
+    model.conv1_space_to_depth = config.conv1_space_to_depth
     model.train()
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, fused=dev.type == "cuda")
     net: torch.nn.Module = model
