@@ -4,14 +4,16 @@
 # Usage: bash benchmarks/gpu_train.sh OUT_DIR MINUTES [RUN_DIR] [-- extra `deepim-warp train` arguments]
 #   MINUTES    wall-clock budget of the training command (it checkpoints and exits before it runs out);
 #   RUN_DIR    the run folder (default runs/h100; kept between calls while the host stays warm): continued
-#              with --resume where it holds a checkpoint, else started from the h100_20min preset plus the
+#              with --resume where it holds a checkpoint, or a portable snapshot (snapshot.safetensors and
+#              snapshot_aux.safetensors: a warm restart with a fresh optimiser, e.g. on a new host from the
+#              two files an earlier call brought back), else started from the h100_20min preset plus the
 #              extra arguments (e.g. --time-budget-minutes 8 to fit the learning-rate schedule to one call).
 # ASSETS (default out/assets.npz, else the bundled demo set) is the asset bundle; EVAL_N (default 96) the scenes
 # per split of `deepim-warp eval`, 0 for none (a chunk that is not the last: train and export only). OUT_DIR
 # receives the log, the curves, config.json, the exported weights (model.safetensors + model.json) and
 # eval_run/ and eval_bundled/ (eval.json and the overlays). PACK=FILE.tgz keeps an archive of OUT_DIR, without
-# the weights and the overlay PNGs, up to date after every step, and copies the weights beside it (see
-# gpu_layout.sh).
+# the weights and the overlay PNGs, up to date after every step, and copies the weights and the run's snapshot
+# beside it (see gpu_layout.sh), so that a run the host takes with it can go on elsewhere.
 set -u
 out=${1:?usage: gpu_train.sh OUT_DIR MINUTES [RUN_DIR] [-- train arguments]}
 minutes=${2:?usage: gpu_train.sh OUT_DIR MINUTES [RUN_DIR] [-- train arguments]}
@@ -30,7 +32,7 @@ assets=${ASSETS:-out/assets.npz}
 [[ -f $assets ]] && a=(--assets "$assets") || { echo "no $assets: the bundled demo assets"; a=(); }
 cli="$py -m deepim_warp.cli"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/gpu.txt"
-if [[ -f $run/checkpoint.pt ]]; then
+if [[ -f $run/checkpoint.pt || ( -f $run/snapshot.safetensors && -f $run/snapshot_aux.safetensors ) ]]; then
   $cli train --out-dir "$run" --resume --max-minutes "$minutes" "${a[@]}" --no-progress 2>&1 | tee "$out/train.txt"
 else
   $cli train --out-dir "$run" --max-minutes "$minutes" "${a[@]}" --no-progress "$@" 2>&1 | tee "$out/train.txt"
@@ -39,7 +41,11 @@ echo "rc=${PIPESTATUS[0]}" >> "$out/train.txt"
 cp "$run"/log.csv "$run"/curves.png "$run"/config.json "$out"/ 2>/dev/null
 pack
 $cli train --out-dir "$run" --export-only --export-to "$out/model.safetensors" > "$out/export.txt" 2>&1
-[[ -n ${PACK:-} && -f $out/model.safetensors ]] && cp "$out/model.safetensors" "$(dirname "$PACK")/"
+if [[ -n ${PACK:-} ]]; then
+  for f in "$out/model.safetensors" "$run/snapshot.safetensors" "$run/snapshot_aux.safetensors"; do
+    [[ -f $f ]] && cp "$f" "$(dirname "$PACK")/"
+  done
+fi
 pack
 if (( n > 0 )) && [[ -f $out/model.safetensors ]]; then
   $cli eval --weights "$out/model.safetensors" "${a[@]}" --train-config "$run/config.json" --n "$n" \
