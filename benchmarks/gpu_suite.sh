@@ -59,7 +59,7 @@ run tests "tests (CUDA cases)" $(( budget / 4 < 120 ? budget / 4 : 120 )) tests_
   tests/test_network.py tests/test_fused.py tests/test_flow.py \
   -k "cuda or coverage or outputs or raycast or graph or channels"
 run conv1 "conv1 table" 60 conv1_cuda.txt 20 \
-  $py "$here/conv1.py" --device cuda --json "$out/conv1_cuda.json"
+  $py "$here/conv1.py" --device cuda --batch 64 16 --json "$out/conv1_cuda.json"
 run render "render table" 90 render_cuda.txt 40 \
   $py "$here/render.py" --device cuda --json "$out/render_cuda.json"
 run refine "refine tables" 120 refine_cuda.txt 30 \
