@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import kornia
 import numpy as np
 import pytest
 import torch
@@ -281,3 +282,19 @@ def test_pose_noise_is_device_independent_for_a_seed(device):
     b = sample_pose_noise(T_gt.to(device), SynthConfig(), torch.Generator().manual_seed(3))
     assert b.device.type == device.type
     torch.testing.assert_close(a, b.cpu(), rtol=0, atol=0)
+
+def test_mask_dilation_is_kornias_square_and_cross_steps():
+    """_dilate against kornia.morphology.dilation applied per sample, r steps alternating square and cross."""
+    g = torch.Generator().manual_seed(0)
+    mask = (torch.rand(6, 1, 20, 24, generator=g) > 0.97).float()
+    mask[0, 0, 0, 0] = mask[1, 0, -1, 5] = 1.0  # on the border: nothing leaks in from outside the image
+    mask[5] = 0.0  # an empty mask stays empty
+    radius = torch.tensor([0, 1, 2, 5, 10, 3])
+    square, cross = torch.ones(3, 3), torch.tensor([[0.0, 1, 0], [1, 1, 1], [0, 1, 0]])
+    out = synth._dilate(mask, radius)
+    for i, r in enumerate(radius.tolist()):
+        want = mask[i : i + 1]
+        for k in range(1, r + 1):
+            want = kornia.morphology.dilation(want, square if k % 2 else cross)
+        assert torch.equal(out[i : i + 1], want), (i, r)
+    assert out.data_ptr() != mask.data_ptr() and torch.equal(synth._dilate(mask, torch.zeros(6, dtype=torch.long)), mask)

@@ -21,8 +21,8 @@ initial (rendered) pose:
    each scene leaves visible: a scene that hides more than ``1 - min_visible_fraction`` of the target
    loses the objects in front of it (so every sample has a usable observed mask).
 4. Observation. Colour (brightness, contrast, saturation, hue), Gaussian blur and pixel noise through
-   kornia; the target's visible mask from the instance map, randomly dilated by up to 10 px (kornia
-   morphology); the scene's depth.
+   kornia; the target's visible mask from the instance map, randomly dilated by up to 10 px (3x3 max-pooling
+   steps, alternating square and cross); the scene's depth.
 5. Initial pose (paper 4.1): each Euler angle of the ground truth + N(0, 15 deg^2), redrawn while the
    angular distance to the ground truth exceeds 45 deg; translation + N(0, 1 cm), N(0, 1 cm), N(0, 5 cm)
    (:func:`sample_pose_noise`).
@@ -624,25 +624,28 @@ def _augment(img: torch.Tensor, config: SynthConfig, g: torch.Generator, gd: tor
     return out.clamp(0, 1)
 
 
-_SQUARE = torch.ones(3, 3)
-_CROSS = torch.tensor([[0.0, 1, 0], [1, 1, 1], [0, 1, 0]])
-
-
 def _dilate(mask: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
-    """Dilate each (1, H, W) mask by its ``radius`` (B,) pixels: 3x3 steps alternating square and cross
-    (kornia morphology), an octagon close to a disk of that radius. Step k only touches the masks whose
-    radius is at least k."""
+    """Dilate each (1, H, W) mask by its ``radius`` (B,) pixels: 3x3 steps alternating square and cross, an
+    octagon close to a disk of that radius (what ``kornia.morphology.dilation`` with those two kernels gives,
+    step by step; ``tests/test_synth.py`` compares them). A step is max-pooling (a square: one 3x3 pool; a
+    cross: the larger of a 3x1 and a 1x3 pool), where kornia's general dilation makes nine shifted copies;
+    step k only touches the masks whose radius is at least k, chosen on the CPU (``radius`` is a CPU tensor),
+    so there is no host sync."""
+    radius = radius.cpu()
     out = mask.clone()
-    r = radius.to(mask.device)
-    live = (r > 0).nonzero()[:, 0]
-    cur = mask[live]
+    live = (radius > 0).nonzero()[:, 0]
+    cur = mask[live.to(mask.device)]
     for k in range(1, int(radius.max()) + 1 if len(radius) else 1):
-        kernel = (_SQUARE if k % 2 else _CROSS).to(mask.device, mask.dtype)
-        cur = kornia.morphology.dilation(cur, kernel)
-        done = r[live] == k
-        if bool(done.any()):
-            out[live[done]] = cur[done]
-            live, cur = live[~done], cur[~done]
+        if k % 2:
+            cur = F.max_pool2d(cur, 3, stride=1, padding=1)
+        else:
+            cur = torch.maximum(F.max_pool2d(cur, (3, 1), stride=1, padding=(1, 0)),
+                                F.max_pool2d(cur, (1, 3), stride=1, padding=(0, 1)))
+        done = radius[live] == k  # CPU tensors, integer indices into device ones: no sync
+        if done.any():
+            d, keep = done.nonzero()[:, 0], (~done).nonzero()[:, 0]
+            out[live[d].to(mask.device)] = cur[d.to(mask.device)]
+            live, cur = live[keep], cur[keep.to(mask.device)]
     return out
 
 
