@@ -297,4 +297,5 @@ def test_mask_dilation_is_kornias_square_and_cross_steps():
         for k in range(1, r + 1):
             want = kornia.morphology.dilation(want, square if k % 2 else cross)
         assert torch.equal(out[i : i + 1], want), (i, r)
-    assert out.data_ptr() != mask.data_ptr() and torch.equal(synth._dilate(mask, torch.zeros(6, dtype=torch.long)), mask)
+    assert out.data_ptr() != mask.data_ptr()  # a new tensor, also where nothing grows
+    assert torch.equal(synth._dilate(mask, torch.zeros(6, dtype=torch.long)), mask)
