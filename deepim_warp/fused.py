@@ -6,6 +6,11 @@ measured on one H100 the separate bias adds took 8.7 of the 55.8 ms of a batch-6
 benchmarks/RESULTS.md). On the CPU it is the plain ``F.leaky_relu(conv(x))`` (warp's CPU kernels run on one
 thread). The gradient is LeakyReLU's, taken from the output (for a positive slope the output is negative
 exactly where the input is), and the bias' gradient is its sum over batch and pixels.
+
+:func:`space_to_depth_conv` computes a stride-2 convolution (conv1's 7x7/2 on the 8-channel input) as the
+equal stride-1 convolution over 2x2 pixel blocks made channels (4x4 over 32 channels for conv1), for cuDNN,
+which runs few-channel strided convolutions far below the GPU's rate (11.0 of the network's 37.7 ms in the
+same profile went to conv1); ``DeepIMNet.conv1_space_to_depth`` uses it.
 """
 
 from __future__ import annotations
@@ -122,7 +127,6 @@ def conv_leaky_relu(conv: nn.Conv2d | nn.ConvTranspose2d, x: torch.Tensor, slope
     else:
         out = conv._conv_forward(x, conv.weight, None)
     return bias_leaky_relu(out, conv.bias, slope)
-
 
 
 def space_to_depth_input(x: torch.Tensor, kernel: int) -> torch.Tensor:
