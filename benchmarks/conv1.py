@@ -28,18 +28,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from deepim_warp.bench import machine, timeit
+from deepim_warp.bench import machine, size_arg, timeit
 from deepim_warp.fused import space_to_depth_conv, space_to_depth_input, space_to_depth_weight
 
 VARIANTS = ("direct", "s2d", "s2d_conv")
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HxW such as 480x640, got {text!r}") from None
-    return h, w
 
 
 def _ops(conv: nn.Conv2d, x: torch.Tensor) -> dict[str, callable]:
@@ -56,7 +48,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--batch", type=int, nargs="+", default=[16, 64])
-    ap.add_argument("--input-sizes", type=_size, nargs="+", default=[(480, 640), (192, 256)])
+    ap.add_argument("--input-sizes", type=size_arg, nargs="+", default=[(480, 640), (192, 256)])
     ap.add_argument("--widths", type=int, nargs="+", default=[64, 32], help="conv1 output channels (width 1, 0.5)")
     ap.add_argument("--dtype", default=None, choices=["bfloat16", "float32"],
                     help="default: bfloat16 on CUDA (the network's autocast type), float32 on the CPU")

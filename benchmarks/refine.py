@@ -36,7 +36,7 @@ import time
 import torch
 import warp as wp
 
-from deepim_warp.bench import profiler_options
+from deepim_warp.bench import profiler_options, size_arg
 from deepim_warp.geometry import euler_to_rotation_matrix
 from deepim_warp.mesh import load_mesh, make_sphere
 from deepim_warp.network import DeepIMNet, NetworkConfig, count_parameters
@@ -45,13 +45,6 @@ from deepim_warp.refine import PHASES, refine
 # Targets from issue 4 (480x640, full width, one H100): a reference for the printed table, not a result.
 TARGET_LATENCY_MS_1x4 = 8.0
 TARGET_OBJECT_ITERS_PER_S = 1200 * 4
-
-
-def _size(text: str) -> tuple[int, int]:
-    parts = text.lower().replace(",", "x").split("x")
-    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
-        raise argparse.ArgumentTypeError(f"expected HxW such as 480x640, got {text!r}")
-    return int(parts[0]), int(parts[1])
 
 
 def _batches(text: str) -> list[int]:
@@ -72,9 +65,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--iters", type=int, default=4, help="refinement iterations per call (default 4)")
     p.add_argument("--batch", type=_batches, default=[1, 16, 64], help="objects per call, e.g. 1,16,64")
     p.add_argument("--width-mult", type=float, default=1.0, help="network width multiplier (1.0 = paper)")
-    p.add_argument("--input-size", type=_size, default=(480, 640),
+    p.add_argument("--input-size", type=size_arg, default=(480, 640),
                    help="network input HxW, multiples of 32 (default 480x640)")
-    p.add_argument("--image-size", type=_size, default=(480, 640), help="observed image HxW (default 480x640)")
+    p.add_argument("--image-size", type=size_arg, default=(480, 640), help="observed image HxW (default 480x640)")
     p.add_argument("--mesh", default=None, help="a mesh file (trimesh-readable); default: a sphere")
     p.add_argument("--mesh-units", default="auto", choices=["auto", "m", "mm", "cm"], help="units of --mesh")
     p.add_argument("--subdivisions", type=int, default=4, help="icosphere subdivisions of the default mesh")

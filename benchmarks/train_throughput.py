@@ -24,15 +24,7 @@ import torch
 from deepim_warp.training.config import PRESETS, replace_path
 from deepim_warp.training.train import LOG_NAME, PHASES, train
 
-from deepim_warp.bench import machine, profiler_options
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HxW such as 480x640, got {text!r}") from None
-    return h, w
+from deepim_warp.bench import machine, profiler_options, size_arg
 
 
 def main() -> None:
@@ -40,7 +32,7 @@ def main() -> None:
     ap.add_argument("--preset", default="h100_20min", choices=sorted(PRESETS))
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--assets", default=None, help="asset bundle (deepim-warp assets pack); default: bundled")
-    ap.add_argument("--input-sizes", type=_size, nargs="+", default=[(480, 640)], help="network input HxW")
+    ap.add_argument("--input-sizes", type=size_arg, nargs="+", default=[(480, 640)], help="network input HxW")
     ap.add_argument("--batch-size", type=int, default=None, help="default: the preset's")
     ap.add_argument("--steps", type=int, default=60, help="steps per input size (one step = train_iter updates)")
     ap.add_argument("--log-interval", type=int, default=10)

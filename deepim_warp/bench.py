@@ -20,7 +20,7 @@ from deepim_warp.mesh import as_mesh_set, make_box, mesh_from_trimesh
 from deepim_warp.raycast import MeshBVH, raycast
 from deepim_warp.render import project_vertices, rasterize, render
 
-__all__ = ["bench_render", "format_render_table", "machine", "timeit"]
+__all__ = ["bench_render", "format_render_table", "machine", "size_arg", "timeit"]
 
 SIZE = (480, 640)
 K = torch.tensor([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
@@ -94,6 +94,16 @@ def machine(device: torch.device) -> str:
         return torch.cuda.get_device_name(device)
     cpu = platform.processor() or platform.machine()
     return f"{cpu} CPU, {os.cpu_count()} cores (warp CPU kernels single-threaded)"
+
+
+def size_arg(text: str) -> tuple[int, int]:
+    """``(H, W)`` from an ``HxW`` (or ``H,W``) argument such as ``480x640``, for argparse's ``type=``."""
+    import argparse
+
+    parts = text.lower().replace(",", "x").split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        raise argparse.ArgumentTypeError(f"expected HxW such as 480x640, got {text!r}")
+    return int(parts[0]), int(parts[1])
 
 
 def profiler_options(device: torch.device) -> tuple[list, str]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from PIL import Image
 
 from deepim_warp.cli import main
@@ -131,3 +132,14 @@ def test_refine_command_names_bad_inputs(tmp_path, weights):
         with pytest.raises(SystemExit, match=message):
             run(change)
     assert run() == 0 and not (tmp_path / "refine.png").exists()
+
+
+def test_benchmark_size_argument_parses_hxw_and_names_bad_text():
+    import argparse
+
+    from deepim_warp.bench import size_arg
+
+    assert size_arg("480x640") == (480, 640) and size_arg("96,128") == (96, 128) and size_arg("32X48") == (32, 48)
+    for bad in ("480", "480x640x3", "-1x5", "axb", ""):
+        with pytest.raises(argparse.ArgumentTypeError, match="expected HxW such as 480x640"):
+            size_arg(bad)
