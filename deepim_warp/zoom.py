@@ -150,8 +150,12 @@ def zoom_box(
     c = p[:, :2] / p[:, 2:3]  # (B, 2): (x_c, y_c); x and y go together (each tensor op is a kernel launch)
 
     bounds, nonempty = _mask_bounds(mask_rend, dtype)  # (B, 4) l, t, r, b
+    if fallback_points is not None and not checking_values():
+        # Inside trusted(): every sample's fallback bounds, taken where its mask is empty, with no host read
+        # (which samples are empty is never read back; nor whether their points are in front of the camera).
+        bounds = torch.where(nonempty.unsqueeze(-1), bounds, _projected_bounds(fallback_points, T_co, K, B, None))
     # Inside trusted() without fallback points, the caller guarantees non-empty masks (no host sync).
-    if (fallback_points is not None or checking_values()) and not bool(nonempty.all()):
+    elif (fallback_points is not None or checking_values()) and not bool(nonempty.all()):
         empty = (~nonempty).nonzero().flatten().tolist()
         if fallback_points is None:
             raise ValueError(
@@ -326,9 +330,12 @@ def _mask_bounds(mask: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, 
 
 
 def _projected_bounds(
-    points: torch.Tensor, T_co: torch.Tensor, K: torch.Tensor, B: int, empty: list[int]
+    points: torch.Tensor, T_co: torch.Tensor, K: torch.Tensor, B: int, empty: list[int] | None
 ) -> torch.Tensor:
-    """Bounds ``(B, 4)`` of the model points projected with ``T_co`` and ``K`` (points in front only)."""
+    """Bounds ``(B, 4)`` of the model points projected with ``T_co`` and ``K`` (points in front only).
+
+    ``empty``: the samples that will use them, checked to have a point in front; None checks none (no host read).
+    """
     if points.ndim == 2:
         check_shape(points, ("N", 3), "fallback_points")
         points = points.unsqueeze(0).expand(B, -1, -1)
@@ -338,8 +345,7 @@ def _projected_bounds(
     pc = points @ T_co[:, :3, :3].transpose(-1, -2) + T_co[:, None, :3, 3]  # (B, N, 3) camera frame
     front = pc[..., 2] > 1e-9
     ok = front.any(dim=1)
-    idx = torch.tensor(empty, device=T_co.device)
-    if not bool(ok[idx].all()):
+    if empty is not None and not bool(ok[torch.tensor(empty, device=T_co.device)].all()):
         bad = [i for i in empty if not bool(ok[i])]
         raise ValueError(
             f"fallback_points: expected some points in front of the camera for the samples with an empty "

@@ -130,6 +130,23 @@ def test_zoom_box_empty_mask_fallback(device):
     torch.testing.assert_close(boxes, boxes_b)
 
 
+def test_zoom_box_fallback_trusted_same_boxes(device):
+    # Inside trusted() the fallback is taken without reading back which masks are empty: the same boxes.
+    from deepim_warp.checks import trusted
+
+    K = _K(3, device)
+    T = _T([[0.0, 0.0, 1.0], [0.05, 0.0, 1.0], [-0.02, 0.01, 0.8]], device)
+    m = _rect_mask(3, device, [(28, 20, 35, 27), None, None])
+    pts = torch.tensor([[-0.1, -0.05, 0.0], [0.1, 0.05, 0.0], [0.0, 0.02, 0.03]], dtype=torch.float64,
+                       device=device)
+    want = zoom_box(m, T, K, fallback_points=pts, mask_obs=m)
+    with trusted():
+        got = zoom_box(m, T, K, fallback_points=pts, mask_obs=m)
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    # Sample 1 and 2 did take the fallback: an empty mask without one makes a min_size box.
+    assert (want[1:, 2] - want[1:, 0] > 8.0 * 4 / 3 + 1).all()
+
+
 def test_zoom_box_fallback_points_behind_camera_raise(device):
     K, T = _K(1, device), _T([0.0, 0.0, 1.0], device)
     pts = torch.tensor([[0.0, 0.0, -2.0]], dtype=torch.float64, device=device)

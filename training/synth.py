@@ -617,7 +617,7 @@ def _augment(img: torch.Tensor, config: SynthConfig, g: torch.Generator, gd: tor
     if bool(blur.any()):
         ks = 2 * math.ceil(3 * config.blur_sigma[1]) + 1
         sel = blur.nonzero()[:, 0].to(dev)
-        s = sigma[blur][:, None].expand(-1, 2).to(dev)
+        s = sigma[blur][:, None].expand(-1, 2)  # on the CPU: kornia checks it there and copies it without a wait
         out = out.index_copy(0, sel, kornia.filters.gaussian_blur2d(out[sel], (ks, ks), s))
     std = (config.noise_std * torch.rand(B, generator=g)).to(dev)
     out = out + std[:, None, None, None] * torch.randn(out.shape, generator=gd, device=dev)
@@ -702,14 +702,12 @@ def synthesize(
     full = alone.sum((1, 2))
     visible = (scene_slot == 0).sum((1, 2))
     hidden = visible.float() < config.min_visible_fraction * full.float()
-    if N > 1 and bool(hidden.any()):
-        # Remove whatever covers the target in the scenes that hide too much of it.
-        cover = alone & (scene_slot > 0) & hidden[:, None, None]
-        b, slot = cover.nonzero()[:, 0], scene_slot[cover]
-        hit = torch.zeros(B * N, dtype=torch.bool, device=device)
-        hit[b * N + slot] = True
-        ids_d = torch.where(hit.view(B, N), -1, ids_d)
-    ids_final = ids_d.cpu()
+    if N > 1:
+        # Remove whatever covers the target in the scenes that hide too much of it: one pass per occluder
+        # slot, on the device, with no host read (a test of hidden.any() and a nonzero() would wait for it).
+        cover = alone & hidden[:, None, None]
+        hit = torch.stack([(cover & (scene_slot == s)).any((1, 2)) for s in range(1, N)], 1)  # (B, N - 1)
+        ids_d = torch.cat([ids_d[:, :1], torch.where(hit, -1, ids_d[:, 1:])], 1)
     T = torch.where((ids_d < 0)[..., None, None], torch.eye(4, device=device), T)
 
     # Background, light, the one render call.
@@ -719,10 +717,13 @@ def synthesize(
         photo[:] = False
     kinds = torch.where(photo, -1, kinds)
     bg = torch.empty(B, 3, H, W, device=device)
-    if bool(photo.any()):
-        bg[photo.to(device)] = _photo_backgrounds(assets.backgrounds, int(photo.sum()), (H, W), g, device)
-    if bool((~photo).any()):
-        bg[(~photo).to(device)] = _procedural_backgrounds(kinds[~photo], (H, W), g, gd, device)
+    # Row indices from the CPU draw: a boolean index on the device would read it back (nonzero).
+    rows_photo, rows_proc = photo.nonzero()[:, 0], (~photo).nonzero()[:, 0]
+    if len(rows_photo):
+        bg.index_copy_(0, rows_photo.to(device), _photo_backgrounds(assets.backgrounds, len(rows_photo), (H, W), g,
+                                                                    device))
+    if len(rows_proc):
+        bg.index_copy_(0, rows_proc.to(device), _procedural_backgrounds(kinds[~photo], (H, W), g, gd, device))
     light = random_lights(B, g, device) if config.random_light else Light()
     out = render(mesh_set, T, K, (H, W), mesh_ids=ids_d, light=light, background=bg)
 
@@ -733,14 +734,16 @@ def synthesize(
     radius = torch.randint(0, config.mask_dilation_max_px + 1, (B,), generator=g)
     mask = _dilate(mask_visible, radius)
     T_gt = T[:, 0].contiguous()
-    T_init = sample_pose_noise(T_gt, config, g)
+    # The noise is drawn on the CPU from the layout's own target poses (slot 0 is never removed, so they are
+    # T_gt's values), not from T_gt read back from the device.
+    T_init = sample_pose_noise(T64[:, 0].to(torch.float32), config, g).to(device)
     return SynthBatch(
         image=image,
         mask=mask,
         mask_visible=mask_visible,
         depth=out.depth.detach(),
         K=K,
-        target=ids_final[:, 0].to(device),
+        target=ids[:, 0].to(device),
         T_gt=T_gt,
         T_init=T_init,
         visible_fraction=frac,
