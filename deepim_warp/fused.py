@@ -23,7 +23,8 @@ from torch import nn
 from deepim_warp.kernels.pointwise import bias_leaky_relu_kernel
 from deepim_warp.warp_runtime import warp_device, warp_stream
 
-__all__ = ["bias_leaky_relu", "conv_leaky_relu", "space_to_depth_conv", "space_to_depth_input", "space_to_depth_weight"]
+__all__ = ["bias_leaky_relu", "bilinear_resize", "conv_leaky_relu", "space_to_depth_conv", "space_to_depth_input",
+           "space_to_depth_weight"]
 
 _WP = {torch.float32: wp.float32, torch.float64: wp.float64, torch.float16: wp.float16, torch.bfloat16: wp.bfloat16}
 
@@ -179,3 +180,54 @@ def space_to_depth_conv(conv: nn.Conv2d, x: torch.Tensor, bias: bool = True) -> 
                          f"kernel {conv.kernel_size}, stride {conv.stride}, padding {pad}, dilation {conv.dilation}, "
                          f"groups {conv.groups}, padding_mode {conv.padding_mode!r}")
     return F.conv2d(space_to_depth_input(x, k), space_to_depth_weight(conv.weight), conv.bias if bias else None)
+
+
+def bilinear_resize(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """``F.interpolate(x, size, mode="bilinear", align_corners=False)`` as two matrix products, in float32 (float64
+    for a float64 ``x``) whatever the autocast state; differentiable in ``x``.
+
+    Bilinear resizing is separable: ``y = A_h @ x @ A_w^T`` per image and channel, with ``A_h`` ``(H, h)`` and
+    ``A_w`` ``(W, w)`` holding each output row's (column's) two weights, the ones ``F.interpolate`` computes
+    (source index ``(i + 0.5) * in / out - 0.5``, clamped at 0 and at the last input pixel). The products give
+    the same sums to rounding. Their gradient is two more products, where ``F.interpolate``'s backward adds each
+    output pixel's gradient into its four inputs with atomic adds: upsampling the auxiliary heads' 1/16-scale
+    maps to 480x640 makes 256 output pixels add into every input one, and in the H100 training profile those
+    atomics took 45 ms of a 220 ms step (batch 64, ``benchmarks/RESULTS.md``).
+
+    Args:
+        x: ``(B, C, h, w)`` float.
+        size: ``(H, W)``, the output size.
+    """
+    if x.dim() != 4:
+        raise ValueError(f"x: expected a (B, C, h, w) tensor, got shape {tuple(x.shape)}")
+    if not x.is_floating_point():
+        raise TypeError(f"x: expected a float tensor, got {x.dtype}")
+    H, W = (int(v) for v in size)
+    if H < 1 or W < 1:
+        raise ValueError(f"size: expected two sizes >= 1, got {tuple(size)}")
+    b, c, h, w = x.shape
+    dt = torch.promote_types(x.dtype, torch.float32)
+    a_h, a_w = _resize_matrix(h, H, x.device, dt), _resize_matrix(w, W, x.device, dt)
+    with torch.autocast(x.device.type, enabled=False):
+        y = a_h @ (x.to(dt).reshape(b * c, h, w) @ a_w.T)  # the narrow product first: (bc, h, W), then (bc, H, W)
+    return y.view(b, c, H, W)
+
+
+_RESIZE_MATRICES: dict[tuple, torch.Tensor] = {}
+
+
+def _resize_matrix(n_in: int, n_out: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    """``(n_out, n_in)``: the weights of bilinear resizing along one axis, ``align_corners=False`` (cached)."""
+    key = (n_in, n_out, device, dtype)
+    a = _RESIZE_MATRICES.get(key)
+    if a is None:
+        src = ((torch.arange(n_out, dtype=torch.float64) + 0.5) * (n_in / n_out) - 0.5).clamp(min=0)
+        i0 = src.floor().long().clamp(max=n_in - 1)
+        i1 = (i0 + 1).clamp(max=n_in - 1)
+        lam = src - i0
+        rows = torch.arange(n_out)
+        a = torch.zeros(n_out, n_in, dtype=torch.float64)
+        a.index_put_((rows, i0), 1 - lam, accumulate=True)
+        a.index_put_((rows, i1), lam, accumulate=True)
+        a = _RESIZE_MATRICES[key] = a.to(device=device, dtype=dtype)
+    return a

@@ -44,7 +44,7 @@ upsampled copies, which DeepIM does not use:
 - ``deconv4``: ConvTranspose2d(1024 -> 256, 4x4, stride 2, padding 1) + LeakyReLU, concatenated with
   conv4_1: a 768-channel feature map at 1/16 of the input (the paper's "spatial scale 0.0625").
 - ``flow``: 1x1 conv to 2 channels, ``mask``: 1x1 conv to 1 channel, both bilinearly upsampled
-  (``align_corners=False``) to the input size. Flow is (dx, dy) in input-crop pixels, from the rendered to
+  (``align_corners=False``, in float32) to the input size. Flow is (dx, dy) in input-crop pixels, from the rendered to
   the observed crop; the mask channel holds logits of the observed mask.
 
 Initialisation. The paper starts from pretrained FlowNetS weights; none can be downloaded here, so every
@@ -97,7 +97,7 @@ from torch import nn
 
 from deepim_warp.checks import ShapeError, check_float, check_number, check_shape, checking_values
 from deepim_warp.files import atomic_write
-from deepim_warp.fused import conv_leaky_relu
+from deepim_warp.fused import bilinear_resize, conv_leaky_relu
 
 __all__ = [
     "DEFAULT_WEIGHTS",
@@ -431,10 +431,11 @@ class DeepIMNet(nn.Module):
             d5 = conv_leaky_relu(self.aux["deconv5"], c6, _LEAK)[..., : c5.shape[-2], : c5.shape[-1]]
             d4 = conv_leaky_relu(self.aux["deconv4"], torch.cat([c5, d5], 1), _LEAK)
             g = torch.cat([c4, d4[..., : c4.shape[-2], : c4.shape[-1]]], 1)
-            flow = F.interpolate(self.aux["flow"](g), size=(h, w), mode="bilinear", align_corners=False)
-            mask = F.interpolate(self.aux["mask"](g), size=(h, w), mode="bilinear", align_corners=False)
-            out["flow"] = flow
-            out["mask_logits"] = mask
+            # Both heads upsampled together, bilinearly, as matrix products (fused.bilinear_resize: no atomics in
+            # the backward pass), in float32.
+            up = bilinear_resize(torch.cat([self.aux["flow"](g), self.aux["mask"](g)], 1), (h, w))
+            out["flow"] = up[:, :2]
+            out["mask_logits"] = up[:, 2:]
         return out
 
     def make_input(self, parts: list[torch.Tensor], dtype: torch.dtype | None = None) -> torch.Tensor:

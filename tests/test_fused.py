@@ -114,3 +114,42 @@ def test_space_to_depth_bad_input_is_named():
         space_to_depth_conv(nn.Conv2d(8, 4, 4, stride=2, padding=2), x)
     with pytest.raises(ValueError, match=r"x: expected an even height and width, got 9 x 14"):
         space_to_depth_conv(nn.Conv2d(8, 4, 7, stride=2, padding=3), x[..., :9, :])
+
+
+@pytest.mark.parametrize("sizes", [((30, 40), (480, 640)), ((6, 8), (96, 128)), ((7, 5), (45, 13)),
+                                   ((12, 16), (5, 7)), ((1, 1), (3, 4)), ((4, 4), (4, 4))])
+def test_bilinear_resize_equals_interpolate_in_float64(device, gen, sizes):
+    # Up 16x (the auxiliary heads), up by a non-integer factor, down, from one pixel, the identity.
+    from deepim_warp.fused import bilinear_resize
+
+    (h, w), (H, W) = sizes
+    x = torch.randn(2, 3, h, w, generator=gen, dtype=torch.float64).to(device).requires_grad_()
+    g = torch.randn(2, 3, H, W, generator=gen, dtype=torch.float64).to(device)
+    want = F.interpolate(x, size=(H, W), mode="bilinear", align_corners=False)
+    got = bilinear_resize(x, (H, W))
+    assert got.dtype == torch.float64 and got.shape == (2, 3, H, W)
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
+    (g_want,), (g_got,) = torch.autograd.grad(want, x, g), torch.autograd.grad(got, x, g)
+    torch.testing.assert_close(g_got, g_want, rtol=0, atol=1e-12)
+
+
+def test_bilinear_resize_is_float32_under_autocast(device, gen):
+    from deepim_warp.fused import bilinear_resize
+
+    x = torch.randn(2, 3, 6, 8, generator=gen).to(device, torch.bfloat16).contiguous(memory_format=torch.channels_last)
+    with torch.autocast(device.type, dtype=torch.bfloat16):
+        y = bilinear_resize(x, (96, 128))
+    assert y.dtype == torch.float32
+    torch.testing.assert_close(y, F.interpolate(x.float(), size=(96, 128), mode="bilinear", align_corners=False),
+                               rtol=1e-6, atol=1e-6)
+
+
+def test_bilinear_resize_bad_input_is_named():
+    from deepim_warp.fused import bilinear_resize
+
+    with pytest.raises(ValueError, match=r"x: expected a \(B, C, h, w\)"):
+        bilinear_resize(torch.zeros(3, 4, 4), (8, 8))
+    with pytest.raises(TypeError, match="x: expected a float tensor"):
+        bilinear_resize(torch.zeros(1, 1, 4, 4, dtype=torch.int64), (8, 8))
+    with pytest.raises(ValueError, match=r"size: expected two sizes >= 1, got \(0, 8\)"):
+        bilinear_resize(torch.zeros(1, 1, 4, 4), (0, 8))
