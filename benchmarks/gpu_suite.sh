@@ -2,7 +2,8 @@
 # The GPU figures of benchmarks/RESULTS.md in one command, most needed first, within a time budget:
 #   1. the CUDA tests of the renderer, refine, the network and its fused kernels (pytest; CPU cases skip where
 #      warp has no CPU);
-#   2. benchmarks/conv1.py --device cuda (conv1 direct and as a space-to-depth convolution, on its own);
+#   2. benchmarks/conv1.py --device cuda (conv1 direct and as a space-to-depth convolution, on its own) and
+#      benchmarks/pointwise.py --device cuda (bias + LeakyReLU and the auxiliary heads' upsampling, alone);
 #   3. benchmarks/render.py --device cuda (the rendering table; JSON rewritten after every row);
 #   4. benchmarks/refine.py --device cuda --cuda-graph --conv1-s2d --kernel-profile (the refinement tables);
 #   5. benchmarks/train_throughput.py --device cuda (the training throughput and phase shares, at the
@@ -11,8 +12,8 @@
 # Each step gets what is left of the budget (a step cut short keeps what it wrote; the tests at most a quarter
 # of it, so a short call still reaches the tables); outputs go to OUT_DIR.
 #
-# Usage: bash benchmarks/gpu_suite.sh OUT_DIR [SECONDS] (default 540). STEPS (default "tests conv1 render
-# refine throughput") picks the steps, so a host that may be taken back mid-call can run them as several short
+# Usage: bash benchmarks/gpu_suite.sh OUT_DIR [SECONDS] (default 540). STEPS (default "tests conv1 pointwise
+# render refine throughput") picks the steps, so a host that may be taken back mid-call can run them as several short
 # calls; PACK=FILE.tgz keeps an archive of OUT_DIR up to date after every step (see gpu_layout.sh).
 # Where the package is not installed (a GPU host with warp, kornia and trimesh on PYTHONPATH only), this
 # checkout is laid out as installed (deepim_warp/ with kernels/ and training/ inside) in a temporary folder
@@ -30,10 +31,10 @@ left() { echo $(( budget - ($(date +%s) - t0) )); }
 # cap WANT: seconds for the next step, at most WANT and what is left (earlier steps come first).
 cap() { local c=$1 l=$(( $(left) - 5 )); (( l < c )) && c=$l; (( c < 1 )) && c=1; echo "$c"; }
 step() { pack; echo "[$(( $(date +%s) - t0 ))s] $*" | tee -a "$out/timeline.txt"; }
-steps=" ${STEPS:-tests conv1 render refine throughput} "
+steps=" ${STEPS:-tests conv1 pointwise render refine throughput} "
 for s in $steps; do
-  case $s in tests|conv1|render|refine|throughput) ;;
-    *) echo "gpu_suite.sh: STEPS: unknown step '$s' (expected tests, conv1, render, refine, throughput)" >&2; exit 2;;
+  case $s in tests|conv1|pointwise|render|refine|throughput) ;;
+    *) echo "gpu_suite.sh: STEPS: unknown step '$s' (expected tests, conv1, pointwise, render, refine, throughput)" >&2; exit 2;;
   esac
 done
 want() { [[ $steps == *" $1 "* ]]; }
@@ -60,6 +61,8 @@ run tests "tests (CUDA cases)" $(( budget / 4 < 120 ? budget / 4 : 120 )) tests_
   -k "cuda or coverage or outputs or raycast or graph or channels"
 run conv1 "conv1 table" 60 conv1_cuda.txt 20 \
   $py "$here/conv1.py" --device cuda --batch 64 16 --json "$out/conv1_cuda.json"
+run pointwise "pointwise tables" 60 pointwise_cuda.txt 20 \
+  $py "$here/pointwise.py" --device cuda --batch 64 16 --json "$out/pointwise_cuda.json"
 run render "render table" 90 render_cuda.txt 40 \
   $py "$here/render.py" --device cuda --json "$out/render_cuda.json"
 run refine "refine tables" 120 refine_cuda.txt 30 \

@@ -53,6 +53,21 @@ def _flat(x: torch.Tensor) -> tuple[torch.Tensor, int] | None:
     return None
 
 
+PER_THREAD = 8
+"""The most elements one thread of the bias + LeakyReLU kernel takes (see ``deepim_warp.kernels.pointwise``)."""
+
+
+def per_thread(numel: int, inner: int, channels: int) -> int:
+    """Elements per thread for the bias + LeakyReLU kernel: the largest power of two up to :data:`PER_THREAD`
+    that divides the run of elements sharing one channel (NCHW, ``inner`` > 1) or the channel count (NHWC,
+    ``inner`` 1), and so the element count."""
+    run = channels if inner == 1 else inner
+    n = PER_THREAD
+    while n > 1 and (run % n or numel % n):
+        n //= 2
+    return n
+
+
 def _launch(x: torch.Tensor, bias: torch.Tensor, slope: float) -> torch.Tensor:
     fx = _flat(x)
     if fx is None:  # an odd layout: make it NCHW first
@@ -63,15 +78,18 @@ def _launch(x: torch.Tensor, bias: torch.Tensor, slope: float) -> torch.Tensor:
     yf, _ = _flat(y)
     b = bias.detach().to(_bias_dtype(x.dtype)).contiguous()
     if xf.numel():
+        n = per_thread(xf.numel(), inner, x.shape[1])
         wp.launch(
             _OVERLOADS[x.dtype],
-            dim=xf.numel(),
+            dim=xf.numel() // n,
             inputs=[
                 wp.from_torch(xf, return_ctype=True),
                 wp.from_torch(b, return_ctype=True),
                 inner,
                 x.shape[1],
                 float(slope),
+                n,
+                int(inner == 1),
                 wp.from_torch(yf, return_ctype=True),
             ],
             device=warp_device(x.device),

@@ -29,6 +29,20 @@ def test_matches_torch_bias_add_and_leaky_relu(device, gen, dtype, fmt):
     assert (y < 0).any() and (y > 0).any()  # both branches ran
 
 
+@pytest.mark.parametrize("shape", [(2, 16, 3, 5), (2, 12, 4, 6), (1, 8, 1, 1), (3, 6, 2, 2), (2, 32, 5, 3)])
+@pytest.mark.parametrize("fmt", [torch.contiguous_format, torch.channels_last])
+def test_several_elements_per_thread(device, gen, shape, fmt):
+    # Shapes whose channel runs take 8, 4, 2 and 1 elements per thread, in both layouts: every element once.
+    from deepim_warp.fused import per_thread
+
+    x = torch.randn(*shape, generator=gen).to(device).contiguous(memory_format=fmt)
+    b = torch.randn(shape[1], generator=gen).to(device)
+    torch.testing.assert_close(bias_leaky_relu(x, b, 0.1), _reference(x, b, 0.1), rtol=0, atol=0)
+    _, c, h, w = shape
+    assert per_thread(x.numel(), 1, c) == {16: 8, 12: 4, 8: 8, 6: 2, 32: 8}[c]
+    assert per_thread(x.numel(), h * w, c) == {15: 1, 24: 8, 1: 8, 4: 4}[h * w]  # 1x1: both layouts are one
+
+
 def test_an_odd_layout_is_handled(device, gen):
     x = torch.randn(2, 6, 3, 4, generator=gen).to(device)[:, ::2]  # every other channel: neither NCHW nor NHWC
     b = torch.randn(3, generator=gen).to(device)
