@@ -214,6 +214,45 @@ def test_nan_loss_is_reported_with_its_step_and_nothing_corrupt_is_saved(tmp_pat
     assert not (tmp_path / "run" / MODEL_NAME).exists()
 
 
+def test_nan_loss_with_fused_adam_skips_the_update_on_the_device(tmp_path, bundle, monkeypatch):
+    # The CUDA path, forced on the CPU: fused Adam gets each iteration's flag as found_inf (no host read), so a
+    # non-finite update leaves every parameter as it was, and the step raises at its end for its first bad
+    # iteration.
+    monkeypatch.setattr(train_mod, "_fused_adam", lambda device: True)
+    real = train_mod.synthesize
+    calls, seen = [], []
+
+    def poisoned(*args, **kwargs):
+        batch = real(*args, **kwargs)
+        calls.append(1)
+        if len(calls) == 2:
+            batch.image = torch.full_like(batch.image, float("nan"))
+        return batch
+
+    real_step = torch.optim.Adam.step
+
+    def spy(self, *args, **kwargs):
+        assert self.defaults["fused"] is True
+        before = [p.detach().clone() for g in self.param_groups for p in g["params"]]
+        out = real_step(self, *args, **kwargs)
+        after = [p.detach() for g in self.param_groups for p in g["params"]]
+        seen.append((len(calls), float(self.found_inf), all(torch.equal(x, y) for x, y in zip(before, after))))
+        return out
+
+    monkeypatch.setattr(train_mod, "synthesize", poisoned)
+    monkeypatch.setattr(torch.optim.Adam, "step", spy)
+    cfg = _cfg(tmp_path, "run", total_steps=4, checkpoint_interval=1)
+    with pytest.raises(NonFiniteLossError, match="step 2, iteration 0") as info:
+        train(cfg, device="cpu", assets_path=bundle, progress=False)
+    assert info.value.terms["quat_nonfinite"] > 0
+    n = cfg.train_iter
+    assert seen[:n] == [(1, 0.0, False)] * n  # step 1: applied
+    assert seen[n:] == [(2, 1.0, True)] * n  # step 2: every update skipped
+    ckpt = load_checkpoint(tmp_path / "run" / CHECKPOINT_NAME)
+    assert ckpt["step"] == 1 and all(torch.isfinite(v).all() for v in ckpt["model"].values())
+    assert [r["step"] for r in _rows(tmp_path / "run" / LOG_NAME)] == ["1"]
+
+
 def _ddp_worker(rank: int, world: int, port: int, out_dir: str, bundle: str) -> None:
     os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))

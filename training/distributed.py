@@ -62,6 +62,14 @@ class DistContext:
         dist.all_reduce(t, op=dist.ReduceOp.MAX)
         return bool(t.item() > 0)
 
+    def any_on_device(self, flag: torch.Tensor) -> torch.Tensor:
+        """A 0-d float32 tensor on this rank's device: 1 where the bool ``flag`` is True on any rank, else 0; no
+        host read (an all-reduce on the device stream when distributed)."""
+        out = flag.to(device=self.device, dtype=torch.float32).reshape(())
+        if self.distributed:
+            dist.all_reduce(out, op=dist.ReduceOp.MAX)
+        return out
+
     def max(self, value: float) -> float:
         """The largest ``value`` over all ranks (``value`` itself when single-process)."""
         if not self.distributed:

@@ -30,7 +30,8 @@ total number of updates the same": updates = epochs x train_iter, so every itera
 This also bounds the memory to one iteration. The next iteration's pose comes from the weights before that
 update, as in an unrolled graph. An update whose loss or network output is not finite is never applied:
 :class:`NonFiniteLossError` is raised (on every rank) with the step and the iteration, and nothing is
-written, so the last checkpoint stays the last good state.
+written, so the last checkpoint stays the last good state. (On CUDA, with fused Adam, the bad update is
+skipped on the device and the error comes at the end of the step: no host read per iteration.)
 
 Logging (rank 0 only): ``log.csv`` gets a row every ``log_interval`` steps with every loss term (averaged
 over the interval, the iterations and the ranks), the pose loss of the initial poses (``pose_init``, no
@@ -280,10 +281,24 @@ def _input_dtype(state: _State) -> torch.dtype | None:
     return torch.bfloat16 if state.amp else None
 
 
+def _fused_adam(device: torch.device) -> bool:
+    """Adam's fused implementation (on CUDA: a few kernels for all the parameters). Its ``found_inf`` input skips
+    the whole update on the device, so with it the step checks its losses without a host read per iteration
+    (:func:`_step`)."""
+    return device.type == "cuda"
+
+
 def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
-    """Synthesise a batch and run ``train_iter`` iterations, each with one update; returns the loss terms."""
+    """Synthesise a batch and run ``train_iter`` iterations, each with one update; returns the loss terms.
+
+    A non-finite loss or network output is never applied. With fused Adam the iteration's flag goes to the
+    optimiser on the device (``found_inf``: the update, moments and step count are left as they were) and the
+    step reads all its flags back with its losses, once, at its end, raising :class:`NonFiniteLossError` for
+    the first bad iteration; otherwise each iteration reads its flag before its update.
+    """
     cfg = state.config
     dev = state.ctx.device
+    deferred = state.optimizer.defaults.get("fused") is True
     h, w = cfg.network.input_size
     with timer("synth"):
         batch = synthesize(state.assets, cfg.synth, cfg.batch_size, state.generator, dev)
@@ -300,12 +315,13 @@ def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
     sums = {"loss": 0.0, "pose": 0.0, "flow": 0.0, "mask": 0.0}
     with torch.no_grad():
         pose_init = state.ctx.all_reduce_mean(point_matching_loss(T, T_gt, points, syms).reshape(1))
-    per_iter = []
+    per_iter, flags = [], []
     for it in range(cfg.train_iter):
         with timer("render"), torch.no_grad():
-            # refine()'s own visibility pass (windowed around the projected mesh): the same rendered
-            # mask at test time and here.
-            visible = rendered_masks(state.objects.mesh_set, T, K, mesh_ids, (H, W))
+            # refine()'s own visibility pass: the same rendered mask at test time and here. On CUDA over the
+            # full images: the window's size would be read back to the host (the same mask either way, and
+            # the rasterisation touches the same pixels).
+            visible = rendered_masks(state.objects.mesh_set, T, K, mesh_ids, (H, W), windowed=dev.type != "cuda")
         with timer("zoom"), torch.no_grad():
             box = zoom_box(visible, T, K, mask_obs=mask_obs, lam=cfg.zoom_lambda, aspect=w / h,
                            fallback_points=points)
@@ -338,12 +354,15 @@ def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
                            mask_logits=out["mask_logits"].float(), mask_tgt=mask_tgt)
             losses = deepim_loss(T_pred, T_gt, points, symmetries=syms, config=cfg.loss, **aux)
             values = torch.stack([losses["total"], losses["pose"], losses["flow"], losses["mask"]]).detach()
-            finite = bool(torch.isfinite(values).all() & out_ok)  # the step's one host sync per iteration
-            if state.ctx.any(not finite):
-                detail = dict(zip(("loss", "pose", "flow", "mask"), values.tolist(), strict=True))
-                detail["quat_nonfinite"] = float((~torch.isfinite(quat)).sum())
-                detail["trans_nonfinite"] = float((~torch.isfinite(trans)).sum())
-                raise NonFiniteLossError(step, it, detail)
+            ok = torch.isfinite(values).all() & out_ok
+            if deferred:  # no host read: the optimiser skips the update where any rank's flag is set
+                bad = state.ctx.any_on_device(~ok)
+                state.optimizer.found_inf = bad
+                flags.append(torch.stack([bad, (~torch.isfinite(quat)).sum().float(),
+                                          (~torch.isfinite(trans)).sum().float()]))
+            elif state.ctx.any(not bool(ok)):  # the iteration's one host read
+                _raise_nonfinite(step, it, values.tolist(), float((~torch.isfinite(quat)).sum()),
+                                 float((~torch.isfinite(trans)).sum()))
 
         with timer("backward"):
             state.optimizer.zero_grad(set_to_none=True)
@@ -355,13 +374,26 @@ def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
 
         per_iter.append(state.ctx.all_reduce_mean(values))
         T = _next_pose(T, T_pred.detach())
-    values = torch.stack(per_iter).tolist()  # (train_iter, 4), read back once per step
+    rows = torch.stack(per_iter)  # (train_iter, 4)
+    if deferred:
+        rows = torch.cat([rows, torch.stack(flags)], 1)  # + (bad, quat and trans non-finite counts)
+    values = rows.tolist()  # read back once per step
+    for it, row in enumerate(values if deferred else ()):
+        if row[4]:
+            _raise_nonfinite(step, it, row[:4], row[5], row[6])
+    values = [row[:4] for row in values]
     sums["pose_init"] = float(pose_init)  # (already computed: no further wait)
     for it, row in enumerate(values):
         for k, v in zip(("loss", "pose", "flow", "mask"), row, strict=True):
             sums[k] += v / cfg.train_iter
         sums[f"pose_it{it}"] = row[1]
     return sums
+
+
+def _raise_nonfinite(step: int, it: int, values: list[float], quat_nonfinite: float, trans_nonfinite: float):
+    detail = dict(zip(("loss", "pose", "flow", "mask"), values, strict=True))
+    detail["quat_nonfinite"], detail["trans_nonfinite"] = quat_nonfinite, trans_nonfinite
+    raise NonFiniteLossError(step, it, detail)
 
 
 def _next_pose(T: torch.Tensor, T_pred: torch.Tensor) -> torch.Tensor:
@@ -729,7 +761,7 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
         model = model.to(memory_format=torch.channels_last)
     model.conv1_space_to_depth = config.conv1_space_to_depth
     model.train()
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, fused=dev.type == "cuda")
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, fused=_fused_adam(dev))
     net: torch.nn.Module = model
     if ctx.distributed:
         net = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None,
