@@ -1,5 +1,5 @@
 """Two of the network's memory-bound passes, timed alone: the bias + LeakyReLU after each encoder convolution,
-and the bilinear upsampling of the auxiliary heads.
+the bilinear upsampling of the auxiliary heads, and the input stack.
 
 The thirteenth session's H100 profiles (benchmarks/RESULTS.md) put the fused bias + LeakyReLU warp kernel, one
 element a thread, at 17.6 ms of a batch-64 refinement (40 calls), and ``F.interpolate``'s backward pass for the
@@ -16,6 +16,11 @@ channels_last on CUDA, as the network runs them):
    - ``interpolate f32``: the same on float32 maps;
    - ``matmul``: :func:`deepim_warp.fused.bilinear_resize` (the default), two matrix products.
 
+3. the network's input stack (observed and rendered RGB, two masks: float32 NCHW parts -> bf16 channels_last,
+   centred), as refinement and training write it every iteration:
+   - ``torch``: one strided torch write per part (``network.stack_input`` without the kernel);
+   - ``kernel``: :func:`deepim_warp.fused.stack_channels_last` (the default on CUDA).
+
 Every variant is compared with the first one before timing. Prints two tables and writes JSON. Example::
 
     python benchmarks/pointwise.py --batch 64 16 --json out/pointwise.json
@@ -31,6 +36,7 @@ import torch
 import torch.nn.functional as F
 
 import deepim_warp.fused as fused
+import deepim_warp.network as network
 from deepim_warp.bench import machine, size_arg, timeit
 from deepim_warp.network import _ENCODER
 
@@ -147,6 +153,33 @@ def main() -> None:
             result["upsample"].append(row)
             print(f"| {h}x{w} | {b} | {' | '.join(f'{ms[v]:.3f}' for v in ups)} | {diff:.1e} |", flush=True)
             dump()
+
+    stacks = ("torch", "kernel")
+    print(f"\n# the input stack, 4 float32 parts (3, 3, 1, 1 channels) -> {dtype} channels_last, on {machine(device)}")
+    print(f"| input | batch | MB | {' | '.join(f'{v} ms' for v in stacks)} | equal |")
+    print("| --- | ---: | ---: |" + " ---: |" * len(stacks) + " --- |")
+    result["stack"] = []
+    for h, w in args.input_sizes:
+        for b in args.batch:
+            parts = [torch.rand(b, c, h, w, generator=g).to(device) for c in (3, 3, 1, 1)]
+            shifts = [-0.5] * 4
+
+            def stack(variant, parts=parts, shifts=shifts):
+                if variant == "kernel":
+                    return fused.stack_channels_last(parts, dtype, shifts)
+                kernel, network.stack_channels_last = network.stack_channels_last, lambda *a: None
+                try:  # stack_input's torch writes
+                    return network.stack_input(parts, channels_last=True, dtype=dtype, shifts=shifts)
+                finally:
+                    network.stack_channels_last = kernel
+            equal = torch.equal(stack("torch"), stack("kernel"))
+            mb = sum(p.numel() * 4 for p in parts) / 1e6 + 8 * b * h * w * torch.finfo(dtype).bits / 8 / 1e6
+            ms = {v: 1e3 * timeit(lambda v=v: stack(v), device, args.repeats, warmup=3) for v in stacks}
+            result["stack"].append({"input": [h, w], "batch": b, "MB": mb, "equal": equal,
+                                    **{f"{v}_ms": ms[v] for v in stacks}})
+            print(f"| {h}x{w} | {b} | {mb:.0f} | {' | '.join(f'{ms[v]:.3f}' for v in stacks)} | {equal} |", flush=True)
+            dump()
+            del parts
 
 
 if __name__ == "__main__":

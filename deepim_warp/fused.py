@@ -20,11 +20,11 @@ import torch.nn.functional as F
 import warp as wp
 from torch import nn
 
-from deepim_warp.kernels.pointwise import bias_leaky_relu_kernel
+from deepim_warp.kernels.pointwise import bias_leaky_relu_kernel, stack_nhwc_kernel, vec6f, vec6i
 from deepim_warp.warp_runtime import warp_device, warp_stream
 
 __all__ = ["bias_leaky_relu", "bilinear_resize", "conv_leaky_relu", "space_to_depth_conv", "space_to_depth_input",
-           "space_to_depth_weight"]
+           "space_to_depth_weight", "stack_channels_last"]
 
 _WP = {torch.float32: wp.float32, torch.float64: wp.float64, torch.float16: wp.float16, torch.bfloat16: wp.bfloat16}
 
@@ -40,6 +40,47 @@ _OVERLOADS = {
                                              "y": wp.array(dtype=_WP[dt])})
     for dt in _WP
 }
+
+_STACK_DTYPES = (torch.float32, torch.bfloat16, torch.float16)
+_STACK_OVERLOADS = {dt: wp.overload(stack_nhwc_kernel, {"y": wp.array(dtype=_WP[dt])}) for dt in _STACK_DTYPES}
+STACK_MAX_PARTS = 6
+"""The most parts :func:`stack_channels_last` takes."""
+
+
+def stack_channels_last(parts: list[torch.Tensor], dtype: torch.dtype, shifts: list[float]) -> torch.Tensor | None:
+    """``torch.cat([p + s for p, s in zip(parts, shifts)], 1)`` in channels_last memory and ``dtype``, written by
+    one warp kernel (one thread a pixel, its channels stored together), or None where the kernel does not apply:
+    more than :data:`STACK_MAX_PARTS` parts, a part that is not a contiguous (NCHW) float32 tensor of the same
+    batch, height, width and device as the first, a part that wants a gradient, or ``dtype`` not float32,
+    bfloat16 or float16. torch writes a
+    channels_last slice with a strided, unvectorised kernel; in the thirteenth session's H100 profile of a
+    batch-64 refinement the four parts' writes took 4.6 ms (0.29 ms each)."""
+    if not parts or len(parts) > STACK_MAX_PARTS or dtype not in _STACK_DTYPES:
+        return None
+    b, _, h, w = parts[0].shape
+    dev = parts[0].device
+    if any(p.dim() != 4 or p.dtype != torch.float32 or not p.is_contiguous() or p.device != dev
+           or p.shape[0] != b or p.shape[2:] != (h, w) for p in parts):
+        return None
+    if torch.is_grad_enabled() and any(p.requires_grad for p in parts):  # the kernel has no backward
+        return None
+    chans = [p.shape[1] for p in parts]
+    y = torch.empty(b, sum(chans), h, w, dtype=dtype, device=dev, memory_format=torch.channels_last)
+    if y.numel() == 0:
+        return y
+    pad = STACK_MAX_PARTS - len(parts)
+    arrays = [wp.from_torch(p.view(-1), return_ctype=True) for p in parts]
+    arrays += [arrays[0]] * pad  # unused (0 channels)
+    wp.launch(
+        _STACK_OVERLOADS[dtype],
+        dim=b * h * w,
+        inputs=[*arrays, vec6i(*(chans + [0] * pad)),
+                vec6f(*([float(v) for v in shifts] + [0.0] * pad)), h * w,
+                wp.from_torch(y.permute(0, 2, 3, 1).reshape(-1), return_ctype=True)],
+        device=warp_device(dev),
+        stream=warp_stream(dev),
+    )
+    return y
 
 
 def _flat(x: torch.Tensor) -> tuple[torch.Tensor, int] | None:

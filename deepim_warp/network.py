@@ -97,7 +97,7 @@ from torch import nn
 
 from deepim_warp.checks import ShapeError, check_float, check_number, check_shape, checking_values
 from deepim_warp.files import atomic_write
-from deepim_warp.fused import bilinear_resize, conv_leaky_relu
+from deepim_warp.fused import bilinear_resize, conv_leaky_relu, stack_channels_last
 
 __all__ = [
     "DEFAULT_WEIGHTS",
@@ -488,13 +488,18 @@ def stack_input(parts: list[torch.Tensor], channels_last: bool = False, dtype: t
     """The network input: ``(B, C_i, H, W)`` parts stacked along channels (``torch.cat(parts, 1)``), written
     once straight into channels_last memory where asked (a cat followed by a layout copy is two passes), in
     ``dtype`` (default: the parts' promoted type, at least float32 where a part is bool), each part plus its
-    ``shifts[i]`` (default 0) in the same pass."""
+    ``shifts[i]`` (default 0) in the same pass. On CUDA, channels_last, from float32 parts: one warp kernel for
+    all the parts (:func:`deepim_warp.fused.stack_channels_last`); else one torch write per part."""
     b, _, h, w = parts[0].shape
     fmt = torch.channels_last if channels_last else torch.contiguous_format
     if dtype is None:
         dtype = functools.reduce(torch.promote_types, (p.dtype for p in parts))
         if not dtype.is_floating_point:
             dtype = torch.promote_types(dtype, torch.get_default_dtype())
+    if channels_last and parts[0].is_cuda:  # one warp kernel where the parts allow (fused.stack_channels_last)
+        x = stack_channels_last(parts, dtype, shifts if shifts is not None else [0.0] * len(parts))
+        if x is not None:
+            return x
     x = torch.empty(b, sum(p.shape[1] for p in parts), h, w, dtype=dtype, device=parts[0].device, memory_format=fmt)
     c = 0
     for i, p in enumerate(parts):

@@ -19,6 +19,9 @@ from typing import Any
 
 import warp as wp
 
+vec6i = wp.types.vector(length=6, dtype=wp.int32)
+vec6f = wp.types.vector(length=6, dtype=wp.float32)
+
 
 @wp.kernel
 def bias_leaky_relu_kernel(
@@ -38,3 +41,43 @@ def bias_leaky_relu_kernel(
         if v < bias.dtype(0.0):
             v = v * bias.dtype(slope)
         y[i0 + k] = y.dtype(v)
+
+
+@wp.func
+def _stack_part(p: wp.array(dtype=wp.float32), c: int, shift: float, b: int, r: int, hw: int, y: Any, base: int):
+    for k in range(c):
+        y[base + k] = y.dtype(p[(b * c + k) * hw + r] + shift)
+
+
+@wp.kernel
+def stack_nhwc_kernel(
+    p0: wp.array(dtype=wp.float32),
+    p1: wp.array(dtype=wp.float32),
+    p2: wp.array(dtype=wp.float32),
+    p3: wp.array(dtype=wp.float32),
+    p4: wp.array(dtype=wp.float32),
+    p5: wp.array(dtype=wp.float32),
+    channels: vec6i,
+    shifts: vec6f,
+    hw: int,
+    y: wp.array(dtype=Any),
+):
+    """The network input stack in NHWC order from up to six float32 NCHW parts (``channels[j]`` of part ``j``,
+    0 for none), each plus ``shifts[j]``: one thread a pixel reads each part's planes (coalesced) and writes the
+    pixel's channels next to each other, rounded once to ``y``'s type."""
+    q = wp.tid()  # pixel b * hw + r
+    b = q // hw
+    r = q - b * hw
+    total = channels[0] + channels[1] + channels[2] + channels[3] + channels[4] + channels[5]
+    base = q * total
+    _stack_part(p0, channels[0], shifts[0], b, r, hw, y, base)
+    base += channels[0]
+    _stack_part(p1, channels[1], shifts[1], b, r, hw, y, base)
+    base += channels[1]
+    _stack_part(p2, channels[2], shifts[2], b, r, hw, y, base)
+    base += channels[2]
+    _stack_part(p3, channels[3], shifts[3], b, r, hw, y, base)
+    base += channels[3]
+    _stack_part(p4, channels[4], shifts[4], b, r, hw, y, base)
+    base += channels[4]
+    _stack_part(p5, channels[5], shifts[5], b, r, hw, y, base)

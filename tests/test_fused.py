@@ -167,3 +167,40 @@ def test_bilinear_resize_bad_input_is_named():
         bilinear_resize(torch.zeros(1, 1, 4, 4, dtype=torch.int64), (8, 8))
     with pytest.raises(ValueError, match=r"size: expected two sizes >= 1, got \(0, 8\)"):
         bilinear_resize(torch.zeros(1, 1, 4, 4), (0, 8))
+
+
+def _stack_parts(gen, b=2, h=5, w=7, chans=(3, 3, 1, 1)):
+    return [torch.rand(b, c, h, w, generator=gen) for c in chans]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16])
+@pytest.mark.parametrize("chans", [(3, 3, 1, 1), (3, 3, 1, 1, 1, 1)])
+def test_stack_channels_last_equals_the_torch_writes(gen, dtype, chans):
+    # The kernel (on warp's CPU here) against stack_input's torch path: the same values, rounded once.
+    from deepim_warp.fused import stack_channels_last
+    from deepim_warp.network import stack_input
+
+    parts = _stack_parts(gen, chans=chans)
+    shifts = [-0.5] * 4 + [0.0] * (len(chans) - 4)
+    got = stack_channels_last(parts, dtype, shifts)
+    want = stack_input(parts, channels_last=True, dtype=dtype, shifts=shifts)
+    assert got.dtype == dtype and got.shape == want.shape and got.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(got, want)
+    assert torch.equal(got[:, 3:6], (parts[1] - 0.5).to(dtype))  # the second part, shifted, in its channels
+
+
+def test_stack_channels_last_declines_what_it_cannot_write(gen):
+    from deepim_warp.fused import stack_channels_last
+
+    parts = _stack_parts(gen)
+    zero = [0.0] * 4
+    assert stack_channels_last(parts, torch.float64, zero) is None  # no float64 overload
+    assert stack_channels_last([*parts[:3], parts[3] > 0.5], torch.float32, zero) is None  # a bool part
+    nhwc = parts[0].contiguous(memory_format=torch.channels_last)
+    assert stack_channels_last([nhwc, *parts[1:]], torch.float32, zero) is None  # not NCHW
+    assert stack_channels_last(parts + parts[:3], torch.float32, zero + [0.0] * 3) is None  # 7 parts
+    assert stack_channels_last([*parts[:3], parts[3][:, :, :4]], torch.float32, zero) is None  # another size
+    grad = parts[0].clone().requires_grad_()
+    assert stack_channels_last([grad, *parts[1:]], torch.float32, zero) is None  # the kernel has no backward
+    with torch.no_grad():
+        assert stack_channels_last([grad, *parts[1:]], torch.float32, zero) is not None
