@@ -289,6 +289,56 @@ def test_ddp_two_process_gloo_keeps_weights_identical(tmp_path, bundle):
     assert [r["step"] for r in _rows(out / LOG_NAME)] == ["1", "2"]
 
 
+def _ddp_nan_worker(rank: int, world: int, port: int, out_dir: str, bundle: str) -> None:
+    # The CUDA path (fused Adam, the flag on the device) forced on gloo; rank 1's second batch is NaN.
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    train_mod._fused_adam = lambda device: True
+    real, calls, seen = train_mod.synthesize, [], []
+
+    def poisoned(*args, **kwargs):
+        batch = real(*args, **kwargs)
+        calls.append(1)
+        if rank == 1 and len(calls) == 2:
+            batch.image = torch.full_like(batch.image, float("nan"))
+        return batch
+
+    real_step = torch.optim.Adam.step
+
+    def spy(self, *args, **kwargs):
+        before = [p.detach().clone() for g in self.param_groups for p in g["params"]]
+        out = real_step(self, *args, **kwargs)
+        same = all(torch.equal(x, p) for x, p in zip(before, (p for g in self.param_groups for p in g["params"])))
+        seen.append((len(calls), float(self.found_inf), same))
+        return out
+
+    train_mod.synthesize = poisoned
+    torch.optim.Adam.step = spy
+    cfg = dataclasses.replace(tiny(), out_dir=out_dir, total_steps=3)
+    try:
+        train(cfg, device="cpu", assets_path=bundle, progress=False)
+        error = None
+    except NonFiniteLossError as e:
+        error = (e.step, e.iteration)
+    torch.save({"error": error, "seen": seen}, os.path.join(out_dir, f"nan{rank}.pt"))
+
+
+def test_ddp_nan_on_one_rank_skips_the_update_on_every_rank(tmp_path, bundle):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "ddp"
+    out.mkdir()
+    mp.spawn(_ddp_nan_worker, args=(2, port, str(out), bundle), nprocs=2, join=True)
+    n = tiny().train_iter
+    for rank in (0, 1):
+        r = torch.load(out / f"nan{rank}.pt")
+        assert r["error"] == (2, 0), rank  # both ranks stop, at the first bad iteration
+        assert r["seen"][:n] == [(1, 0.0, False)] * n, rank
+        assert r["seen"][n:] == [(2, 1.0, True)] * n, rank  # rank 0's own losses were finite: skipped too
+
+
 # --------------------------------------------------------------------------------------------------------------
 # configs
 
