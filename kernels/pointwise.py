@@ -1,4 +1,5 @@
-"""Per-element kernels for the network: a convolution's bias and its LeakyReLU in one pass.
+"""Per-element kernels for the network: a convolution's bias and its LeakyReLU in one pass, and the input stack
+written in channels_last order in one pass (``stack_nhwc_kernel``).
 
 cuDNN returns a convolution without its bias, and torch then adds the bias in a broadcast kernel that cannot
 vectorise over a channels_last tensor, before LeakyReLU reads and writes the whole activation again. Here both
