@@ -10,6 +10,7 @@ cached; :class:`MeshSet` packs several meshes into padded buffers for one render
 from __future__ import annotations
 
 import itertools
+import operator
 import os
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -26,6 +27,8 @@ MILLIMETRE_DIAMETER_M = 5.0
 """A hand-held object's diameter is under this many metres; a larger one suggests millimetres."""
 
 _uid = itertools.count()
+_edits = [0]  # bumped by every assignment to a Mesh attribute (MeshSet's caches recheck their sources then)
+_requires_grad = operator.attrgetter("requires_grad")
 
 
 @dataclass(eq=False)
@@ -63,6 +66,10 @@ class Mesh:
 
     CREASE_DEG = 40.0
     """Faces meeting at a larger angle than this are shaded with a sharp edge between them."""
+
+    def __setattr__(self, name, value):
+        object.__setattr__(self, name, value)
+        _edits[0] += 1
 
     @property
     def num_vertices(self) -> int:
@@ -342,15 +349,26 @@ class MeshSet:
         self.max_faces = max(m.num_faces for m in meshes)
         self._faces: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
         self._buffers: dict[tuple, tuple[tuple, object]] = {}
+        self._source_lists: dict[tuple, tuple[int, tuple, tuple]] = {}
+
+    def _sources(self, fields: tuple[str, ...]) -> tuple[tuple, tuple]:
+        """Every mesh's ``fields`` (None included) and the tensors among them, collected again only after a
+        Mesh attribute was assigned somewhere (a set of hundreds of meshes is looked up several times a render)."""
+        hit = self._source_lists.get(fields)
+        if hit is None or hit[0] != _edits[0]:
+            sources = tuple(getattr(m, f) for m in self.meshes for f in fields)
+            hit = (_edits[0], sources, tuple(t for t in sources if t is not None))
+            self._source_lists[fields] = hit
+        return hit[1], hit[2]
 
     def _cached(self, key: tuple, fields: Sequence[str], build, detached: bool = False):
         """``build()``, reused while every mesh's ``fields`` are the same tensors and none requires grad
         (``detached``: the result carries no gradient anyway, so reuse it regardless)."""
-        sources = tuple(getattr(m, f) for m in self.meshes for f in fields)
-        if not detached and any(t is not None and t.requires_grad for t in sources):
+        sources, tensors = self._sources(tuple(fields))
+        if not detached and any(map(_requires_grad, tensors)):
             return build()  # gradients must reach the meshes' own tensors: no stale, detached copy
         hit = self._buffers.get(key)
-        if hit is None or any(a is not b for a, b in zip(hit[0], sources, strict=True)):
+        if hit is None or (hit[0] is not sources and not all(map(operator.is_, hit[0], sources))):
             hit = (sources, build())  # keeping the sources also keeps their ids from being reused
             self._buffers[key] = hit
         return hit[1]
@@ -368,6 +386,12 @@ class MeshSet:
             count = torch.tensor([m.num_faces for m in self.meshes], dtype=torch.int32)
             self._faces[key] = (faces.to(device), count.to(device))
         return self._faces[key]
+
+    def vertex_counts(self, device) -> torch.Tensor:
+        """``(M,)`` int64 number of vertices of each mesh on ``device`` (the rest of :meth:`padded` is padding;
+        cached, so a render loop copies it to the device once)."""
+        return self._cached(("vertex_counts", str(torch.device(device))), ("vertices",),
+                            lambda: torch.tensor([m.num_vertices for m in self.meshes], device=device), detached=True)
 
     def padded_normals(self, device, dtype) -> torch.Tensor:
         """(M, Fmax, 3, 3) corner normals of every mesh, zero-padded, on ``device`` in ``dtype``."""

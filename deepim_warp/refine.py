@@ -253,7 +253,7 @@ def refine(
 
     ctx = _Context(
         net=net, images=imgs, depth=depth_obs, size=(H, W), light=light, mode=mode, amp=amp,
-        device=dev, profile=profile, mesh_set=mesh_set, vertex_count=_vertex_count(mesh_set, dev),
+        device=dev, profile=profile, mesh_set=mesh_set, vertex_count=mesh_set.vertex_counts(dev),
     )
     step = B if batch_size is None else batch_size
     chunks = []
@@ -594,7 +594,7 @@ def rendered_masks(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids
         _, verts_pix, ids = project_vertices(mesh_set, T, K, mesh_ids)
         return coverage(mesh_set, verts_pix, ids, (H, W), near=_NEAR, far=_FAR)[:, None]
     if vertex_count is None:
-        vertex_count = _vertex_count(mesh_set, dev)
+        vertex_count = mesh_set.vertex_counts(dev)
     _, verts_pix, ids = project_vertices(mesh_set, T, K, mesh_ids)  # (b, 1, V, 3) x px, y px, z m
     # x and y are handled together as (b, 2) pairs: each tensor operation here is a kernel launch on CUDA.
     # (b, 2, V) in one copy: the reductions below then run along contiguous memory (on the CPU the strided
@@ -625,11 +625,6 @@ def rendered_masks(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids
     cols = origin[:, :1] + torch.arange(ww, device=dev)[None]  # (s, ww)
     mask[sel[:, None, None], 0, rows[:, :, None], cols[:, None, :]] = drawn
     return mask
-
-
-def _vertex_count(mesh_set: MeshSet, device: torch.device) -> torch.Tensor:
-    """``(M,)`` int64 number of vertices of each mesh (the rest of ``MeshSet.padded`` is padding)."""
-    return torch.tensor([m.num_vertices for m in mesh_set.meshes], device=device)
 
 
 def _zoom_box(ctx: _Context, visible: torch.Tensor, T: torch.Tensor, K: torch.Tensor) -> torch.Tensor:

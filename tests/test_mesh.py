@@ -121,6 +121,15 @@ def test_device_copies_are_cached(device):
     assert a is not b and a.requires_grad
     a[0, 0, 0].backward()
     assert mesh.color.grad is not None and float(mesh.color.grad[0]) == 1.0
+    # A switch to requires_grad in place (no assignment to the mesh) is seen as well.
+    mesh.color = torch.tensor([0.5, 0.5, 0.5])
+    c = ms.padded("albedo", device, torch.float32)
+    assert ms.padded("albedo", device, torch.float32) is c
+    mesh.color.requires_grad_(True)
+    assert ms.padded("albedo", device, torch.float32) is not c
+    # The vertex counts are made on the device once.
+    counts = ms.vertex_counts(device)
+    assert ms.vertex_counts(device) is counts and counts.tolist() == [m.num_vertices for m in ms.meshes]
 
 
 def test_ycb_scan_loads_in_metres():
