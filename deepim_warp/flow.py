@@ -136,7 +136,8 @@ def _flow_kernel(z: torch.Tensor, K: torch.Tensor, T_rel: torch.Tensor, depth_ob
             inputs=[
                 wp.from_torch(z),
                 wp.from_torch(K.contiguous(), dtype=wp.mat33),
-                wp.from_torch(torch.linalg.inv(K).contiguous(), dtype=wp.mat33),
+                # inv_ex: linalg.inv reads its error flag back to the host (a wait); K is checked upstream
+                wp.from_torch(torch.linalg.inv_ex(K)[0].contiguous(), dtype=wp.mat33),
                 wp.from_torch(T_rel[:, :3, :3].contiguous(), dtype=wp.mat33),
                 wp.from_torch(T_rel[:, :3, 3].contiguous(), dtype=wp.vec3),
                 wp.from_torch(obs),

@@ -36,6 +36,7 @@ from deepim_warp.checks import (
 from deepim_warp.kernels import raster as _raster
 from deepim_warp.kernels import shade as _shade
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
+from deepim_warp.transfer import to_device
 from deepim_warp.warp_runtime import warp_device, warp_stream
 
 __all__ = [
@@ -82,7 +83,7 @@ class Light:
         is expanded (a view, not a copy); a per-view entry must have ``batch`` rows, else a ShapeError names it.
         """
         def entry(x, shape, name):
-            t = torch.as_tensor(x, dtype=dtype, device=device)
+            t = to_device(torch.as_tensor(x, dtype=dtype), device)  # Python numbers: no wait for the device
             if t.dim() == len(shape):
                 t = t.expand(batch, *shape)
             if t.shape != (batch, *shape):
@@ -112,12 +113,12 @@ def random_lights(batch: int, generator: torch.Generator | None = None, device: 
     d = torch.stack([theta.sin() * phi.cos(), theta.sin() * phi.sin(), -theta.cos()], dim=-1)
     u = lambda lo, hi, *shape: lo + (hi - lo) * torch.rand(*shape, generator=g)
     return Light(
-        direction=d.to(device),
-        ambient=u(0.2, 0.6, batch).to(device),
-        diffuse=u(0.3, 0.9, batch).to(device),
-        specular=u(0.0, 0.3, batch).to(device),
+        direction=to_device(d, device),
+        ambient=to_device(u(0.2, 0.6, batch), device),
+        diffuse=to_device(u(0.3, 0.9, batch), device),
+        specular=to_device(u(0.0, 0.3, batch), device),
         shininess=20.0,
-        color=u(0.8, 1.0, batch, 3).to(device),
+        color=to_device(u(0.8, 1.0, batch, 3), device),
     )
 
 

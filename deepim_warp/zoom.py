@@ -354,7 +354,7 @@ def _projected_bounds(
     proj = pc @ K.transpose(-1, -2)
     z = torch.where(front, proj[..., 2], torch.ones_like(proj[..., 2]))
     u, v = proj[..., 0] / z, proj[..., 1] / z
-    inf = torch.tensor(float("inf"), dtype=T_co.dtype, device=T_co.device)
+    inf = float("inf")  # a Python number: no host-to-device copy
     left = torch.where(front, u, inf).amin(dim=1)
     right = torch.where(front, u, -inf).amax(dim=1)
     top = torch.where(front, v, inf).amin(dim=1)

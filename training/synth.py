@@ -46,6 +46,7 @@ from deepim_warp.training.assets import Assets
 from deepim_warp.checks import check_float, check_shape
 from deepim_warp.geometry import angular_distance, euler_to_rotation_matrix, rotation_matrix_to_euler
 from deepim_warp.render import Light, project_vertices, random_lights, rasterize, render
+from deepim_warp.transfer import to_device
 
 __all__ = ["SynthBatch", "SynthConfig", "draw_euler_noise", "sample_pose_noise", "synthesize"]
 
@@ -380,7 +381,7 @@ def sample_pose_noise(
     out = torch.eye(4, dtype=torch.float64).repeat(B, 1, 1)
     out[:, :3, :3] = R
     out[:, :3, 3] = t
-    return out.to(device=T_gt.device, dtype=T_gt.dtype)
+    return to_device(out, T_gt.device, T_gt.dtype)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -543,8 +544,8 @@ def _photo_backgrounds(bank: torch.Tensor, n: int, size, g: torch.Generator, dev
     flip = torch.where(torch.rand(n, generator=g) < 0.5, -1.0, 1.0)
     theta = torch.zeros(n, 2, 3)
     theta[:, 0, 0], theta[:, 0, 2], theta[:, 1, 1], theta[:, 1, 2] = cw * flip, ox, ch, oy
-    src = bank[idx.to(bank.device)].to(device=device, dtype=torch.float32) / 255.0
-    grid = F.affine_grid(theta.to(device), [n, 3, H, W], align_corners=False)
+    src = bank[to_device(idx, bank.device)].to(device=device, dtype=torch.float32) / 255.0
+    grid = F.affine_grid(to_device(theta, device), [n, 3, H, W], align_corners=False)
     return F.grid_sample(src, grid, mode="bilinear", padding_mode="border", align_corners=False)
 
 
@@ -553,11 +554,11 @@ def _procedural_backgrounds(kind: torch.Tensor, size, g: torch.Generator, gd: to
     H, W = size
     n = len(kind)
     out = torch.empty(n, 3, H, W, device=device)
-    c0 = torch.rand(n, 3, 1, 1, generator=g).to(device)
-    c1 = torch.rand(n, 3, 1, 1, generator=g).to(device)
-    theta = (math.pi * torch.rand(n, generator=g)).to(device)
-    freq = (2 + 18 * torch.rand(n, generator=g)).to(device)
-    phase = (2 * math.pi * torch.rand(n, generator=g)).to(device)
+    c0 = to_device(torch.rand(n, 3, 1, 1, generator=g), device)
+    c1 = to_device(torch.rand(n, 3, 1, 1, generator=g), device)
+    theta = to_device(math.pi * torch.rand(n, generator=g), device)
+    freq = to_device(2 + 18 * torch.rand(n, generator=g), device)
+    phase = to_device(2 * math.pi * torch.rand(n, generator=g), device)
     levels = torch.randint(0, 4, (n,), generator=g)
     ys = (torch.arange(H, device=device, dtype=torch.float32) + 0.5) / max(H, W)
     xs = (torch.arange(W, device=device, dtype=torch.float32) + 0.5) / max(H, W)
@@ -568,7 +569,7 @@ def _procedural_backgrounds(kind: torch.Tensor, size, g: torch.Generator, gd: to
         sel = (kind == k).nonzero()[:, 0]
         if len(sel) == 0:
             continue
-        sd = sel.to(device)
+        sd = to_device(sel, device)
         if k == 0:
             for lv in range(4):
                 s2 = sel[levels[sel] == lv]
@@ -579,7 +580,7 @@ def _procedural_backgrounds(kind: torch.Tensor, size, g: torch.Generator, gd: to
                 fine = torch.rand(len(s2), 3, 4 * r, 4 * r, generator=gd, device=device)
                 img = F.interpolate(low, size=(H, W), mode="bicubic", align_corners=False)
                 img = img + 0.3 * (F.interpolate(fine, size=(H, W), mode="bicubic", align_corners=False) - 0.5)
-                out[s2.to(device)] = img.clamp(0, 1)
+                out[to_device(s2, device)] = img.clamp(0, 1)
         else:
             if k == 1:
                 tt = (u[sd] - u[sd].amin((1, 2), keepdim=True)) / (u[sd].amax((1, 2), keepdim=True)
@@ -603,7 +604,7 @@ def _augment(img: torch.Tensor, config: SynthConfig, g: torch.Generator, gd: tor
     """
     B = img.shape[0]
     dev = img.device
-    u = lambda lo, hi: (lo + (hi - lo) * torch.rand(B, generator=g)).to(dev)
+    u = lambda lo, hi: to_device(lo + (hi - lo) * torch.rand(B, generator=g), dev)
     out = kornia.enhance.adjust_brightness(img, u(-config.brightness, config.brightness))
     out = kornia.enhance.adjust_contrast(out, u(1 - config.contrast, 1 + config.contrast))
     sat = u(1 - config.saturation, 1 + config.saturation)[:, None, None]
@@ -616,10 +617,10 @@ def _augment(img: torch.Tensor, config: SynthConfig, g: torch.Generator, gd: tor
     sigma = config.blur_sigma[0] + (config.blur_sigma[1] - config.blur_sigma[0]) * torch.rand(B, generator=g)
     if bool(blur.any()):
         ks = 2 * math.ceil(3 * config.blur_sigma[1]) + 1
-        sel = blur.nonzero()[:, 0].to(dev)
+        sel = to_device(blur.nonzero()[:, 0], dev)
         s = sigma[blur][:, None].expand(-1, 2)  # on the CPU: kornia checks it there and copies it without a wait
         out = out.index_copy(0, sel, kornia.filters.gaussian_blur2d(out[sel], (ks, ks), s))
-    std = (config.noise_std * torch.rand(B, generator=g)).to(dev)
+    std = to_device(config.noise_std * torch.rand(B, generator=g), dev)
     out = out + std[:, None, None, None] * torch.randn(out.shape, generator=gd, device=dev)
     return out.clamp(0, 1)
 
@@ -690,9 +691,9 @@ def synthesize(
     ids, T64, K64 = _scene_layout(assets, config, B, g)
     N = ids.shape[1]
     mesh_set = assets.mesh_set
-    T = T64.to(device=device, dtype=torch.float32)
-    K = K64.to(device=device, dtype=torch.float32)
-    ids_d = ids.to(device)
+    T = to_device(T64, device, torch.float32)
+    K = to_device(K64, device, torch.float32)
+    ids_d = to_device(ids, device)
 
     # Visibility pass: the scene and the target alone, rasterized together (no shading).
     ids2 = torch.cat([ids_d, torch.where(torch.arange(N, device=device) == 0, ids_d, -1)])
@@ -720,10 +721,10 @@ def synthesize(
     # Row indices from the CPU draw: a boolean index on the device would read it back (nonzero).
     rows_photo, rows_proc = photo.nonzero()[:, 0], (~photo).nonzero()[:, 0]
     if len(rows_photo):
-        bg.index_copy_(0, rows_photo.to(device), _photo_backgrounds(assets.backgrounds, len(rows_photo), (H, W), g,
-                                                                    device))
+        photos = _photo_backgrounds(assets.backgrounds, len(rows_photo), (H, W), g, device)
+        bg.index_copy_(0, to_device(rows_photo, device), photos)
     if len(rows_proc):
-        bg.index_copy_(0, rows_proc.to(device), _procedural_backgrounds(kinds[~photo], (H, W), g, gd, device))
+        bg.index_copy_(0, to_device(rows_proc, device), _procedural_backgrounds(kinds[~photo], (H, W), g, gd, device))
     light = random_lights(B, g, device) if config.random_light else Light()
     out = render(mesh_set, T, K, (H, W), mesh_ids=ids_d, light=light, background=bg)
 
@@ -736,20 +737,20 @@ def synthesize(
     T_gt = T[:, 0].contiguous()
     # The noise is drawn on the CPU from the layout's own target poses (slot 0 is never removed, so they are
     # T_gt's values), not from T_gt read back from the device.
-    T_init = sample_pose_noise(T64[:, 0].to(torch.float32), config, g).to(device)
+    T_init = to_device(sample_pose_noise(T64[:, 0].to(torch.float32), config, g), device)
     return SynthBatch(
         image=image,
         mask=mask,
         mask_visible=mask_visible,
         depth=out.depth.detach(),
         K=K,
-        target=ids[:, 0].to(device),
+        target=to_device(ids[:, 0], device),
         T_gt=T_gt,
         T_init=T_init,
         visible_fraction=frac,
         mesh_ids=ids_d,
         poses=T,
         instance=instance,
-        dilation_px=radius.to(device),
-        background_kind=kinds.to(device),
+        dilation_px=to_device(radius, device),
+        background_kind=to_device(kinds, device),
     )

@@ -377,12 +377,13 @@ def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
     rows = torch.stack(per_iter)  # (train_iter, 4)
     if deferred:
         rows = torch.cat([rows, torch.stack(flags)], 1)  # + (bad, quat and trans non-finite counts)
-    values = rows.tolist()  # read back once per step
+    # + the initial poses' loss in every row: the step's one read back to the host
+    values = torch.cat([rows, pose_init.reshape(1, 1).to(rows.dtype).expand(len(rows), 1)], 1).tolist()
     for it, row in enumerate(values if deferred else ()):
         if row[4]:
             _raise_nonfinite(step, it, row[:4], row[5], row[6])
+    sums["pose_init"] = values[0][-1]
     values = [row[:4] for row in values]
-    sums["pose_init"] = float(pose_init)  # (already computed: no further wait)
     for it, row in enumerate(values):
         for k, v in zip(("loss", "pose", "flow", "mask"), row, strict=True):
             sums[k] += v / cfg.train_iter
