@@ -630,23 +630,23 @@ def _dilate(mask: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
     octagon close to a disk of that radius (what ``kornia.morphology.dilation`` with those two kernels gives,
     step by step; ``tests/test_synth.py`` compares them). A step is max-pooling (a square: one 3x3 pool; a
     cross: the larger of a 3x1 and a 1x3 pool), where kornia's general dilation makes nine shifted copies;
-    step k only touches the masks whose radius is at least k, chosen on the CPU (``radius`` is a CPU tensor),
-    so there is no host sync."""
+    step k only touches the masks whose radius is at least k, chosen on the CPU (``radius`` is a CPU tensor)
+    and copied to the device without a wait (:func:`~deepim_warp.transfer.to_device`)."""
     radius = radius.cpu()
     out = mask.clone()
     live = (radius > 0).nonzero()[:, 0]
-    cur = mask[live.to(mask.device)]
+    cur = mask[to_device(live, mask.device)]
     for k in range(1, int(radius.max()) + 1 if len(radius) else 1):
         if k % 2:
             cur = F.max_pool2d(cur, 3, stride=1, padding=1)
         else:
             cur = torch.maximum(F.max_pool2d(cur, (3, 1), stride=1, padding=(1, 0)),
                                 F.max_pool2d(cur, (1, 3), stride=1, padding=(0, 1)))
-        done = radius[live] == k  # CPU tensors, integer indices into device ones: no sync
+        done = radius[live] == k  # CPU tensors; their indices go to the device without a wait
         if done.any():
             d, keep = done.nonzero()[:, 0], (~done).nonzero()[:, 0]
-            out[live[d].to(mask.device)] = cur[d.to(mask.device)]
-            live, cur = live[keep], cur[keep.to(mask.device)]
+            out[to_device(live[d], mask.device)] = cur[to_device(d, mask.device)]
+            live, cur = live[keep], cur[to_device(keep, mask.device)]
     return out
 
 
