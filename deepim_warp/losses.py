@@ -31,7 +31,7 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 
-from deepim_warp.checks import ShapeError, check_float, check_number, check_shape
+from deepim_warp.checks import ShapeError, check_float, check_number, check_shape, checking_values
 
 __all__ = [
     "LossConfig",
@@ -280,13 +280,14 @@ def _candidates(
                 ) from None
             sym = symmetries
         sym = sym.to(T_pred.dtype)
-        eye = torch.eye(4, dtype=sym.dtype, device=sym.device)
-        has_identity = ((sym - eye).abs().amax(dim=(-1, -2)) < 1e-4).any(dim=-1)
-        if not bool(has_identity.all()):
-            raise ValueError(
-                "symmetries: each set must contain the identity (the loss only considers the listed "
-                f"equivalent poses); sets without it: {(~has_identity).nonzero().flatten().tolist()}"
-            )
+        if checking_values():  # a host read: skipped inside trusted() (the training step)
+            eye = torch.eye(4, dtype=sym.dtype, device=sym.device)
+            has_identity = ((sym - eye).abs().amax(dim=(-1, -2)) < 1e-4).any(dim=-1)
+            if not bool(has_identity.all()):
+                raise ValueError(
+                    "symmetries: each set must contain the identity (the loss only considers the listed "
+                    f"equivalent poses); sets without it: {(~has_identity).nonzero().flatten().tolist()}"
+                )
         cand = T_tgt[:, None] @ sym  # (B, S, 4, 4)
     return B, cand[..., :3, :3], cand[..., :3, 3]
 
