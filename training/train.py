@@ -249,6 +249,11 @@ def _objects(assets, device: torch.device) -> _Objects:
         for i, s in enumerate(symmetries):
             if s is not None:
                 syms[i, : s.shape[0]] = s.to(torch.float32)
+        # Checked here, once: the loss skips this check inside the step (trusted()).
+        missing = ~((syms - torch.eye(4)).abs().amax(dim=(-1, -2)) < 1e-4).any(dim=-1)
+        if bool(missing.any()):
+            names = [meshes[i].name for i in missing.nonzero().flatten().tolist()]
+            raise ValueError(f"assets: symmetry sets must contain the identity; these do not: {names}")
         syms = syms.to(device)
     return _Objects(assets.mesh_set, points, syms)
 
