@@ -214,6 +214,20 @@ def test_nan_loss_is_reported_with_its_step_and_nothing_corrupt_is_saved(tmp_pat
     assert not (tmp_path / "run" / MODEL_NAME).exists()
 
 
+def _adam_spy(calls: list, seen: list):
+    """A fused ``Adam.step`` that records (the step, its ``found_inf``, whether every parameter stayed as it was)."""
+    real_step = torch.optim.Adam.step
+
+    def spy(self, *args, **kwargs):
+        assert self.defaults["fused"] is True
+        before = [p.detach().clone() for g in self.param_groups for p in g["params"]]
+        out = real_step(self, *args, **kwargs)
+        after = [p.detach() for g in self.param_groups for p in g["params"]]
+        seen.append((len(calls), float(self.found_inf), all(torch.equal(x, y) for x, y in zip(before, after))))
+        return out
+    return spy
+
+
 def test_nan_loss_with_fused_adam_skips_the_update_on_the_device(tmp_path, bundle, monkeypatch):
     # The CUDA path, forced on the CPU: fused Adam gets each iteration's flag as found_inf (no host read), so a
     # non-finite update leaves every parameter as it was, and the step raises at its end for its first bad
@@ -229,18 +243,8 @@ def test_nan_loss_with_fused_adam_skips_the_update_on_the_device(tmp_path, bundl
             batch.image = torch.full_like(batch.image, float("nan"))
         return batch
 
-    real_step = torch.optim.Adam.step
-
-    def spy(self, *args, **kwargs):
-        assert self.defaults["fused"] is True
-        before = [p.detach().clone() for g in self.param_groups for p in g["params"]]
-        out = real_step(self, *args, **kwargs)
-        after = [p.detach() for g in self.param_groups for p in g["params"]]
-        seen.append((len(calls), float(self.found_inf), all(torch.equal(x, y) for x, y in zip(before, after))))
-        return out
-
     monkeypatch.setattr(train_mod, "synthesize", poisoned)
-    monkeypatch.setattr(torch.optim.Adam, "step", spy)
+    monkeypatch.setattr(torch.optim.Adam, "step", _adam_spy(calls, seen))
     cfg = _cfg(tmp_path, "run", total_steps=4, checkpoint_interval=1)
     with pytest.raises(NonFiniteLossError, match="step 2, iteration 0") as info:
         train(cfg, device="cpu", assets_path=bundle, progress=False)
@@ -278,9 +282,7 @@ def test_a_cuda_step_reads_back_once(cuda_device, tmp_path, monkeypatch):
 
 
 def _ddp_worker(rank: int, world: int, port: int, out_dir: str, bundle: str) -> None:
-    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1",
-                      MASTER_PORT=str(port))
-    torch.set_num_threads(1)  # two processes on a small CI machine
+    _ddp_env(rank, world, port)
     real = train_mod.synthesize
     seen = []
 
@@ -296,13 +298,25 @@ def _ddp_worker(rank: int, world: int, port: int, out_dir: str, bundle: str) -> 
                 "rows": len(res.rows)}, os.path.join(out_dir, f"rank{rank}.pt"))
 
 
-def test_ddp_two_process_gloo_keeps_weights_identical(tmp_path, bundle):
+def _spawn_two(worker, tmp_path, bundle):
+    """Run ``worker(rank, 2, port, out_dir, bundle)`` in two processes on a free local port; returns out_dir."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     out = tmp_path / "ddp"
     out.mkdir()
-    mp.spawn(_ddp_worker, args=(2, port, str(out), bundle), nprocs=2, join=True)
+    mp.spawn(worker, args=(2, port, str(out), bundle), nprocs=2, join=True)
+    return out
+
+
+def _ddp_env(rank: int, world: int, port: int) -> None:
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    torch.set_num_threads(1)  # two processes on a small CI machine
+
+
+def test_ddp_two_process_gloo_keeps_weights_identical(tmp_path, bundle):
+    out = _spawn_two(_ddp_worker, tmp_path, bundle)
     r0, r1 = torch.load(out / "rank0.pt"), torch.load(out / "rank1.pt")
     assert all(torch.equal(r0["state"][k], r1["state"][k]) for k in r0["state"])
     assert not torch.equal(r0["T_gt"], r1["T_gt"])  # each rank synthesises its own scenes
@@ -315,9 +329,7 @@ def test_ddp_two_process_gloo_keeps_weights_identical(tmp_path, bundle):
 
 def _ddp_nan_worker(rank: int, world: int, port: int, out_dir: str, bundle: str) -> None:
     # The CUDA path (fused Adam, the flag on the device) forced on gloo; rank 1's second batch is NaN.
-    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1",
-                      MASTER_PORT=str(port))
-    torch.set_num_threads(1)
+    _ddp_env(rank, world, port)
     train_mod._fused_adam = lambda device: True
     real, calls, seen = train_mod.synthesize, [], []
 
@@ -328,17 +340,8 @@ def _ddp_nan_worker(rank: int, world: int, port: int, out_dir: str, bundle: str)
             batch.image = torch.full_like(batch.image, float("nan"))
         return batch
 
-    real_step = torch.optim.Adam.step
-
-    def spy(self, *args, **kwargs):
-        before = [p.detach().clone() for g in self.param_groups for p in g["params"]]
-        out = real_step(self, *args, **kwargs)
-        same = all(torch.equal(x, p) for x, p in zip(before, (p for g in self.param_groups for p in g["params"])))
-        seen.append((len(calls), float(self.found_inf), same))
-        return out
-
     train_mod.synthesize = poisoned
-    torch.optim.Adam.step = spy
+    torch.optim.Adam.step = _adam_spy(calls, seen)
     cfg = dataclasses.replace(tiny(), out_dir=out_dir, total_steps=3)
     try:
         train(cfg, device="cpu", assets_path=bundle, progress=False)
@@ -349,12 +352,7 @@ def _ddp_nan_worker(rank: int, world: int, port: int, out_dir: str, bundle: str)
 
 
 def test_ddp_nan_on_one_rank_skips_the_update_on_every_rank(tmp_path, bundle):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    out = tmp_path / "ddp"
-    out.mkdir()
-    mp.spawn(_ddp_nan_worker, args=(2, port, str(out), bundle), nprocs=2, join=True)
+    out = _spawn_two(_ddp_nan_worker, tmp_path, bundle)
     n = tiny().train_iter
     for rank in (0, 1):
         r = torch.load(out / f"nan{rank}.pt")
