@@ -253,7 +253,7 @@ def refine(
 
     ctx = _Context(
         net=net, images=imgs, depth=depth_obs, size=(H, W), light=light, mode=mode, amp=amp,
-        device=dev, profile=profile, mesh_set=mesh_set, vertex_count=mesh_set.vertex_counts(dev),
+        device=dev, profile=profile, mesh_set=mesh_set,
     )
     step = B if batch_size is None else batch_size
     chunks = []
@@ -319,7 +319,6 @@ class _Context:
     device: torch.device
     profile: dict[str, float] | None
     mesh_set: MeshSet
-    vertex_count: torch.Tensor  # (M,) int64 on device
 
 
 def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor,
@@ -342,7 +341,7 @@ def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: tor
             with _phase(ctx, "render"):
                 T_a = (T if whole else T[active]).float()
                 visible = rendered_masks(ctx.mesh_set, T_a, K if whole else K[active],
-                                         mesh_ids if whole else mesh_ids[active], ctx.size, ctx.vertex_count)
+                                         mesh_ids if whole else mesh_ids[active], ctx.size)
                 seen = visible.flatten(1).any(dim=1)
                 idx = seen.nonzero().flatten()  # the one host sync of this step
                 every = whole and idx.numel() == b
@@ -571,8 +570,7 @@ def _mesh_sources(mesh_set: MeshSet) -> tuple:
 
 
 def rendered_masks(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor,
-                   size: tuple[int, int], vertex_count: torch.Tensor | None = None,
-                   windowed: bool = True) -> torch.Tensor:
+                   size: tuple[int, int], windowed: bool = True) -> torch.Tensor:
     """``(b, 1, H, W)`` bool: where each object is visible in the full image (z-buffer only, no shading).
 
     Exactly the mask :func:`render` would return at ``size`` (same projection, same rasterizer), computed in
@@ -593,8 +591,7 @@ def rendered_masks(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids
     if not windowed:
         _, verts_pix, ids = project_vertices(mesh_set, T, K, mesh_ids)
         return coverage(mesh_set, verts_pix, ids, (H, W), near=_NEAR, far=_FAR)[:, None]
-    if vertex_count is None:
-        vertex_count = mesh_set.vertex_counts(dev)
+    vertex_count = mesh_set.vertex_counts(dev)  # cached on the mesh set: copied to the device once
     _, verts_pix, ids = project_vertices(mesh_set, T, K, mesh_ids)  # (b, 1, V, 3) x px, y px, z m
     # x and y are handled together as (b, 2) pairs: each tensor operation here is a kernel launch on CUDA.
     # (b, 2, V) in one copy: the reductions below then run along contiguous memory (on the CPU the strided
