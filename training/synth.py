@@ -744,7 +744,7 @@ def synthesize(
         mask_visible=mask_visible,
         depth=out.depth.detach(),
         K=K,
-        target=to_device(ids[:, 0], device),
+        target=ids_d[:, 0].clone(),  # slot 0, the target, is never removed
         T_gt=T_gt,
         T_init=T_init,
         visible_fraction=frac,
