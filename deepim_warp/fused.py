@@ -15,6 +15,8 @@ same profile went to conv1); ``DeepIMNet.conv1_space_to_depth`` uses it.
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as F
 import warp as wp
@@ -52,9 +54,8 @@ def stack_channels_last(parts: list[torch.Tensor], dtype: torch.dtype, shifts: l
     one warp kernel (one thread a pixel, its channels stored together), or None where the kernel does not apply:
     more than :data:`STACK_MAX_PARTS` parts, a part that is not a contiguous (NCHW) float32 tensor of the same
     batch, height, width and device as the first, a part that wants a gradient, or ``dtype`` not float32,
-    bfloat16 or float16. torch writes a
-    channels_last slice with a strided, unvectorised kernel; in the thirteenth session's H100 profile of a
-    batch-64 refinement the four parts' writes took 4.6 ms (0.29 ms each)."""
+    bfloat16 or float16. torch writes a channels_last slice with a strided, unvectorised kernel; in the thirteenth
+    session's H100 profile of a batch-64 refinement the four parts' writes took 4.6 ms (0.29 ms each)."""
     if not parts or len(parts) > STACK_MAX_PARTS or dtype not in _STACK_DTYPES:
         return None
     b, _, h, w = parts[0].shape
@@ -272,21 +273,15 @@ def bilinear_resize(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return y.view(b, c, H, W)
 
 
-_RESIZE_MATRICES: dict[tuple, torch.Tensor] = {}
-
-
+@functools.lru_cache(maxsize=64)
 def _resize_matrix(n_in: int, n_out: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
     """``(n_out, n_in)``: the weights of bilinear resizing along one axis, ``align_corners=False`` (cached)."""
-    key = (n_in, n_out, device, dtype)
-    a = _RESIZE_MATRICES.get(key)
-    if a is None:
-        src = ((torch.arange(n_out, dtype=torch.float64) + 0.5) * (n_in / n_out) - 0.5).clamp(min=0)
-        i0 = src.floor().long().clamp(max=n_in - 1)
-        i1 = (i0 + 1).clamp(max=n_in - 1)
-        lam = src - i0
-        rows = torch.arange(n_out)
-        a = torch.zeros(n_out, n_in, dtype=torch.float64)
-        a.index_put_((rows, i0), 1 - lam, accumulate=True)
-        a.index_put_((rows, i1), lam, accumulate=True)
-        a = _RESIZE_MATRICES[key] = a.to(device=device, dtype=dtype)
-    return a
+    src = ((torch.arange(n_out, dtype=torch.float64) + 0.5) * (n_in / n_out) - 0.5).clamp(min=0)
+    i0 = src.floor().long().clamp(max=n_in - 1)
+    i1 = (i0 + 1).clamp(max=n_in - 1)
+    lam = src - i0
+    rows = torch.arange(n_out)
+    a = torch.zeros(n_out, n_in, dtype=torch.float64)
+    a.index_put_((rows, i0), 1 - lam, accumulate=True)
+    a.index_put_((rows, i1), lam, accumulate=True)
+    return a.to(device=device, dtype=dtype)
