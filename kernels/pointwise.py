@@ -12,8 +12,8 @@ Each thread takes ``per_thread`` consecutive elements, which the caller picks so
 (NCHW: ``inner`` a multiple of it) or run through consecutive channels (NHWC: ``channels`` a multiple of it;
 ``channel_step`` 1), and so that it divides the element count: the channel's integer division and remainder are
 then paid once per ``per_thread`` elements instead of once per element. (With one element a thread, the H100
-profile of a batch-64 refinement had this kernel at 17.6 ms for its 40 calls, where reading and writing the
-activations once takes about 4 ms.)
+profile of a batch-64 refinement had this kernel at 17.6 ms for its 40 calls; reading and writing the
+activations once should take about 4 ms at the H100's memory bandwidth, an estimate from their sizes.)
 """
 
 from typing import Any
