@@ -19,7 +19,11 @@ channels_last on CUDA, as the network runs them):
 3. the network's input stack (observed and rendered RGB, two masks: float32 NCHW parts -> bf16 channels_last,
    centred), as refinement and training write it every iteration:
    - ``torch``: one strided torch write per part (``network.stack_input`` without the kernel);
-   - ``kernel``: :func:`deepim_warp.fused.stack_channels_last` (the default on CUDA).
+   - ``kernel``: :func:`deepim_warp.fused.stack_channels_last` (the default on CUDA);
+   - ``torch s2d``: the torch writes, then rearranged into conv1's space-to-depth layout
+     (:func:`deepim_warp.fused.space_to_depth_input`, what ``conv1_space_to_depth`` did before);
+   - ``kernel s2d``: the kernel writing that layout itself (``space_to_depth=7``, what
+     ``DeepIMNet.make_input`` does with ``conv1_space_to_depth``).
 
 Every variant is compared with the first one before timing. Prints two tables and writes JSON. Example::
 
@@ -154,7 +158,7 @@ def main() -> None:
             print(f"| {h}x{w} | {b} | {' | '.join(f'{ms[v]:.3f}' for v in ups)} | {diff:.1e} |", flush=True)
             dump()
 
-    stacks = ("torch", "kernel")
+    stacks = ("torch", "kernel", "torch s2d", "kernel s2d")
     print(f"\n# the input stack, 4 float32 parts (3, 3, 1, 1 channels) -> {dtype} channels_last, on {machine(device)}")
     print(f"| input | batch | MB | {' | '.join(f'{v} ms' for v in stacks)} | equal |")
     print("| --- | ---: | ---: |" + " ---: |" * len(stacks) + " --- |")
@@ -165,14 +169,17 @@ def main() -> None:
             shifts = [-0.5] * 4
 
             def stack(variant, parts=parts, shifts=shifts):
-                if variant == "kernel":
-                    return fused.stack_channels_last(parts, dtype, shifts)
+                k = 7 if variant.endswith("s2d") else 0
+                if variant.startswith("kernel"):
+                    return fused.stack_channels_last(parts, dtype, shifts, space_to_depth=k)
                 kernel, network.stack_channels_last = network.stack_channels_last, lambda *a: None
-                try:  # stack_input's torch writes
-                    return network.stack_input(parts, channels_last=True, dtype=dtype, shifts=shifts)
+                try:  # stack_input's torch writes (and the torch rearrangement)
+                    return network.stack_input(parts, channels_last=True, dtype=dtype, shifts=shifts,
+                                               space_to_depth=k)
                 finally:
                     network.stack_channels_last = kernel
-            equal = torch.equal(stack("torch"), stack("kernel"))
+            equal = (torch.equal(stack("torch"), stack("kernel"))
+                     and torch.equal(stack("torch s2d"), stack("kernel s2d")))
             mb = sum(p.numel() * 4 for p in parts) / 1e6 + 8 * b * h * w * torch.finfo(dtype).bits / 8 / 1e6
             ms = {v: 1e3 * timeit(lambda v=v: stack(v), device, args.repeats, warmup=3) for v in stacks}
             result["stack"].append({"input": [h, w], "batch": b, "MB": mb, "equal": equal,

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 import warp as wp
 from torch import nn
 
-from deepim_warp.kernels.pointwise import bias_leaky_relu_kernel, stack_nhwc_kernel, vec6f, vec6i
+from deepim_warp.kernels.pointwise import bias_leaky_relu_kernel, stack_nhwc_kernel, stack_s2d_kernel, vec6f, vec6i
 from deepim_warp.warp_runtime import warp_device, warp_stream
 
 __all__ = ["bias_leaky_relu", "bilinear_resize", "conv_leaky_relu", "space_to_depth_conv", "space_to_depth_input",
@@ -45,17 +45,25 @@ _OVERLOADS = {
 
 _STACK_DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 _STACK_OVERLOADS = {dt: wp.overload(stack_nhwc_kernel, {"y": wp.array(dtype=_WP[dt])}) for dt in _STACK_DTYPES}
+_S2D_OVERLOADS = {dt: wp.overload(stack_s2d_kernel, {"y": wp.array(dtype=_WP[dt])}) for dt in _STACK_DTYPES}
 STACK_MAX_PARTS = 6
 """The most parts :func:`stack_channels_last` takes."""
 
 
-def stack_channels_last(parts: list[torch.Tensor], dtype: torch.dtype, shifts: list[float]) -> torch.Tensor | None:
+def stack_channels_last(parts: list[torch.Tensor], dtype: torch.dtype, shifts: list[float],
+                        space_to_depth: int = 0) -> torch.Tensor | None:
     """``torch.cat([p + s for p, s in zip(parts, shifts)], 1)`` in channels_last memory and ``dtype``, written by
     one warp kernel (one thread a pixel, its channels stored together), or None where the kernel does not apply:
     more than :data:`STACK_MAX_PARTS` parts, a part that is not a contiguous (NCHW) float32 tensor of the same
     batch, height, width and device as the first, a part that wants a gradient, or ``dtype`` not float32,
     bfloat16 or float16. torch writes a channels_last slice with a strided, unvectorised kernel; in the thirteenth
-    session's H100 profile of a batch-64 refinement the four parts' writes took 4.6 ms (0.29 ms each)."""
+    session's H100 profile of a batch-64 refinement the four parts' writes took 4.6 ms (0.29 ms each).
+
+    ``space_to_depth=k`` (an odd kernel size, conv1's 7) writes that stack straight into the layout of
+    :func:`space_to_depth_input` ``(stack, k)`` instead: zero-padded, each 2x2 block of pixels one pixel of 4x
+    the channels, channels_last, the same values (an even height and width needed, else None). The
+    rearrangement then costs no pass of its own: in the thirteenth session's H100 timing of conv1 at 480x640,
+    batch 64, it was 1.0 of the space-to-depth form's 1.8 ms forward (``benchmarks/conv1.py``)."""
     if not parts or len(parts) > STACK_MAX_PARTS or dtype not in _STACK_DTYPES:
         return None
     b, _, h, w = parts[0].shape
@@ -65,22 +73,26 @@ def stack_channels_last(parts: list[torch.Tensor], dtype: torch.dtype, shifts: l
         return None
     if torch.is_grad_enabled() and any(p.requires_grad for p in parts):  # the kernel has no backward
         return None
+    if space_to_depth and (space_to_depth % 2 == 0 or h % 2 or w % 2):
+        return None
     chans = [p.shape[1] for p in parts]
-    y = torch.empty(b, sum(chans), h, w, dtype=dtype, device=dev, memory_format=torch.channels_last)
-    if y.numel() == 0:
-        return y
+    c = sum(chans)
     pad = STACK_MAX_PARTS - len(parts)
     arrays = [wp.from_torch(p.view(-1), return_ctype=True) for p in parts]
     arrays += [arrays[0]] * pad  # unused (0 channels)
-    wp.launch(
-        _STACK_OVERLOADS[dtype],
-        dim=b * h * w,
-        inputs=[*arrays, vec6i(*(chans + [0] * pad)),
-                vec6f(*([float(v) for v in shifts] + [0.0] * pad)), h * w,
-                wp.from_torch(y.permute(0, 2, 3, 1).reshape(-1), return_ctype=True)],
-        device=warp_device(dev),
-        stream=warp_stream(dev),
-    )
+    head = [*arrays, vec6i(*(chans + [0] * pad)), vec6f(*([float(v) for v in shifts] + [0.0] * pad))]
+    if space_to_depth:
+        r = space_to_depth // 2
+        hh, wh = (h + 2 * r) // 2, (w + 2 * r) // 2
+        y = torch.empty(b, 4 * c, hh, wh, dtype=dtype, device=dev, memory_format=torch.channels_last)
+        kernel, dim, inputs = _S2D_OVERLOADS[dtype], b * hh * wh, [*head, h, w, r + 1, hh, wh]
+    else:
+        y = torch.empty(b, c, h, w, dtype=dtype, device=dev, memory_format=torch.channels_last)
+        kernel, dim, inputs = _STACK_OVERLOADS[dtype], b * h * w, [*head, h * w]
+    if y.numel() == 0:
+        return y
+    wp.launch(kernel, dim=dim, inputs=[*inputs, wp.from_torch(y.permute(0, 2, 3, 1).reshape(-1), return_ctype=True)],
+              device=warp_device(dev), stream=warp_stream(dev))
     return y
 
 
@@ -175,13 +187,14 @@ def bias_leaky_relu(x: torch.Tensor, bias: torch.Tensor, slope: float) -> torch.
 
 
 def conv_leaky_relu(conv: nn.Conv2d | nn.ConvTranspose2d, x: torch.Tensor, slope: float,
-                    space_to_depth: bool = False) -> torch.Tensor:
+                    space_to_depth: bool = False, prepared: bool = False) -> torch.Tensor:
     """``F.leaky_relu(conv(x), slope)``; on CUDA with the bias added in the activation pass. ``space_to_depth``:
-    compute the convolution (a stride-2 ``nn.Conv2d``) with :func:`space_to_depth_conv`."""
+    compute the convolution (a stride-2 ``nn.Conv2d``) with :func:`space_to_depth_conv` (``prepared``: on ``x``
+    rearranged already)."""
     if not x.is_cuda or conv.bias is None:
-        return F.leaky_relu(space_to_depth_conv(conv, x) if space_to_depth else conv(x), slope)
+        return F.leaky_relu(space_to_depth_conv(conv, x, prepared=prepared) if space_to_depth else conv(x), slope)
     if space_to_depth:
-        out = space_to_depth_conv(conv, x, bias=False)
+        out = space_to_depth_conv(conv, x, bias=False, prepared=prepared)
     elif isinstance(conv, nn.ConvTranspose2d):
         out = F.conv_transpose2d(x, conv.weight, None, conv.stride, conv.padding, conv.output_padding, conv.groups,
                                  conv.dilation)
@@ -222,7 +235,7 @@ def _channels_last(x: torch.Tensor) -> bool:
     return x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
 
 
-def space_to_depth_conv(conv: nn.Conv2d, x: torch.Tensor, bias: bool = True) -> torch.Tensor:
+def space_to_depth_conv(conv: nn.Conv2d, x: torch.Tensor, bias: bool = True, prepared: bool = False) -> torch.Tensor:
     """``conv(x)`` for a stride-2 convolution with an odd kernel ``k`` and "same" padding ``k // 2`` (conv1's
     7x7/2), computed as a stride-1 convolution with a ``(k + 1) / 2`` kernel over ``4 * C`` channels.
 
@@ -231,7 +244,9 @@ def space_to_depth_conv(conv: nn.Conv2d, x: torch.Tensor, bias: bool = True) -> 
     same sum over the same products, so the result equals ``conv(x)`` to rounding, with gradients for ``x``,
     the weight and the bias. It exists because cuDNN runs a few-channel stride-2 convolution far below the
     GPU's rate (``benchmarks/conv1.py`` times the two); the result has the memory format of ``x``.
-    ``bias=False`` leaves the bias out (for :func:`conv_leaky_relu`'s fused pass).
+    ``bias=False`` leaves the bias out (for :func:`conv_leaky_relu`'s fused pass). ``prepared``: ``x`` is the
+    rearranged input already (``space_to_depth_input(x, k)``, or :func:`stack_channels_last` with
+    ``space_to_depth=k``, which writes it in the input stack's own pass).
     """
     k, pad = conv.kernel_size[0], conv.padding
     if (conv.kernel_size != (k, k) or k % 2 == 0 or conv.stride != (2, 2) or pad != (k // 2, k // 2)
@@ -239,7 +254,11 @@ def space_to_depth_conv(conv: nn.Conv2d, x: torch.Tensor, bias: bool = True) -> 
         raise ValueError(f"conv: expected an odd square kernel, stride 2, padding k // 2, no dilation or groups; got "
                          f"kernel {conv.kernel_size}, stride {conv.stride}, padding {pad}, dilation {conv.dilation}, "
                          f"groups {conv.groups}, padding_mode {conv.padding_mode!r}")
-    return F.conv2d(space_to_depth_input(x, k), space_to_depth_weight(conv.weight), conv.bias if bias else None)
+    if prepared and x.shape[1] != 4 * conv.in_channels:
+        raise ValueError(f"x: expected the rearranged input of {4 * conv.in_channels} channels (prepared=True), got "
+                         f"{x.shape[1]}")
+    xs = x if prepared else space_to_depth_input(x, k)
+    return F.conv2d(xs, space_to_depth_weight(conv.weight), conv.bias if bias else None)
 
 
 def bilinear_resize(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:

@@ -97,7 +97,7 @@ from torch import nn
 
 from deepim_warp.checks import ShapeError, check_float, check_number, check_shape, checking_values
 from deepim_warp.files import atomic_write
-from deepim_warp.fused import bilinear_resize, conv_leaky_relu, stack_channels_last
+from deepim_warp.fused import bilinear_resize, conv_leaky_relu, space_to_depth_input, stack_channels_last
 
 __all__ = [
     "DEFAULT_WEIGHTS",
@@ -393,12 +393,20 @@ class DeepIMNet(nn.Module):
         """
         cfg = self.config
         h, w = cfg.input_size
+        prepared = self.conv1_space_to_depth and x.dim() == 4 and x.shape[1] == 4 * cfg.in_channels
         try:
-            (B,) = check_shape(x, ("B", cfg.in_channels, h, w), "x").values()
+            if prepared:  # make_input's space-to-depth layout (conv1_space_to_depth)
+                if not centered:
+                    raise ValueError("x: a space-to-depth input comes from make_input, centred: pass centered=True")
+                (B,) = check_shape(x, ("B", 4 * cfg.in_channels, *self._s2d_size()), "x").values()
+            else:
+                (B,) = check_shape(x, ("B", cfg.in_channels, h, w), "x").values()
         except ShapeError as e:
             raise ShapeError(
                 f"{e}; this network was built for in_channels={cfg.in_channels} (use_depth={cfg.use_depth}) "
                 f"and input_size={cfg.input_size} (H and W multiples of 32; conv6 is at 1/64, rounded up)"
+                + (f", or make_input's space-to-depth layout (B, {4 * cfg.in_channels}, {self._s2d_size()[0]}, "
+                   f"{self._s2d_size()[1]})" if self.conv1_space_to_depth else "")
             ) from None
         check_float(x, "x")
         idx = self._check_obj_idx(obj_idx, B, x.device)
@@ -411,7 +419,7 @@ class DeepIMNet(nn.Module):
             f = x - 0.5 if not cfg.use_depth else torch.cat([x[:, :_CENTRED] - 0.5, x[:, _CENTRED:]], dim=1)
         for name, *_ in _ENCODER:
             s2d = name == "conv1" and self.conv1_space_to_depth
-            f = conv_leaky_relu(self.encoder[name], f, _LEAK, space_to_depth=s2d)
+            f = conv_leaky_relu(self.encoder[name], f, _LEAK, space_to_depth=s2d, prepared=s2d and prepared)
             feats[name] = f
         c6 = f
 
@@ -442,7 +450,9 @@ class DeepIMNet(nn.Module):
         """The network input from its parts, for ``forward(x, centered=True)``: stacked along channels in the
         order of :data:`INPUT_CHANNELS`, in the memory format of the network's weights and in ``dtype`` (default:
         the parts' promoted float type; bfloat16 under autocast saves the cast), with ``center_input``'s
-        ``- 0.5`` applied, all in one write per part.
+        ``- 0.5`` applied, all in one write per part (one warp kernel on CUDA). With :attr:`conv1_space_to_depth`
+        the stack comes in conv1's space-to-depth layout (:func:`deepim_warp.fused.space_to_depth_input`:
+        ``(B, 4 C, (H + 6) / 2, (W + 6) / 2)``), which ``forward`` takes as is.
 
         Args:
             parts: ``(B, C_i, H, W)`` tensors (float or bool) whose channels add up to ``config.in_channels``; a
@@ -460,7 +470,14 @@ class DeepIMNet(nn.Module):
         if c != cfg.in_channels:
             raise ShapeError(f"parts: expected {cfg.in_channels} channels in all, got {c}")
         fmt = self.encoder["conv1"].weight.is_contiguous(memory_format=torch.channels_last)
-        return stack_input(parts, channels_last=fmt, dtype=dtype, shifts=shifts)
+        k = self.encoder["conv1"].kernel_size[0] if self.conv1_space_to_depth else 0
+        return stack_input(parts, channels_last=fmt, dtype=dtype, shifts=shifts, space_to_depth=k)
+
+    def _s2d_size(self) -> tuple[int, int]:
+        """The height and width of :meth:`make_input`'s space-to-depth layout."""
+        k = self.encoder["conv1"].kernel_size[0]
+        h, w = self.config.input_size
+        return (h + k - 1) // 2, (w + k - 1) // 2
 
     def _check_obj_idx(self, obj_idx: torch.Tensor | None, B: int, device: torch.device) -> torch.Tensor | None:
         cfg = self.config
@@ -484,12 +501,14 @@ class DeepIMNet(nn.Module):
 
 
 def stack_input(parts: list[torch.Tensor], channels_last: bool = False, dtype: torch.dtype | None = None,
-                shifts: list[float] | None = None) -> torch.Tensor:
+                shifts: list[float] | None = None, space_to_depth: int = 0) -> torch.Tensor:
     """The network input: ``(B, C_i, H, W)`` parts stacked along channels (``torch.cat(parts, 1)``), written
     once straight into channels_last memory where asked (a cat followed by a layout copy is two passes), in
     ``dtype`` (default: the parts' promoted type, at least float32 where a part is bool), each part plus its
     ``shifts[i]`` (default 0) in the same pass. On CUDA, channels_last, from float32 parts: one warp kernel for
-    all the parts (:func:`deepim_warp.fused.stack_channels_last`); else one torch write per part."""
+    all the parts (:func:`deepim_warp.fused.stack_channels_last`); else one torch write per part.
+    ``space_to_depth=k``: that stack in the layout of :func:`deepim_warp.fused.space_to_depth_input` ``(stack,
+    k)`` (the kernel writes it in the same pass; elsewhere it is rearranged after)."""
     b, _, h, w = parts[0].shape
     fmt = torch.channels_last if channels_last else torch.contiguous_format
     if dtype is None:
@@ -497,7 +516,7 @@ def stack_input(parts: list[torch.Tensor], channels_last: bool = False, dtype: t
         if not dtype.is_floating_point:
             dtype = torch.promote_types(dtype, torch.get_default_dtype())
     if channels_last and parts[0].is_cuda:  # one warp kernel where the parts allow (fused.stack_channels_last)
-        x = stack_channels_last(parts, dtype, shifts if shifts is not None else [0.0] * len(parts))
+        x = stack_channels_last(parts, dtype, shifts if shifts is not None else [0.0] * len(parts), space_to_depth)
         if x is not None:
             return x
     x = torch.empty(b, sum(p.shape[1] for p in parts), h, w, dtype=dtype, device=parts[0].device, memory_format=fmt)
@@ -510,7 +529,7 @@ def stack_input(parts: list[torch.Tensor], channels_last: bool = False, dtype: t
         else:
             out.copy_(p)
         c += p.shape[1]
-    return x
+    return space_to_depth_input(x, space_to_depth) if space_to_depth else x
 
 
 def count_parameters(model: nn.Module, include_aux: bool = True, trainable_only: bool = False) -> int:

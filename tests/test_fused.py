@@ -189,6 +189,28 @@ def test_stack_channels_last_equals_the_torch_writes(gen, dtype, chans):
     assert torch.equal(got[:, 3:6], (parts[1] - 0.5).to(dtype))  # the second part, shifted, in its channels
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("k", [3, 7])
+def test_stack_channels_last_writes_the_space_to_depth_layout(gen, dtype, k):
+    # The kernel's padded 2x2-block layout against the torch stack rearranged by space_to_depth_input.
+    from deepim_warp.fused import stack_channels_last
+    from deepim_warp.network import stack_input
+
+    parts = _stack_parts(gen, h=6, w=10)
+    shifts = [-0.5, -0.5, 0.25, 0.0]
+    got = stack_channels_last(parts, dtype, shifts, space_to_depth=k)
+    want = space_to_depth_input(stack_input(parts, channels_last=True, dtype=dtype, shifts=shifts), k)
+    r = k // 2
+    assert got.shape == (2, 32, (6 + 2 * r) // 2, (10 + 2 * r) // 2) and got.dtype == dtype
+    assert got.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(got, want)
+    # the padding is zero, not the shift: the first output row holds the stack's rows -r-1 and -r; the next one
+    # starts with the stack's first row (at offset 1 in 2x2 block order for r odd: rows -r+1, -r+2 -> k=3: 0, 1)
+    assert torch.equal(got[:, :, 0], torch.zeros_like(got[:, :, 0]))
+    i, dy = divmod(r + 1, 2)  # where the stack's row 0 lands: output row i, block row dy
+    assert torch.equal(got[0, 4 * 3 + 2 * dy + 1, i, 2], (parts[1][0, 0, 0, 2 * 2 + 1 - r - 1] - 0.5).to(dtype))
+
+
 def test_stack_channels_last_declines_what_it_cannot_write(gen):
     from deepim_warp.fused import stack_channels_last
 
@@ -198,6 +220,8 @@ def test_stack_channels_last_declines_what_it_cannot_write(gen):
     assert stack_channels_last([*parts[:3], parts[3] > 0.5], torch.float32, zero) is None  # a bool part
     nhwc = parts[0].contiguous(memory_format=torch.channels_last)
     assert stack_channels_last([nhwc, *parts[1:]], torch.float32, zero) is None  # not NCHW
+    assert stack_channels_last(parts, torch.float32, zero, space_to_depth=7) is None  # odd width (7)
+    assert stack_channels_last(_stack_parts(gen, h=6, w=8), torch.float32, zero, space_to_depth=4) is None
     assert stack_channels_last(parts + parts[:3], torch.float32, zero + [0.0] * 3) is None  # 7 parts
     assert stack_channels_last([*parts[:3], parts[3][:, :, :4]], torch.float32, zero) is None  # another size
     grad = parts[0].clone().requires_grad_()

@@ -446,6 +446,29 @@ def test_make_input_is_the_centred_stack_forward_would_make(use_depth):
     torch.testing.assert_close(xb, x.bfloat16(), rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("use_depth", [False, True])
+def test_make_input_in_the_space_to_depth_layout_gives_the_same_outputs(gen, use_depth):
+    # conv1_space_to_depth: make_input writes conv1's rearranged input, forward takes it as is; float64, against
+    # the plain network on the plain stack.
+    net = _net(use_depth=use_depth).double()
+    _randomise_heads(net, gen)
+    b, (h, w) = 2, net.config.input_size
+    parts = [torch.rand(b, c, h, w, generator=gen, dtype=torch.float64) for c in (3, 3, 1, 1)]
+    if use_depth:
+        parts.append(torch.randn(b, 2, h, w, generator=gen, dtype=torch.float64) * 0.05)
+    want = net(net.make_input(parts), aux=True, centered=True)
+    net.conv1_space_to_depth = True
+    x = net.make_input(parts)
+    assert x.shape == (b, 4 * net.config.in_channels, (h + 6) // 2, (w + 6) // 2)
+    got = net(x, aux=True, centered=True)
+    for k in ("quat", "trans", "flow", "mask_logits"):
+        torch.testing.assert_close(got[k], want[k], rtol=1e-10, atol=1e-10)
+    with pytest.raises(ValueError, match="centered=True"):
+        net(x)
+    with pytest.raises(ShapeError, match="space-to-depth layout"):
+        net(x[..., :-1], centered=True)
+
+
 def test_make_input_checks_its_parts():
     net = _net(use_depth=True)
     b, (h, w) = 1, net.config.input_size
