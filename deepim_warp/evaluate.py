@@ -315,7 +315,7 @@ def render_overlays(
 ) -> torch.Tensor:
     """The observed images with the initial pose's contour in red and the refined pose's in green.
 
-    Contours are the edges of the mesh's rendered mask (refine()'s visibility pass), drawn at the
+    Contours are the edges of the mesh's rendered mask (refine.rendered_masks), drawn at the
     tile resolution: the images are downscaled (area) to ``tile_width`` and the masks rendered with the
     correspondingly scaled intrinsics, so lines stay ``line_width`` pixels wide.
 
@@ -350,7 +350,7 @@ def render_overlays(
 
 def pose_contours(meshes: Sequence[Mesh] | MeshSet, T: torch.Tensor, K: torch.Tensor, obj: torch.Tensor,
                   size: tuple[int, int], line_width: int = 2) -> torch.Tensor:
-    """``(n, 1, H, W)`` bool: the contour of each object's silhouette (refine()'s visibility pass) at ``T``
+    """``(n, 1, H, W)`` bool: the contour of each object's silhouette (refine.rendered_masks) at ``T``
     (``(n, 4, 4)``) seen by ``K`` (``(n, 3, 3)``); empty for an object less than 1 cm in front of the camera.
     ``obj`` (n,) indexes ``meshes``. On the device of ``K``."""
     dev = K.device

@@ -2,25 +2,25 @@
 
 Each iteration, for every object that is still being refined:
 
-1. **Visibility pass** (phase ``"render"``). The mesh is rasterized at the current pose into the *full* image
-   (``(H, W)`` of ``image``, with ``K``): visibility only (:func:`deepim_warp.render.coverage`: the z-buffer
-   alone, no ids, no barycentrics, no shading), which gives the rendered mask the zoom box is computed from. This is
-   the paper's rendered mask exactly, clipped to the image like any rendering, at the cost of one z-buffer
-   pass, and only over the part of the image the projected vertices can cover (see :func:`rendered_masks`;
-   tested equal to a full-size render's mask). (A box from projected model points alone would not be
-   clipped to the image, and is not the tightest box of the rendered mask where the object leaves it.)
-2. **Zoom box** (phase ``"zoom"``). :func:`deepim_warp.zoom.zoom_box` on the rendered mask only: at test time
-   there is no observed mask, and the paper uses "the tightest bounding box of the rendered mask instead"
-   (paper 4.2, "Testing Parameters"). The box keeps the aspect ratio of the network input, is centred on the
-   projection of the object origin and enlarged by lambda = 1.4 (eq. 1). Its intrinsics ``K_crop``
+1. **Zoom box** (phase ``"zoom"``). :func:`deepim_warp.zoom.zoom_box` on the bounds of the object rendered at
+   the current pose into the *full* image (``(H, W)`` of ``image``, with ``K``), alone: at test time there is no
+   observed mask, and the paper uses "the tightest bounding box of the rendered mask instead" (paper 4.2,
+   "Testing Parameters"). The bounds come from the mesh's projected vertices, clipped to the image
+   (:func:`projected_bounds`), with no rasterization: a rendered mask's pixels lie inside them, and its box
+   (pixel extents) differs from theirs by pixel quantisation, or, for an object that leaves the image past a
+   corner, by the part of its vertex box that the image cuts off but the silhouette does not fill (over 96
+   synthesised 480x640 training scenes the zoom boxes' widths differed by a median of -0.01%, at most +2.2%;
+   benchmarks/RESULTS.md). The full-image visibility pass this replaces was one of the two rasterizations
+   of each iteration. The box keeps the aspect ratio of the network input, is centred on the projection of
+   the object origin and enlarged by lambda = 1.4 (eq. 1). Its intrinsics ``K_crop``
    (:func:`deepim_warp.zoom.crop_intrinsics`) map the box onto the network input.
-3. **Rendering into the crop** (phase ``"render"``). The mesh is rendered straight into the network input
+2. **Rendering into the crop** (phase ``"render"``). The mesh is rendered straight into the network input
    (``model.config.input_size``) with ``K_crop``: RGB, mask and (depth variant) depth, as sharp as the
    network's resolution allows. Rendering full-size and upsampling the crop would give the same rays
    (``tests/test_zoom.py`` checks that a crop of a render equals the render at ``K_crop``), only blurrier.
-4. **Observed crop** (phase ``"zoom"``). :func:`deepim_warp.zoom.zoom` resamples the observed image (and
+3. **Observed crop** (phase ``"zoom"``). :func:`deepim_warp.zoom.zoom` resamples the observed image (and
    depth) in the same box, bilinearly (depth: the zoom module's ``"depth"`` mode).
-5. **Network** (phase ``"network"``). The input stack follows :data:`deepim_warp.network.INPUT_CHANNELS`:
+4. **Network** (phase ``"network"``). The input stack follows :data:`deepim_warp.network.INPUT_CHANNELS`:
    observed RGB, rendered RGB, observed mask, rendered mask (+ rendered and observed depth minus the current
    pose's ``t_z``, 0 where there is no depth, for the depth variant). **There is no observed mask at test
    time; the rendered mask of the current pose fills both mask channels.** This follows the paper's
@@ -28,12 +28,12 @@ Each iteration, for every object that is still being refined:
    ``UPDATE_MASK='box_rendered'`` copies a rendered mask into the observed-mask input; it uses the previous
    iteration's, which equals the current one at the first iteration). The network runs in eval mode, with
    its auxiliary heads off and without gradients; on CUDA under bfloat16 autocast by default (``amp``).
-6. **Update** (phase ``"update"``). :func:`deepim_warp.geometry.delta_to_pose` applies the predicted
+5. **Update** (phase ``"update"``). :func:`deepim_warp.geometry.delta_to_pose` applies the predicted
    quaternion and translation (``mode="disentangled"``, paper 3.3, unless the network was trained otherwise).
 
 Objects that cannot be refined are returned unchanged and flagged (``RefineResult.outside``), never an error:
-an object whose origin is behind the camera (``t_z <= 0``), whose rendered mask is empty (it projects
-outside the image, or covers no pixel centre), or whose update was non-finite (a non-finite network output,
+an object whose origin is behind the camera (``t_z <= 0``), that projects outside the image (no vertex
+within the depth range projects into it), or whose update was non-finite (a non-finite network output,
 or a pose that overflows) or would put it behind the camera. Such an object stops at its last valid pose and
 is left out of the following iterations.
 
@@ -64,13 +64,13 @@ from deepim_warp.network import WEIGHTS_ENV, DeepIMNet, default_weights_path, lo
 from deepim_warp.render import Light, coverage, project_vertices, render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
-__all__ = ["PHASES", "RefineResult", "refine", "rendered_masks"]
+__all__ = ["PHASES", "RefineResult", "projected_bounds", "refine", "rendered_masks"]
 
 PHASES: tuple[str, ...] = ("prepare", "render", "zoom", "network", "update")
 """Names of the phases ``refine(..., profile=dict)`` reports, in order of one iteration (``prepare`` runs
 once per call: input checks, conversion and transfer to the device)."""
 
-_NEAR, _FAR = 0.01, 100.0  # render()'s defaults: the visibility pass and the crop render must agree
+_NEAR, _FAR = 0.01, 100.0  # render()'s defaults: the vertex bounds, masks and crop render must agree
 _POSE_ATOL = 1e-4  # accepted deviation of pose0's rotation blocks from orthonormal, any dtype
 _MM_HINT_M = 20.0  # a hand-held object beyond this many metres is a sign of millimetres
 
@@ -175,8 +175,8 @@ def refine(
             on the first call for a given model, meshes, batch size, image size, ``iters`` and options,
             then replayed, which removes the Python and launch overhead of the ~600 operators of each
             iteration (the latency of small batches). Every object goes through every iteration in
-            fixed-shape tensors (one left out is computed on a stand-in and discarded) and the visibility
-            pass rasterizes the full images, so a call does more GPU work and the first call pays for the
+            fixed-shape tensors (one left out is computed on a stand-in and discarded), so a call does more
+            GPU work and the first call pays for the
             capture (a few hundred ms); results equal the default path's. Up to 4 captured graphs are
             kept per model. Weights changed in place are seen by later replays; a new mesh tensor (or
             moved weights) triggers a new capture. On the CPU the same fixed-shape loop runs without
@@ -338,11 +338,10 @@ def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: tor
             # Where every object takes part (the common case, known from the sizes the host reads anyway),
             # the tensors are used whole: no gathers and scatters, fewer kernel launches.
             whole = active.numel() == b
-            with _phase(ctx, "render"):
+            with _phase(ctx, "zoom"):
                 T_a = (T if whole else T[active]).float()
-                visible = rendered_masks(ctx.mesh_set, T_a, K if whole else K[active],
-                                         mesh_ids if whole else mesh_ids[active], ctx.size)
-                seen = visible.flatten(1).any(dim=1)
+                bounds, seen = projected_bounds(ctx.mesh_set, T_a, K if whole else K[active],
+                                                mesh_ids if whole else mesh_ids[active], ctx.size)
                 idx = seen.nonzero().flatten()  # the one host sync of this step
                 every = whole and idx.numel() == b
                 if not every:
@@ -350,7 +349,7 @@ def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: tor
                 keep = active[idx]
             if every:
                 with _phase(ctx, "zoom"):
-                    box = _zoom_box(ctx, visible, T_a, K)
+                    box = _zoom_box(ctx, bounds, T_a, K)
                 T_new, ok, r_it, t_it = _iterate(ctx, T, box, K, mesh_ids, ids_img, obj)
                 done = ~ok
                 iterations = iterations + ok.long()
@@ -358,7 +357,7 @@ def _refine_chunk(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: tor
                 box_it = box.float()
             elif keep.numel():
                 with _phase(ctx, "zoom"):
-                    box = _zoom_box(ctx, visible[idx], T_a[idx], K[keep])
+                    box = _zoom_box(ctx, bounds[idx], T_a[idx], K[keep])
                 T_new, ok, r, t = _iterate(ctx, T[keep], box, K[keep], mesh_ids[keep], ids_img[keep],
                                            None if obj is None else obj[keep])
                 done[keep] = ~ok  # (index tensors, not boolean masks: no host sync)
@@ -387,10 +386,9 @@ def _refine_static(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: to
     """:func:`_refine_chunk` with shapes that do not depend on the data and no host sync (CUDA-graph safe).
 
     Every object goes through every step of every iteration; one that :func:`_refine_chunk` would leave out
-    (behind the camera, empty rendered mask, unusable update) is computed on a stand-in pose (1 m in front
-    of the camera) and a stand-in box, and its result is discarded (``torch.where``), so the returned
-    histories are those of :func:`_refine_chunk`. The visibility pass rasterizes the full images (no window,
-    whose size would be read back). Nothing here reads a tensor back to the host or copies host data to the
+    (behind the camera, out of view, unusable update) is computed on a stand-in pose (1 m in front of the
+    camera) and a stand-in box, and its result is discarded (``torch.where``), so the returned histories are
+    those of :func:`_refine_chunk`. Nothing here reads a tensor back to the host or copies host data to the
     device (``tests/test_refine.py`` checks both), which a CUDA graph capture needs.
     """
     b = T.shape[0]
@@ -410,15 +408,13 @@ def _refine_static(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: to
     rot_deg, trans_cm, boxes = [], [], []
     for _ in range(iters):
         active = ~done
-        with _phase(ctx, "render"):
+        with _phase(ctx, "zoom"):
             T_prev = torch.where(active[:, None, None], T, stand_in)
             T_a = T_prev.float()
-            visible = rendered_masks(ctx.mesh_set, T_a, K, mesh_ids, ctx.size, windowed=False)
-            seen = visible.flatten(1).any(dim=1)
+            bounds, seen = projected_bounds(ctx.mesh_set, T_a, K, mesh_ids, ctx.size)
             done = done | (active & ~seen)  # projects outside the image: stop here, flagged
             keep = active & seen
-        with _phase(ctx, "zoom"):
-            box = torch.where(keep[:, None], _zoom_box(ctx, visible, T_a, K), full_box)
+            box = torch.where(keep[:, None], _zoom_box(ctx, bounds, T_a, K), full_box)  # bounds: finite (clipped)
         T_new, ok, r, t = _iterate(ctx, T_prev, box, K, mesh_ids, ids_img, obj)
         ok = ok & keep
         done = done | (keep & ~ok)
@@ -591,22 +587,13 @@ def rendered_masks(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids
     if not windowed:
         _, verts_pix, ids = project_vertices(mesh_set, T, K, mesh_ids)
         return coverage(mesh_set, verts_pix, ids, (H, W), near=_NEAR, far=_FAR)[:, None]
-    vertex_count = mesh_set.vertex_counts(dev)  # cached on the mesh set: copied to the device once
-    _, verts_pix, ids = project_vertices(mesh_set, T, K, mesh_ids)  # (b, 1, V, 3) x px, y px, z m
-    # x and y are handled together as (b, 2) pairs: each tensor operation here is a kernel launch on CUDA.
-    # (b, 2, V) in one copy: the reductions below then run along contiguous memory (on the CPU the strided
-    # (b, V, 2) slice made them slower than the two separate passes they replace).
-    uv, z = verts_pix[:, 0, :, :2].transpose(1, 2).contiguous(), verts_pix[:, 0, :, 2]  # (b, 2, V), (b, V)
-    real = torch.arange(z.shape[1], device=dev)[None] < vertex_count[ids[:, 0]][:, None]  # not padding
-    ok = (real & (z >= _NEAR) & (z <= _FAR) & finite(uv).all(dim=1))[:, None]  # (b, 1, V)
-    lo = torch.where(ok, uv, float("inf")).amin(dim=-1)  # (b, 2) bounding box of the usable vertices
-    hi = torch.where(ok, uv, float("-inf")).amax(dim=-1)
+    verts_pix, ids, lo, hi, ok = _vertex_bounds(mesh_set, T, K, mesh_ids)
     last = torch.arange(2, device=dev) * (H - W) + (W - 1)  # (W - 1, H - 1), made on the device (no copy)
     # Integer pixel ranges (one pixel of margin for the 1/4096 px snapping), clipped to the image; an
     # infinite bound (no usable vertex) clips like any other.
     first_px = torch.minimum((lo.floor() - 1).clamp(min=0), last)
     last_px = torch.minimum((hi.ceil() + 1).clamp(min=0), last)
-    in_view = ok.any(dim=1)[:, 0] & (hi >= -1).all(dim=1) & (lo <= last + 1).all(dim=1)
+    in_view = ok.any(dim=-1)[:, 0] & (hi >= -1).all(dim=1) & (lo <= last + 1).all(dim=1)
     mask = torch.zeros(b, 1, H, W, dtype=torch.bool, device=dev)
     sel = in_view.nonzero().flatten()
     if sel.numel() == 0:
@@ -624,10 +611,50 @@ def rendered_masks(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids
     return mask
 
 
-def _zoom_box(ctx: _Context, visible: torch.Tensor, T: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-    """Zoom boxes from the rendered masks only (test time), in the aspect ratio of the network input."""
+def _vertex_bounds(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor):
+    """The projected vertices ``(b, 1, V, 3)``, their mesh ids, and the ``(b, 2)`` lower and upper ``(x, y)``
+    bounds of the usable ones (real, not padding; within the depth range the rasterizer keeps; finite), with
+    ``(b, 1, V)`` which are usable (bounds +-inf where none is)."""
+    vertex_count = mesh_set.vertex_counts(T.device)  # cached on the mesh set: copied to the device once
+    _, verts_pix, ids = project_vertices(mesh_set, T, K, mesh_ids)  # (b, 1, V, 3) x px, y px, z m
+    # x and y are handled together as (b, 2) pairs: each tensor operation here is a kernel launch on CUDA.
+    # (b, 2, V) in one copy: the reductions below then run along contiguous memory (on the CPU the strided
+    # (b, V, 2) slice made them slower than the two separate passes they replace).
+    uv, z = verts_pix[:, 0, :, :2].transpose(1, 2).contiguous(), verts_pix[:, 0, :, 2]  # (b, 2, V), (b, V)
+    real = torch.arange(z.shape[1], device=T.device)[None] < vertex_count[ids[:, 0]][:, None]  # not padding
+    ok = (real & (z >= _NEAR) & (z <= _FAR) & finite(uv).all(dim=1))[:, None]  # (b, 1, V)
+    lo = torch.where(ok, uv, float("inf")).amin(dim=-1)  # (b, 2) bounding box of the usable vertices
+    hi = torch.where(ok, uv, float("-inf")).amax(dim=-1)
+    return verts_pix, ids, lo, hi, ok
+
+
+def projected_bounds(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor,
+                     size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where each object lies in the full image, from its projected vertices alone (no rasterization): the
+    ``(b, 4)`` bounds ``(left, top, right, bottom)`` in full-image pixels (box edges, pixel centres at integers)
+    of the vertices within the rasterizer's depth range, clipped to the image ``[-0.5, W - 0.5] x [-0.5,
+    H - 0.5]``, and ``(b,)`` bool: whether that clipped box has an area (the object is in view).
+
+    This is the zoom box's input in :func:`refine` and in training (paper eq. 1 takes the bounds of the rendered
+    mask). A covered pixel centre lies inside the projected triangles and so inside these bounds: the bounds of
+    the mask :func:`rendered_masks` would rasterize (pixel extents, +-0.5 px around its outermost centres) are
+    within these up to half a pixel on each side, and equal to them up to pixel quantisation for an object in
+    front of the camera (``tests/test_refine.py``). No host sync, shapes independent of the poses.
+    """
+    H, W = size
+    _, _, lo, hi, ok = _vertex_bounds(mesh_set, T, K, mesh_ids)
+    edge = torch.arange(2, device=T.device) * (H - W) + (W - 0.5)  # (W - 0.5, H - 0.5), no host copy
+    lo_c = torch.minimum(lo.clamp(min=-0.5), edge)  # an infinite bound clips like any other
+    hi_c = torch.minimum(hi.clamp(min=-0.5), edge)
+    seen = ok.any(dim=-1)[:, 0] & (hi_c > lo_c).all(dim=-1)
+    return torch.cat([lo_c, hi_c], dim=-1), seen
+
+
+def _zoom_box(ctx: _Context, bounds: torch.Tensor, T: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Zoom boxes from the rendered objects' bounds only (test time; :func:`projected_bounds`), in the aspect
+    ratio of the network input."""
     h, w = ctx.net.config.input_size
-    return zoom_box(visible, T, K, aspect=w / h)
+    return zoom_box(None, T, K, aspect=w / h, rend_bounds=bounds)
 
 
 def _observed_crops(ctx: _Context, box: torch.Tensor, ids_img: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -79,7 +79,7 @@ class ZoomResult:
 
 
 def zoom_box(
-    mask_rend: torch.Tensor,
+    mask_rend: torch.Tensor | None,
     T_co: torch.Tensor,
     K: torch.Tensor,
     mask_obs: torch.Tensor | None = None,
@@ -87,6 +87,7 @@ def zoom_box(
     aspect: float = 640 / 480,
     fallback_points: torch.Tensor | None = None,
     min_size: float = 8.0,
+    rend_bounds: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The DeepIM zoom box (paper eq. 1), vectorised over the batch.
 
@@ -101,8 +102,13 @@ def zoom_box(
     screen or too small to cover a pixel centre) its bounds are the bounding box of ``fallback_points``
     projected with ``T_co`` and ``K`` (points behind the camera are ignored).
 
+    Instead of ``mask_rend``, ``rend_bounds`` may give the rendered object's bounds directly
+    (:func:`deepim_warp.refine.projected_bounds`: its projected vertices, clipped to the image, with no
+    rasterization; what :func:`deepim_warp.refine.refine` and training use).
+
     Args:
-        mask_rend: ``(B, 1, H, W)`` bool or float, the rendered mask at ``T_co`` (foreground where > 0.5).
+        mask_rend: ``(B, 1, H, W)`` bool or float, the rendered mask at ``T_co`` (foreground where > 0.5); None
+            with ``rend_bounds``.
         T_co: ``(B, 4, 4)`` float, object-to-camera pose the mask was rendered at, metres; the object
             origin must lie in front of the camera (``t_z > 0``).
         K: ``(B, 3, 3)`` or ``(3, 3)`` float, intrinsics of the full image, pixels.
@@ -114,6 +120,9 @@ def zoom_box(
             where ``mask_rend`` is empty.
         min_size: the smallest box width and height in pixels (a tiny object still gets a box of at least
             ``min_size`` pixels on its shorter side, never a zero-size one), > 0.
+        rend_bounds: ``(B, 4)`` float ``(left, top, right, bottom)`` in full-image pixels (box edges), the
+            rendered object's bounds, in place of ``mask_rend`` (exactly one of the two); the caller makes sure
+            they are finite (``fallback_points`` is not used with them).
 
     Returns:
         ``(B, 4)`` float (dtype of ``T_co``): boxes ``(x0, y0, x1, y1)`` in continuous pixel coordinates of
@@ -124,8 +133,16 @@ def zoom_box(
         ValueError: ``mask_rend`` is empty for some sample and ``fallback_points`` is not given (or all its
             points are behind the camera); the object origin is behind the camera; a scalar is not > 0.
     """
-    dims = check_shape(mask_rend, ("B", 1, "H", "W"), "mask_rend")
-    B, H, W = dims["B"], dims["H"], dims["W"]
+    if (mask_rend is None) == (rend_bounds is None):
+        raise ValueError("mask_rend, rend_bounds: expected exactly one of the two, got "
+                         + ("both" if mask_rend is not None else "neither"))
+    if mask_rend is not None:
+        dims = check_shape(mask_rend, ("B", 1, "H", "W"), "mask_rend")
+        B, H, W = dims["B"], dims["H"], dims["W"]
+    else:
+        B = check_shape(rend_bounds, ("B", 4), "rend_bounds")["B"]
+        check_float(rend_bounds, "rend_bounds")
+        H, W = "H", "W"  # any size for mask_obs
     check_shape(T_co, (B, 4, 4), "T_co")
     check_float(T_co, "T_co")
     check_finite(T_co, "T_co")
@@ -136,7 +153,7 @@ def zoom_box(
             raise ValueError(f"{name}: expected a number > 0, got {value!r}")
     if mask_obs is not None:
         check_shape(mask_obs, (B, 1, H, W), "mask_obs")
-    check_same_device({"T_co": T_co, "mask_rend": mask_rend, "mask_obs": mask_obs})
+    check_same_device({"T_co": T_co, "mask_rend": mask_rend, "mask_obs": mask_obs, "rend_bounds": rend_bounds})
     dtype, device = T_co.dtype, T_co.device
     K = K.to(dtype=dtype, device=device)
 
@@ -149,8 +166,13 @@ def zoom_box(
     p = (K @ t.unsqueeze(-1)).squeeze(-1)
     c = p[:, :2] / p[:, 2:3]  # (B, 2): (x_c, y_c); x and y go together (each tensor op is a kernel launch)
 
-    bounds, nonempty = _mask_bounds(mask_rend, dtype)  # (B, 4) l, t, r, b
-    if fallback_points is not None and not checking_values():
+    if rend_bounds is not None:
+        bounds, nonempty = rend_bounds.to(dtype), None
+    else:
+        bounds, nonempty = _mask_bounds(mask_rend, dtype)  # (B, 4) l, t, r, b
+    if nonempty is None:
+        pass
+    elif fallback_points is not None and not checking_values():
         # Inside trusted(): every sample's fallback bounds, taken where its mask is empty, with no host read
         # (which samples are empty is never read back; nor whether their points are in front of the camera).
         bounds = torch.where(nonempty.unsqueeze(-1), bounds, _projected_bounds(fallback_points, T_co, K, B, None))

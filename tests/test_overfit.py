@@ -13,7 +13,7 @@ from deepim_warp.training.synth import SynthConfig, synthesize
 from deepim_warp.geometry import delta_to_pose
 from deepim_warp.losses import point_matching_loss
 from deepim_warp.network import DeepIMNet, NetworkConfig
-from deepim_warp.refine import rendered_masks
+from deepim_warp.refine import projected_bounds
 from deepim_warp.render import render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
@@ -28,8 +28,8 @@ def test_pipeline_overfits_one_batch_of_rendered_pairs(bundle):
     points = torch.stack([assets.meshes[i].points[:500] for i in batch.target.tolist()])
     T0, T_gt = batch.T_init.float(), batch.T_gt.float()
     with torch.no_grad():
-        visible = rendered_masks(assets.mesh_set, T0, batch.K, ids, size)
-        box = zoom_box(visible, T0, batch.K, mask_obs=batch.mask_visible, aspect=w / h, fallback_points=points)
+        bounds, _ = projected_bounds(assets.mesh_set, T0, batch.K, ids, size)  # as refine() and training do
+        box = zoom_box(None, T0, batch.K, mask_obs=batch.mask_visible, aspect=w / h, rend_bounds=bounds)
         K_crop = crop_intrinsics(batch.K, box, (h, w))
         obs = zoom({"rgb": batch.image, "mask": batch.mask_visible}, box, out_size=(h, w)).crops
         rend = render(assets.mesh_set, T0, K_crop, (h, w), mesh_ids=ids)

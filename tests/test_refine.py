@@ -18,10 +18,10 @@ import torch
 
 from deepim_warp.checks import ShapeError
 from deepim_warp.geometry import delta_to_pose, euler_to_rotation_matrix
-from deepim_warp.mesh import make_box, make_sphere
+from deepim_warp.mesh import as_mesh_set, make_box, make_sphere
 from deepim_warp.network import DeepIMNet, NetworkConfig, save_model
-from deepim_warp.refine import PHASES, RefineResult, refine, rendered_masks
-from deepim_warp.render import render
+from deepim_warp.refine import PHASES, RefineResult, projected_bounds, refine, rendered_masks
+from deepim_warp.render import project_vertices, render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
 H, W = 120, 160
@@ -237,10 +237,13 @@ def test_network_input_is_the_documented_stack(device, gen, box):
     # made by make_input: centred already (center_input), so forward is told not to centre it again
     assert net.config.center_input and kwargs["centered"] is True
     x = x + 0.5
-    # Box from the full-size rendered mask only (rendered at the pose with K), aspect of the network input.
-    full = render(box, T0[None], K, (H, W))
-    want_box = zoom_box(full.mask, T0[None], K, aspect=96 / 64)
+    # Box from the rendered object's bounds only (its projected vertices at the pose with K, clipped to the
+    # image), aspect of the network input: within half a pixel of the full-size rendered mask's box.
+    bounds, seen = projected_bounds(as_mesh_set(box), T0[None], K[None], torch.zeros(1, 1, dtype=torch.long), (H, W))
+    want_box = zoom_box(None, T0[None], K, aspect=96 / 64, rend_bounds=bounds)
     torch.testing.assert_close(res.boxes[0][None], want_box, rtol=0, atol=1e-5)
+    full = render(box, T0[None], K, (H, W))
+    torch.testing.assert_close(want_box, zoom_box(full.mask, T0[None], K, aspect=96 / 64), rtol=0, atol=2 * 1.4)
     # Observed crop: the image resampled in that box. Rendered crop: the mesh rendered at K_crop.
     obs = zoom(img[None], want_box, out_size=(64, 96))["image"]
     torch.testing.assert_close(x[:, :3], obs, rtol=0, atol=1e-6)
@@ -251,20 +254,53 @@ def test_network_input_is_the_documented_stack(device, gen, box):
     assert 0.02 < float(rend.mask.mean()) < 0.6  # the object fills a good part of the crop, not all of it
 
 
-def test_zoom_boxes_come_from_the_full_image_rendered_masks(device, gen, box, sphere):
-    """The visibility pass (rasterized in a window) gives the boxes of the full-size rendered masks exactly,
-    for objects near the camera, cut by the image border, small and far, and rotated."""
+def test_projected_bounds_are_the_rendered_masks_bounds(device, box, sphere):
+    """The bounds of the projected vertices, clipped to the image, against the pixel extents of the full-size
+    rendered masks (the rasterizer, independently): for an object inside the image within half a pixel on each
+    side (a mask's outermost pixel centres lie inside the projected silhouette, whose extremes are vertices);
+    for one cut by the image's border they contain the mask's (up to that half pixel), reach the border, and
+    may be wider where the object leaves the image past a corner; out of view and behind the camera: not
+    seen."""
+    ts = [(0.0, 0.0, 0.5), (0.19, 0.0, 0.5), (-0.19, 0.0, 0.5), (0.0, 0.14, 0.45), (0.0, -0.15, 0.5),
+          (0.01, -0.01, 2.0), (0.03, 0.02, 0.12), (0.0, 0.0, -0.5), (1.5, 0.0, 0.5)]
+    meshes = [box, sphere]
+    ids = torch.tensor([i % 2 for i in range(len(ts))], device=device)[:, None]
+    T = torch.stack([_pose(t, (0.7 * i, -0.4 * i, 0.25 * i), device) for i, t in enumerate(ts)])
+    K = _K(device).expand(len(ts), 3, 3)
+    bounds, seen = projected_bounds(as_mesh_set(meshes), T, K, ids, (H, W))
+    mask = render(meshes, T, K, (H, W), mesh_ids=ids).mask[:, 0] > 0.5
+    assert seen.tolist() == [True] * 7 + [False] * 2
+    for i in range(7):
+        rows, cols = mask[i].any(dim=1).nonzero()[:, 0], mask[i].any(dim=0).nonzero()[:, 0]
+        want = torch.stack([cols.min() - 0.5, rows.min() - 0.5, cols.max() + 0.5, rows.max() + 0.5]).float()
+        if i in (0, 5):  # inside the image
+            torch.testing.assert_close(bounds[i], want, rtol=0, atol=0.5, msg=f"object {i}")
+        else:
+            assert bool((bounds[i, :2] <= want[:2] + 0.5).all() and (bounds[i, 2:] >= want[2:] - 0.5).all()), i
+    # cut by the right, left, bottom and top borders: clipped to the image's edge, as the mask is
+    assert float(bounds[1, 2]) == W - 0.5 and float(bounds[2, 0]) == -0.5
+    assert float(bounds[3, 3]) == H - 0.5 and float(bounds[4, 1]) == -0.5
+    assert bool(mask[1, :, -1].any() and mask[2, :, 0].any() and mask[3, -1].any() and mask[4, 0].any())
+
+
+def test_zoom_boxes_come_from_the_projected_bounds(device, gen, box, sphere):
+    """refine's boxes are zoom_box of projected_bounds, for objects near the camera, cut by the image border,
+    small and far, and rotated; and close to the boxes of the full-size rendered masks."""
     ts = [(0.0, 0.0, 0.5), (0.19, 0.0, 0.5), (-0.05, 0.14, 0.45), (0.01, -0.01, 2.0), (0.0, 0.0, 0.12),
           (0.03, 0.02, 0.35)]
     meshes = [box, sphere, box, sphere, box, sphere]
     T0 = torch.stack([_pose(t, (0.7 * i, -0.4 * i, 0.25 * i), device) for i, t in enumerate(ts)])
     K = _K(device)
-    _, res = refine(_image(gen, device=device), K, meshes, T0, iters=1, model=_net(device=device),
-                    return_history=True)
-    assert not bool(res.outside.any())
-    full = render(meshes, T0, K, (H, W), mesh_ids=torch.arange(len(meshes), device=device)[:, None])
-    want = zoom_box(full.mask, T0, K, aspect=1.0)
-    torch.testing.assert_close(res.boxes[0], want, rtol=0, atol=1e-5)
+    for cuda_graph in (False, True):  # the default path and the fixed-shape one (on the CPU: no capture)
+        _, res = refine(_image(gen, device=device), K, meshes, T0, iters=1, model=_net(device=device),
+                        return_history=True, cuda_graph=cuda_graph)
+        assert not bool(res.outside.any())
+        ids = torch.arange(len(meshes), device=device)[:, None]
+        bounds, _ = projected_bounds(as_mesh_set(meshes), T0, K.expand(len(ts), 3, 3), ids, (H, W))
+        want = zoom_box(None, T0, K, aspect=1.0, rend_bounds=bounds)
+        torch.testing.assert_close(res.boxes[0], want, rtol=0, atol=1e-5)
+    full = render(meshes, T0, K, (H, W), mesh_ids=ids)
+    torch.testing.assert_close(want, zoom_box(full.mask, T0, K, aspect=1.0), rtol=0, atol=2 * 1.4)
     # Object 1 is cut by the right border: its box is that of the visible part, reaching past the image.
     assert float(full.mask[1, 0, :, -1].sum()) > 0 and float(want[1, 2]) > W
 
@@ -272,15 +308,18 @@ def test_zoom_boxes_come_from_the_full_image_rendered_masks(device, gen, box, sp
 def test_windowed_visibility_masks_are_the_full_renders_masks(device, box, sphere):
     """rendered_masks in a window (default) and over the full image (the CUDA-graph path) give exactly the
     mask render() returns: objects inside, cut by each border, far and small, behind the camera, out of view."""
-    from deepim_warp.mesh import as_mesh_set
-
     ts = [(0.0, 0.0, 0.5), (0.19, 0.0, 0.5), (-0.19, 0.0, 0.5), (0.0, 0.14, 0.45), (0.0, -0.15, 0.5),
           (0.01, -0.01, 2.0), (0.0, 0.0, -0.5), (1.5, 0.0, 0.5), (0.03, 0.02, 0.12)]
     meshes = [box, sphere] * 5
     mesh_set = as_mesh_set(meshes)
-    ids = torch.tensor([i % 2 for i in range(len(ts))], device=device)[:, None]
-    T = torch.stack([_pose(t, (0.5 * i, -0.3 * i, 0.2 * i), device) for i, t in enumerate(ts)])
+    ids = torch.tensor([i % 2 for i in range(len(ts))] + [0], device=device)[:, None]
+    T = torch.stack([_pose(t, (0.5 * i, -0.3 * i, 0.2 * i), device) for i, t in enumerate(ts)]
+                    + [_pose((0.0, 0.0, 0.03), (0.3, -0.2, 0.1), device)])  # the box through the near plane
+    ts.append((0.0, 0.0, 0.03))
     K = _K(device).expand(len(ts), 3, 3)
+    # (the last box has its vertex 0 behind the near plane and others in front: the window once took
+    # vertex 0's usability for the whole object's, and drew nothing)
+    assert float(project_vertices(mesh_set, T[-1:], K[:1], ids[-1:])[0][0, 0, 0, 2]) < 0.01
     want = render(mesh_set, T, K, (H, W), mesh_ids=ids).mask.bool()
     for windowed in (True, False):
         got = rendered_masks(mesh_set, T, K, ids, (H, W), windowed=windowed)
@@ -289,7 +328,7 @@ def test_windowed_visibility_masks_are_the_full_renders_masks(device, box, spher
     for sl in (slice(0, 6), slice(6, 8)):
         assert torch.equal(rendered_masks(mesh_set, T[sl], K[sl], ids[sl], (H, W)), want[sl]), sl
     counts = want.flatten(1).sum(1).tolist()
-    assert counts[6] == 0 and counts[7] == 0 and all(c > 0 for c in counts[:6])  # the cases are what they say
+    assert counts[6] == 0 and counts[7] == 0 and all(c > 0 for c in counts[:6] + counts[8:])  # as they say
     assert bool(want[1, 0, :, -1].any() and want[2, 0, :, 0].any() and want[3, 0, -1].any() and want[4, 0, 0].any())
 
 

@@ -71,7 +71,7 @@ def test_two_steps_end_to_end(tmp_path, bundle):
         assert float(r["loss"]) > 0 and float(r["pose"]) > 0 and float(r["samples_per_s"]) > 0
         shares = [float(r[f"share_{p}"]) for p in PHASES]
         assert all(0 <= s <= 1 for s in shares) and sum(shares) == pytest.approx(1.0, abs=1e-6)
-        assert float(r["share_render"]) > 0  # the visibility pass and the crop render are timed
+        assert float(r["share_render"]) > 0  # the crop render is timed
 
     assert TrainConfig.from_json(out / "config.json") == cfg
     assert Image.open(out / CURVES_NAME).size[0] > 0  # the learning curves are drawn with the checkpoint

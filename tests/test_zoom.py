@@ -56,6 +56,23 @@ def test_zoom_box_known_answer(device):
     torch.testing.assert_close(box.cpu(), want, rtol=0, atol=1e-9)
 
 
+def test_zoom_box_from_bounds_is_the_known_answer(device):
+    """The same eq. 1 by hand with the rendered object's bounds given directly (rend_bounds), alone and with an
+    observed mask that widens the box."""
+    K = _K(1, device)
+    T = _T([0.0, 0.0, 1.0], device)
+    bounds = torch.tensor([[19.5, 19.5, 39.5, 25.5]], dtype=torch.float64, device=device)
+    box = zoom_box(None, T, K, lam=1.4, aspect=4 / 3, rend_bounds=bounds)
+    torch.testing.assert_close(box, zoom_box(_rect_mask(1, device, [(20, 20, 39, 25)]), T, K, aspect=4 / 3),
+                               rtol=0, atol=1e-12)
+    x_dist, y_dist = 12.0, 4.0
+    width = max(x_dist, y_dist * 4 / 3) * 2 * 1.4
+    torch.testing.assert_close(box[0, 2] - box[0, 0], torch.tensor(width, dtype=torch.float64, device=device))
+    wide = zoom_box(None, T, K, mask_obs=_rect_mask(1, device, [(5, 20, 39, 25)]), aspect=4 / 3,
+                    rend_bounds=bounds)
+    assert float(wide[0, 2] - wide[0, 0]) == pytest.approx(abs(4.5 - 31.5) * 2 * 1.4)  # x_dist 27 > 4 * 4 / 3
+
+
 def test_zoom_box_contains_masks_centred_and_keeps_aspect(device, gen):
     B = 6
     K = _K(B, device)
@@ -170,6 +187,12 @@ def test_zoom_box_bad_inputs(device):
     m = _rect_mask(1, device, [(20, 20, 30, 30)])
     with pytest.raises(ShapeError, match="T_co"):
         zoom_box(m, T[:, :3], K)
+    with pytest.raises(ValueError, match="exactly one of the two, got both"):
+        zoom_box(m, T, K, rend_bounds=torch.zeros(1, 4, device=device))
+    with pytest.raises(ValueError, match="exactly one of the two, got neither"):
+        zoom_box(None, T, K)
+    with pytest.raises(ShapeError, match="rend_bounds"):
+        zoom_box(None, T, K, rend_bounds=torch.zeros(1, 3, device=device))
     with pytest.raises(ShapeError, match="mask_rend"):
         zoom_box(m[:, 0], T, K)
     with pytest.raises(ShapeError, match="mask_obs"):

@@ -5,23 +5,23 @@ One **step** synthesises a batch of scenes on the training device
 randomly dilated copy, the scene depth, the ground-truth pose and an initial pose drawn with the paper's
 noise) and then runs ``train_iter`` **iterations** on it. Iteration ``i``:
 
-1. *render* (no gradient): the visibility pass of the current pose in the full image (the rendered mask), as
-   :func:`deepim_warp.refine.refine` does at test time;
-2. *zoom*: the zoom box of paper eq. 1 from the rendered **and** the observed (visible) mask, as training
-   has both; its crop intrinsics ``K_crop``; the observed image, mask and depth resampled in the box;
-3. *render*: the mesh rendered straight into the crop at the network size with ``K_crop`` (RGB, mask, depth)
+1. *zoom* (no gradient): the zoom box of paper eq. 1 from the bounds of the object at the current pose in
+   the full image (its projected vertices clipped to the image, :func:`deepim_warp.refine.projected_bounds`,
+   as :func:`deepim_warp.refine.refine` takes them at test time) **and** the observed (visible) mask's, as
+   training has both; its crop intrinsics ``K_crop``; the observed image, mask and depth resampled in the box;
+2. *render*: the mesh rendered straight into the crop at the network size with ``K_crop`` (RGB, mask, depth)
    under the default headlight, the light refine() renders with;
-4. targets: the flow from the rendered crop to the observed one (:func:`deepim_warp.flow.flow_target`, from
+3. targets: the flow from the rendered crop to the observed one (:func:`deepim_warp.flow.flow_target`, from
    the rendered depth and the relative pose, occlusion-checked against the observed scene depth) and the
    observed visible mask;
-5. *forward*: the 8-channel stack (observed RGB, rendered RGB, observed-mask channel, rendered mask; the
+4. *forward*: the 8-channel stack (observed RGB, rendered RGB, observed-mask channel, rendered mask; the
    observed-mask channel is set by :attr:`TrainConfig.observed_mask_input`: by default the rendered mask, as
    refine() feeds at test time), the network with its auxiliary heads under bf16 autocast on CUDA, the
    update applied to the current pose (:func:`deepim_warp.geometry.delta_to_pose`), and
    :func:`deepim_warp.losses.deepim_loss`: point matching on the mesh's sampled points (against the closest
    symmetric target where the bundle gives symmetries), flow EPE, mask BCE against the visible mask;
-6. *backward* and an Adam update;
-7. the predicted pose, detached, becomes the pose rendered in iteration ``i + 1`` (a prediction that is not
+5. *backward* and an Adam update;
+6. the predicted pose, detached, becomes the pose rendered in iteration ``i + 1`` (a prediction that is not
    finite or not in front of the camera keeps the previous pose).
 
 **Each iteration is one optimizer update.** The paper treats the pose after each iteration as "another
@@ -95,7 +95,7 @@ from deepim_warp.geometry import delta_to_pose, sanitize_delta
 from deepim_warp.losses import deepim_loss, point_matching_loss
 from deepim_warp.mesh import MeshSet
 from deepim_warp.network import DeepIMNet, count_parameters, load_model, save_model
-from deepim_warp.refine import rendered_masks
+from deepim_warp.refine import projected_bounds
 from deepim_warp.render import render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
@@ -132,7 +132,7 @@ SNAPSHOT_AUX_NAME = "snapshot_aux.safetensors"
 """The portable snapshot's auxiliary heads (bfloat16), with the step and the run's config in its metadata."""
 
 PHASES: tuple[str, ...] = ("synth", "render", "zoom", "forward", "backward", "optim")
-"""Timed phases of a step: scene synthesis, rendering (visibility pass + crop render), zoom and targets,
+"""Timed phases of a step: scene synthesis, rendering (the crop render), zoom and targets,
 network forward + loss, backward, optimizer update."""
 
 _CKPT_FORMAT = "deepim-warp-train-checkpoint"
@@ -322,14 +322,11 @@ def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
         pose_init = state.ctx.all_reduce_mean(point_matching_loss(T, T_gt, points, syms).reshape(1))
     per_iter, flags = [], []
     for it in range(cfg.train_iter):
-        with timer("render"), torch.no_grad():
-            # refine()'s own visibility pass: the same rendered mask at test time and here. On CUDA over the
-            # full images: the window's size would be read back to the host (the same mask either way, and
-            # the rasterisation touches the same pixels).
-            visible = rendered_masks(state.objects.mesh_set, T, K, mesh_ids, (H, W), windowed=dev.type != "cuda")
         with timer("zoom"), torch.no_grad():
-            box = zoom_box(visible, T, K, mask_obs=mask_obs, lam=cfg.zoom_lambda, aspect=w / h,
-                           fallback_points=points)
+            # refine()'s own bounds of the rendered object (its projected vertices, clipped to the image: no
+            # rasterization), and the observed visible mask's, as paper eq. 1 takes them in training
+            bounds, _ = projected_bounds(state.objects.mesh_set, T, K, mesh_ids, (H, W))
+            box = zoom_box(None, T, K, mask_obs=mask_obs, lam=cfg.zoom_lambda, aspect=w / h, rend_bounds=bounds)
             K_crop = crop_intrinsics(K, box, (h, w))
             crops = {"rgb": image, "mask": mask_obs, "depth": depth_obs}
             if cfg.observed_mask_input == "observed":
