@@ -167,25 +167,9 @@ def zoom_box(
     c = p[:, :2] / p[:, 2:3]  # (B, 2): (x_c, y_c); x and y go together (each tensor op is a kernel launch)
 
     if rend_bounds is not None:
-        bounds, nonempty = rend_bounds.to(dtype), None
+        bounds = rend_bounds.to(dtype)
     else:
-        bounds, nonempty = _mask_bounds(mask_rend, dtype)  # (B, 4) l, t, r, b
-    if nonempty is None:
-        pass
-    elif fallback_points is not None and not checking_values():
-        # Inside trusted(): every sample's fallback bounds, taken where its mask is empty, with no host read
-        # (which samples are empty is never read back; nor whether their points are in front of the camera).
-        bounds = torch.where(nonempty.unsqueeze(-1), bounds, _projected_bounds(fallback_points, T_co, K, B, None))
-    # Inside trusted() without fallback points, the caller guarantees non-empty masks (no host sync).
-    elif (fallback_points is not None or checking_values()) and not bool(nonempty.all()):
-        empty = (~nonempty).nonzero().flatten().tolist()
-        if fallback_points is None:
-            raise ValueError(
-                f"mask_rend: expected a non-empty rendered mask, got an empty one for samples {empty}; "
-                "pass fallback_points (model points in the object frame) to use their projection instead"
-            )
-        fb = _projected_bounds(fallback_points, T_co, K, B, empty)
-        bounds = torch.where(nonempty.unsqueeze(-1), bounds, fb)
+        bounds = _rendered_bounds(mask_rend, T_co, K, B, dtype, fallback_points)
 
     # (x_dist, y_dist): the larger distance from the centre to the (left, right) and (top, bottom) bounds.
     dist = (bounds.reshape(B, 2, 2) - c[:, None]).abs().amax(dim=1)
@@ -333,6 +317,28 @@ def _resample(x: torch.Tensor, grid: torch.Tensor, mode: str) -> torch.Tensor:
     # Weight of the valid (depth > 0) input pixels among the bilinear taps: 1 when no tap is empty.
     weight = F.grid_sample((x > 0).to(x.dtype), g, mode="bilinear", padding_mode="zeros", align_corners=False)
     return torch.where(weight > 1 - 1e-4, bilinear, nearest)
+
+
+def _rendered_bounds(mask_rend: torch.Tensor, T_co: torch.Tensor, K: torch.Tensor, B: int, dtype: torch.dtype,
+                     fallback_points: torch.Tensor | None) -> torch.Tensor:
+    """:func:`zoom_box`'s ``(B, 4)`` bounds of the rendered mask, with the projected ``fallback_points``' where
+    it is empty."""
+    bounds, nonempty = _mask_bounds(mask_rend, dtype)  # (B, 4) l, t, r, b
+    if fallback_points is not None and not checking_values():
+        # Inside trusted(): every sample's fallback bounds, taken where its mask is empty, with no host read
+        # (which samples are empty is never read back; nor whether their points are in front of the camera).
+        return torch.where(nonempty.unsqueeze(-1), bounds, _projected_bounds(fallback_points, T_co, K, B, None))
+    # Inside trusted() without fallback points, the caller guarantees non-empty masks (no host sync).
+    if (fallback_points is not None or checking_values()) and not bool(nonempty.all()):
+        empty = (~nonempty).nonzero().flatten().tolist()
+        if fallback_points is None:
+            raise ValueError(
+                f"mask_rend: expected a non-empty rendered mask, got an empty one for samples {empty}; "
+                "pass fallback_points (model points in the object frame) to use their projection instead"
+            )
+        fb = _projected_bounds(fallback_points, T_co, K, B, empty)
+        bounds = torch.where(nonempty.unsqueeze(-1), bounds, fb)
+    return bounds
 
 
 def _mask_bounds(mask: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
