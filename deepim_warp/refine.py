@@ -638,8 +638,9 @@ def projected_bounds(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_i
     This is the zoom box's input in :func:`refine` and in training (paper eq. 1 takes the bounds of the rendered
     mask). A covered pixel centre lies inside the projected triangles and so inside these bounds: the bounds of
     the mask :func:`rendered_masks` would rasterize (pixel extents, +-0.5 px around its outermost centres) are
-    within these up to half a pixel on each side, and equal to them up to pixel quantisation for an object in
-    front of the camera (``tests/test_refine.py``). No host sync, shapes independent of the poses.
+    within these up to half a pixel on each side; for an object inside the image the two agree within half a
+    pixel (the silhouette's extremes are vertices), and for one that the image's border cuts these can be wider
+    where it leaves past a corner (``tests/test_refine.py``). No host sync, shapes independent of the poses.
     """
     H, W = size
     _, _, lo, hi, ok = _vertex_bounds(mesh_set, T, K, mesh_ids)
