@@ -22,7 +22,7 @@ import torch.nn.functional as F
 import warp as wp
 from torch import nn
 
-from deepim_warp.kernels.pointwise import bias_leaky_relu_kernel, stack_nhwc_kernel, stack_s2d_kernel, vec6f, vec6i
+from deepim_warp.kernels.pointwise import bias_leaky_relu_kernel, stack_nhwc_kernel, vec6f, vec6i
 from deepim_warp.warp_runtime import warp_device, warp_stream
 
 __all__ = ["bias_leaky_relu", "bilinear_resize", "conv_leaky_relu", "space_to_depth_conv", "space_to_depth_input",
@@ -45,7 +45,6 @@ _OVERLOADS = {
 
 _STACK_DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 _STACK_OVERLOADS = {dt: wp.overload(stack_nhwc_kernel, {"y": wp.array(dtype=_WP[dt])}) for dt in _STACK_DTYPES}
-_S2D_OVERLOADS = {dt: wp.overload(stack_s2d_kernel, {"y": wp.array(dtype=_WP[dt])}) for dt in _STACK_DTYPES}
 STACK_MAX_PARTS = 6
 """The most parts :func:`stack_channels_last` takes."""
 
@@ -80,19 +79,22 @@ def stack_channels_last(parts: list[torch.Tensor], dtype: torch.dtype, shifts: l
     pad = STACK_MAX_PARTS - len(parts)
     arrays = [wp.from_torch(p.view(-1), return_ctype=True) for p in parts]
     arrays += [arrays[0]] * pad  # unused (0 channels)
-    head = [*arrays, vec6i(*(chans + [0] * pad)), vec6f(*([float(v) for v in shifts] + [0.0] * pad))]
-    if space_to_depth:
+    if space_to_depth:  # 2x2 blocks of the stack padded by r + 1 before, r - 1 after
         r = space_to_depth // 2
-        hh, wh = (h + 2 * r) // 2, (w + 2 * r) // 2
-        y = torch.empty(b, 4 * c, hh, wh, dtype=dtype, device=dev, memory_format=torch.channels_last)
-        kernel, dim, inputs = _S2D_OVERLOADS[dtype], b * hh * wh, [*head, h, w, r + 1, hh, wh]
+        block, before, hh, wh = 2, r + 1, (h + 2 * r) // 2, (w + 2 * r) // 2
     else:
-        y = torch.empty(b, c, h, w, dtype=dtype, device=dev, memory_format=torch.channels_last)
-        kernel, dim, inputs = _STACK_OVERLOADS[dtype], b * h * w, [*head, h * w]
+        block, before, hh, wh = 1, 0, h, w
+    y = torch.empty(b, block * block * c, hh, wh, dtype=dtype, device=dev, memory_format=torch.channels_last)
     if y.numel() == 0:
         return y
-    wp.launch(kernel, dim=dim, inputs=[*inputs, wp.from_torch(y.permute(0, 2, 3, 1).reshape(-1), return_ctype=True)],
-              device=warp_device(dev), stream=warp_stream(dev))
+    wp.launch(
+        _STACK_OVERLOADS[dtype],
+        dim=b * hh * wh,
+        inputs=[*arrays, vec6i(*(chans + [0] * pad)), vec6f(*([float(v) for v in shifts] + [0.0] * pad)),
+                h, w, block, before, hh, wh, wp.from_torch(y.permute(0, 2, 3, 1).reshape(-1), return_ctype=True)],
+        device=warp_device(dev),
+        stream=warp_stream(dev),
+    )
     return y
 
 

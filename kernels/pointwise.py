@@ -1,6 +1,6 @@
 """Per-element kernels for the network: a convolution's bias and its LeakyReLU in one pass, and the input stack
-written in channels_last order in one pass (``stack_nhwc_kernel``), or straight into the padded space-to-depth
-layout of conv1's stride-1 form (``stack_s2d_kernel``).
+written in channels_last order in one pass, or straight into the padded space-to-depth layout of conv1's
+stride-1 form (``stack_nhwc_kernel``).
 
 cuDNN returns a convolution without its bias, and torch then adds the bias in a broadcast kernel that cannot
 vectorise over a channels_last tensor, before LeakyReLU reads and writes the whole activation again. Here both
@@ -46,9 +46,17 @@ def bias_leaky_relu_kernel(
 
 
 @wp.func
-def _stack_part(p: wp.array(dtype=wp.float32), c: int, shift: float, b: int, r: int, hw: int, y: Any, base: int):
+def _stack_part(p: wp.array(dtype=wp.float32), c: int, shift: float, b: int, r0: int, c0: int, h: int, w: int,
+                block: int, y: Any, base: int):
     for k in range(c):
-        y[base + k] = y.dtype(p[(b * c + k) * hw + r] + shift)
+        for dy in range(block):
+            for dx in range(block):
+                r = r0 + dy
+                col = c0 + dx
+                v = float(0.0)  # the convolution's zero padding (of the shifted stack)
+                if r >= 0 and r < h and col >= 0 and col < w:
+                    v = p[((b * c + k) * h + r) * w + col] + shift
+                y[base + (k * block + dy) * block + dx] = y.dtype(v)
 
 
 @wp.kernel
@@ -61,83 +69,41 @@ def stack_nhwc_kernel(
     p5: wp.array(dtype=wp.float32),
     channels: vec6i,
     shifts: vec6f,
-    hw: int,
-    y: wp.array(dtype=Any),
-):
-    """The network input stack in NHWC order from up to six float32 NCHW parts (``channels[j]`` of part ``j``,
-    0 for none), each plus ``shifts[j]``: one thread a pixel reads each part's planes (coalesced) and writes the
-    pixel's channels next to each other, rounded once to ``y``'s type."""
-    q = wp.tid()  # pixel b * hw + r
-    b = q // hw
-    r = q - b * hw
-    total = channels[0] + channels[1] + channels[2] + channels[3] + channels[4] + channels[5]
-    base = q * total
-    _stack_part(p0, channels[0], shifts[0], b, r, hw, y, base)
-    base += channels[0]
-    _stack_part(p1, channels[1], shifts[1], b, r, hw, y, base)
-    base += channels[1]
-    _stack_part(p2, channels[2], shifts[2], b, r, hw, y, base)
-    base += channels[2]
-    _stack_part(p3, channels[3], shifts[3], b, r, hw, y, base)
-    base += channels[3]
-    _stack_part(p4, channels[4], shifts[4], b, r, hw, y, base)
-    base += channels[4]
-    _stack_part(p5, channels[5], shifts[5], b, r, hw, y, base)
-
-
-@wp.func
-def _s2d_part(p: wp.array(dtype=wp.float32), c: int, shift: float, b: int, r0: int, c0: int, h: int, w: int, y: Any,
-              base: int):
-    for k in range(c):
-        for dy in range(2):
-            for dx in range(2):
-                r = r0 + dy
-                col = c0 + dx
-                v = float(0.0)  # the convolution's zero padding (of the shifted stack)
-                if r >= 0 and r < h and col >= 0 and col < w:
-                    v = p[((b * c + k) * h + r) * w + col] + shift
-                y[base + 4 * k + 2 * dy + dx] = y.dtype(v)
-
-
-@wp.kernel
-def stack_s2d_kernel(
-    p0: wp.array(dtype=wp.float32),
-    p1: wp.array(dtype=wp.float32),
-    p2: wp.array(dtype=wp.float32),
-    p3: wp.array(dtype=wp.float32),
-    p4: wp.array(dtype=wp.float32),
-    p5: wp.array(dtype=wp.float32),
-    channels: vec6i,
-    shifts: vec6f,
     h: int,
     w: int,
+    block: int,
     pad: int,
     hh: int,
     wh: int,
     y: wp.array(dtype=Any),
 ):
-    """The input stack of ``stack_nhwc_kernel`` (up to six float32 NCHW parts, each plus its shift), zero-padded
-    by ``pad`` before (the rest after) and with each 2x2 block of pixels made one pixel of 4x the channels, in
-    NHWC order: ``y`` is ``(b, hh, wh, 4 * C)``, channel ``4 c + 2 dy + dx`` of output pixel ``(i, j)`` holding
-    input channel ``c`` at row ``2 i + dy - pad``, column ``2 j + dx - pad`` (``F.pixel_unshuffle``'s order). One
-    thread an output pixel, its ``4 * C`` channels stored together."""
+    """The network input stack in NHWC order from up to six float32 NCHW parts (``channels[j]`` of part ``j``,
+    0 for none), each plus ``shifts[j]``, rounded once to ``y``'s type; one thread an output pixel, its channels
+    stored together (the parts' planes read coalesced).
+
+    ``block`` 1 (``pad`` 0, ``(hh, wh) = (h, w)``): the plain stack, ``y`` ``(b, h, w, C)``. ``block`` 2: the
+    stack zero-padded by ``pad`` before (the rest after) with each 2x2 block of pixels made one pixel of 4x the
+    channels, conv1's space-to-depth input: ``y`` ``(b, hh, wh, 4 C)``, channel ``4 c + 2 dy + dx`` of output
+    pixel ``(i, j)`` holding input channel ``c`` at row ``2 i + dy - pad``, column ``2 j + dx - pad``
+    (``F.pixel_unshuffle``'s order)."""
     q = wp.tid()  # output pixel (b * hh + i) * wh + j
     b = q // (hh * wh)
     ij = q - b * hh * wh
     i = ij // wh
     j = ij - i * wh
-    r0 = 2 * i - pad
-    c0 = 2 * j - pad
+    r0 = block * i - pad
+    c0 = block * j - pad
+    n = block * block  # output channels per input channel
     total = channels[0] + channels[1] + channels[2] + channels[3] + channels[4] + channels[5]
-    base = q * 4 * total
-    _s2d_part(p0, channels[0], shifts[0], b, r0, c0, h, w, y, base)
-    base += 4 * channels[0]
-    _s2d_part(p1, channels[1], shifts[1], b, r0, c0, h, w, y, base)
-    base += 4 * channels[1]
-    _s2d_part(p2, channels[2], shifts[2], b, r0, c0, h, w, y, base)
-    base += 4 * channels[2]
-    _s2d_part(p3, channels[3], shifts[3], b, r0, c0, h, w, y, base)
-    base += 4 * channels[3]
-    _s2d_part(p4, channels[4], shifts[4], b, r0, c0, h, w, y, base)
-    base += 4 * channels[4]
-    _s2d_part(p5, channels[5], shifts[5], b, r0, c0, h, w, y, base)
+    base = q * n * total
+    _stack_part(p0, channels[0], shifts[0], b, r0, c0, h, w, block, y, base)
+    base += n * channels[0]
+    _stack_part(p1, channels[1], shifts[1], b, r0, c0, h, w, block, y, base)
+    base += n * channels[1]
+    _stack_part(p2, channels[2], shifts[2], b, r0, c0, h, w, block, y, base)
+    base += n * channels[2]
+    _stack_part(p3, channels[3], shifts[3], b, r0, c0, h, w, block, y, base)
+    base += n * channels[3]
+    _stack_part(p4, channels[4], shifts[4], b, r0, c0, h, w, block, y, base)
+    base += n * channels[4]
+    _stack_part(p5, channels[5], shifts[5], b, r0, c0, h, w, block, y, base)
