@@ -173,7 +173,7 @@ def refine(
         amp: run the network under bfloat16 autocast. None: on CUDA yes, on CPU no.
         cuda_graph: run the whole loop (all ``iters`` iterations of a batch) as one CUDA graph: captured
             on the first call for a given model, meshes, batch size, image size, ``iters`` and options,
-            then replayed, which removes the Python and launch overhead of the ~600 operators of each
+            then replayed, which removes the Python and launch overhead of the ~450 operators of each
             iteration (the latency of small batches). Every object goes through every iteration in
             fixed-shape tensors (one left out is computed on a stand-in and discarded), so a call does more
             GPU work and the first call pays for the
