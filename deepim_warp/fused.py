@@ -26,7 +26,7 @@ from deepim_warp.kernels.pointwise import bias_leaky_relu_kernel, stack_nhwc_ker
 from deepim_warp.warp_runtime import warp_device, warp_stream
 
 __all__ = ["bias_leaky_relu", "bilinear_resize", "conv_leaky_relu", "space_to_depth_conv", "space_to_depth_input",
-           "space_to_depth_weight", "stack_channels_last"]
+           "space_to_depth_layout", "space_to_depth_weight", "stack_channels_last"]
 
 _WP = {torch.float32: wp.float32, torch.float64: wp.float64, torch.float16: wp.float16, torch.bfloat16: wp.bfloat16}
 
@@ -79,9 +79,8 @@ def stack_channels_last(parts: list[torch.Tensor], dtype: torch.dtype, shifts: l
     pad = STACK_MAX_PARTS - len(parts)
     arrays = [wp.from_torch(p.view(-1), return_ctype=True) for p in parts]
     arrays += [arrays[0]] * pad  # unused (0 channels)
-    if space_to_depth:  # 2x2 blocks of the stack padded by r + 1 before, r - 1 after
-        r = space_to_depth // 2
-        block, before, hh, wh = 2, r + 1, (h + 2 * r) // 2, (w + 2 * r) // 2
+    if space_to_depth:  # 2x2 blocks of the padded stack
+        block, (before, hh, wh) = 2, space_to_depth_layout(h, w, space_to_depth)
     else:
         block, before, hh, wh = 1, 0, h, w
     y = torch.empty(b, block * block * c, hh, wh, dtype=dtype, device=dev, memory_format=torch.channels_last)
@@ -205,6 +204,16 @@ def conv_leaky_relu(conv: nn.Conv2d | nn.ConvTranspose2d, x: torch.Tensor, slope
     return bias_leaky_relu(out, conv.bias, slope)
 
 
+def space_to_depth_layout(h: int, w: int, kernel: int) -> tuple[int, int, int]:
+    """The geometry of :func:`space_to_depth_input`'s layout for an ``h x w`` input (even) and an odd ``kernel``
+    ``k``: ``(before, hh, wh)``, the zero padding before the first row and column (``k // 2 + 1``; ``k // 2 - 1``
+    after the last) and the height and width of the rearranged input, ``(h + k - 1) / 2`` and ``(w + k - 1) / 2``.
+    One definition for the torch rearrangement, the input stack's kernel writing the same layout, and the
+    network's check of what it is given."""
+    r = kernel // 2
+    return r + 1, (h + 2 * r) // 2, (w + 2 * r) // 2
+
+
 def space_to_depth_input(x: torch.Tensor, kernel: int) -> torch.Tensor:
     """``(b, c, h, w)`` -> ``(b, 4c, (h + k - 1) / 2, (w + k - 1) / 2)``: ``x`` padded by ``k // 2 + 1`` before
     and ``k // 2 - 1`` after, each 2x2 block of pixels made one pixel of 4x the channels (channel ``4c + 2p + q``
@@ -213,11 +222,11 @@ def space_to_depth_input(x: torch.Tensor, kernel: int) -> torch.Tensor:
     b, c, h, w = x.shape
     if h % 2 or w % 2:
         raise ValueError(f"x: expected an even height and width, got {h} x {w}")
-    r = kernel // 2
-    xp = F.pad(x, (r + 1, r - 1, r + 1, r - 1))  # (b, c, h + 2r, w + 2r), both even
+    before, hh, wh = space_to_depth_layout(h, w, kernel)
+    after = 2 * hh - h - before
+    xp = F.pad(x, (before, after, before, after))  # (b, c, 2 hh, 2 wh)
     if not _channels_last(x):
         return F.pixel_unshuffle(xp, 2)
-    hh, wh = (h + 2 * r) // 2, (w + 2 * r) // 2
     # NHWC memory: (b, hh, 2, wh, 2, c) -> (b, hh, wh, c, 2, 2), i.e. channels_last (b, 4c, hh, wh)
     nhwc = xp.permute(0, 2, 3, 1).contiguous().view(b, hh, 2, wh, 2, c)
     return nhwc.permute(0, 1, 3, 5, 2, 4).reshape(b, hh, wh, 4 * c).permute(0, 3, 1, 2)

@@ -97,7 +97,13 @@ from torch import nn
 
 from deepim_warp.checks import ShapeError, check_float, check_number, check_shape, checking_values
 from deepim_warp.files import atomic_write
-from deepim_warp.fused import bilinear_resize, conv_leaky_relu, space_to_depth_input, stack_channels_last
+from deepim_warp.fused import (
+    bilinear_resize,
+    conv_leaky_relu,
+    space_to_depth_input,
+    space_to_depth_layout,
+    stack_channels_last,
+)
 
 __all__ = [
     "DEFAULT_WEIGHTS",
@@ -475,9 +481,8 @@ class DeepIMNet(nn.Module):
 
     def _s2d_size(self) -> tuple[int, int]:
         """The height and width of :meth:`make_input`'s space-to-depth layout."""
-        k = self.encoder["conv1"].kernel_size[0]
-        h, w = self.config.input_size
-        return (h + k - 1) // 2, (w + k - 1) // 2
+        _, hh, wh = space_to_depth_layout(*self.config.input_size, self.encoder["conv1"].kernel_size[0])
+        return hh, wh
 
     def _check_obj_idx(self, obj_idx: torch.Tensor | None, B: int, device: torch.device) -> torch.Tensor | None:
         cfg = self.config
