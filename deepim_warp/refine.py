@@ -578,8 +578,9 @@ def rendered_masks(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids
     batch of hand-sized objects in a VGA image this rasterizes ~30x fewer pixels than the full images.
 
     The window's size is read back to the host (one sync). ``windowed=False`` rasterizes the full images
-    instead: the same mask, with no host sync and shapes that do not depend on the poses (what a CUDA graph
-    needs, see ``refine(..., cuda_graph=True)``).
+    instead: the same mask, with no host sync and shapes that do not depend on the poses (for a caller that
+    captures a CUDA graph; :func:`refine` itself no longer rasterizes the full image, see
+    :func:`projected_bounds`).
     """
     H, W = size
     b = T.shape[0]

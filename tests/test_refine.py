@@ -306,7 +306,7 @@ def test_zoom_boxes_come_from_the_projected_bounds(device, gen, box, sphere):
 
 
 def test_windowed_visibility_masks_are_the_full_renders_masks(device, box, sphere):
-    """rendered_masks in a window (default) and over the full image (the CUDA-graph path) give exactly the
+    """rendered_masks in a window (default) and over the full image (no host sync) give exactly the
     mask render() returns: objects inside, cut by each border, far and small, behind the camera, out of view."""
     ts = [(0.0, 0.0, 0.5), (0.19, 0.0, 0.5), (-0.19, 0.0, 0.5), (0.0, 0.14, 0.45), (0.0, -0.15, 0.5),
           (0.01, -0.01, 2.0), (0.0, 0.0, -0.5), (1.5, 0.0, 0.5), (0.03, 0.02, 0.12)]
