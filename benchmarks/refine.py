@@ -6,8 +6,8 @@ whole calls of ``refine(..., iters=N)`` and reads the per-phase seconds that ref
 comes from profiled calls and the headline latency from unprofiled ones, the two alternating). Phases:
 
 - ``prepare``: input checks, conversion and transfer (once per call);
-- ``render``: the full-image visibility pass for the zoom box and the render into the crop;
-- ``zoom``: zoom box, crop intrinsics, resampling of the observed image;
+- ``render``: the render into the crop;
+- ``zoom``: the projected vertices' bounds, zoom box, crop intrinsics, resampling of the observed image;
 - ``network``: building the input stack and the forward pass (bf16 autocast on CUDA; channels_last weights);
 - ``update``: the disentangled update (``delta_to_pose``) and the update sizes.
 
