@@ -413,13 +413,19 @@ def test_lr_schedule_divides_by_ten_at_half_and_three_quarters():
     assert warm.lr_at(0) == pytest.approx(1e-5) and warm.lr_at(9) == pytest.approx(1e-4)
 
 
-def test_time_budget_sizes_the_run_and_its_schedule(tmp_path, bundle):
+def test_time_budget_sizes_the_run_and_its_schedule(tmp_path, bundle, capsys):
     cfg = dataclasses.replace(tiny(), total_steps=1000, time_budget_minutes=1.0)
     assert cfg.lr_at(0, 29.0) == cfg.lr and cfg.lr_at(0, 30.0) == pytest.approx(cfg.lr * 0.1)
     assert cfg.lr_at(0, 45.0) == pytest.approx(cfg.lr * 0.01) and cfg.lr_at(500, 0.0) == pytest.approx(cfg.lr * 0.1)
     short = _cfg(tmp_path, "run", total_steps=1000, time_budget_minutes=1e-4)  # 6 ms: over after one step
-    res = train(short, device="cpu", assets_path=bundle, progress=False)
+    res = train(short, device="cpu", assets_path=bundle, progress=True)
     assert res.finished and res.step == 1 and res.export_path is not None
+    # The bar shows the budget's progress (not step 1 of total_steps' 1,000, with a remaining time to match).
+    bar = capsys.readouterr().err.split("\r")[-1]
+    assert "train x1 step 1: 100%|" in bar and "/1000" not in bar, bar
+    steps = _cfg(tmp_path, "steps", total_steps=1)
+    train(steps, device="cpu", assets_path=bundle, progress=True)
+    assert "1/1 [" in capsys.readouterr().err.split("\r")[-1]
     with pytest.raises(ValueError, match="time_budget_minutes"):
         replace_path(tiny(), "time_budget_minutes", 0.0)
 

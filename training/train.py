@@ -293,6 +293,41 @@ def _fused_adam(device: torch.device) -> bool:
     return device.type == "cuda"
 
 
+class _ProgressBar:
+    """The training bar (rank 0). Without a time budget it counts steps out of ``total_steps``. With one, the run
+    ends at the budget long before ``total_steps`` (a cap of a million steps in the presets), so a bar in steps
+    would show a remaining time of days: it shows the run's progress instead (:meth:`TrainConfig.progress`, the
+    fraction the learning-rate milestones are fractions of) in tenths of a percent, with the step in its
+    description and the remaining time estimated from that fraction."""
+
+    def __init__(self, config: TrainConfig, step: int, train_seconds: float, world_size: int):
+        self.config = config
+        self.desc = f"train x{world_size}"
+        if config.time_budget_minutes is None:
+            self.bar = tqdm(total=config.total_steps, initial=step, unit="step", dynamic_ncols=True, desc=self.desc)
+        else:
+            self.bar = tqdm(total=1000, initial=self._permille(step, train_seconds), dynamic_ncols=True,
+                            desc=f"{self.desc} step {step}",
+                            bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}<{remaining}{postfix}")
+
+    def _permille(self, step: int, train_seconds: float) -> int:
+        return min(1000, int(1000 * self.config.progress(step, train_seconds)))
+
+    def advance(self, step: int, train_seconds: float) -> None:
+        """After step ``step`` (1-based count of steps done), ``train_seconds`` of training in all."""
+        if self.config.time_budget_minutes is None:
+            self.bar.update(1)
+            return
+        self.bar.set_description_str(f"{self.desc} step {step}", refresh=False)
+        self.bar.update(self._permille(step, train_seconds) - self.bar.n)
+
+    def set_postfix(self, **kw) -> None:
+        self.bar.set_postfix(**kw)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
 def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
     """Synthesise a batch and run ``train_iter`` iterations, each with one update; returns the loss terms.
 
@@ -817,10 +852,7 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
     done = lambda: config.progress(step, train_seconds) >= 1.0
     step = start_step
     result = TrainResult(step=start_step, finished=done(), stop_reason=None, model=model)
-    bar = None
-    if progress and ctx.is_main:
-        bar = tqdm(total=config.total_steps, initial=start_step, unit="step", dynamic_ncols=True,
-                   desc=f"train x{ctx.world_size}")
+    bar = _ProgressBar(config, start_step, train_seconds, ctx.world_size) if progress and ctx.is_main else None
     interval: dict[str, float] = {}
     timer = _Timer(dev)
     t_interval = time.perf_counter()
@@ -880,18 +912,21 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
                                             samples_s=f"{row['samples_per_s']:.0f}",
                                             render=f"{row['share_render'] or 0:.0%}")
                         else:  # no bar (a log file, a remote command): one line per log row
+                            done_frac = config.progress(step, train_seconds)
+                            budget = ("" if config.time_budget_minutes is None else
+                                      f" of {config.time_budget_minutes:g} ({done_frac:.0%})")
                             shares = " ".join(f"{p} {row[f'share_{p}']:.0%}" for p in PHASES
                                               if row[f"share_{p}"] is not None)
                             print(f"step {step}/{config.total_steps} loss {row['loss']:.4f} pose {pose} "
                                   f"flow {row['flow']:.3f} mask {row['mask']:.3f} lr {lr:.2g} | "
                                   f"{row['samples_per_s']:.0f} samples/s, {row['sample_iters_per_s']:.0f} "
-                                  f"sample-iters/s | {shares} | {train_seconds / 60:.1f} min", flush=True)
+                                  f"sample-iters/s | {shares} | {train_seconds / 60:.1f} min{budget}", flush=True)
                     interval.clear()
                     timer = _Timer(dev)
                     steps_in_interval = 0
                     t_interval = time.perf_counter()
                 if bar is not None:
-                    bar.update(1)
+                    bar.advance(step, train_seconds)
 
                 if step % config.checkpoint_interval == 0 and not done():
                     _save_checkpoint(state, step, train_seconds, ckpt_path)
