@@ -8,8 +8,10 @@ channels_last on CUDA, as the network runs them):
 
 1. ``bias + LeakyReLU`` over the ten encoder activations of one forward pass, summed:
    - ``torch``: ``F.leaky_relu(x + bias[:, None, None])``, torch's broadcast add and its activation;
-   - ``warp x1``: :func:`deepim_warp.fused.bias_leaky_relu` with one element a thread (the kernel before);
-   - ``warp``: the same kernel with up to :data:`deepim_warp.fused.PER_THREAD` elements a thread (the default);
+   - ``warp x1``: :func:`deepim_warp.fused.bias_leaky_relu` with one element a thread (the thirteenth session's);
+   - ``warp runs``: up to :data:`deepim_warp.fused.PER_THREAD` consecutive elements a thread (the twelfth
+     session's, :data:`deepim_warp.fused.STRIDED` off);
+   - ``warp``: up to that many elements a thread, strided so that a warp's loads are coalesced (the default);
    and the effective bandwidth of each (one read and one write of the activations).
 2. the auxiliary heads' upsampling, 3 channels from 1/16 of the input to the input size, forward + backward:
    - ``interpolate``: ``F.interpolate(bilinear)`` on the bf16 maps, as under autocast before;
@@ -61,12 +63,13 @@ def _bias_act(variant: str):
     if variant == "torch":
         return lambda x, b: F.leaky_relu(x + b.to(x.dtype)[:, None, None], _SLOPE)
 
-    def run(x, b, n=fused.PER_THREAD if variant == "warp" else 1):
-        saved, fused.PER_THREAD = fused.PER_THREAD, n
+    def run(x, b, n=1 if variant == "warp x1" else fused.PER_THREAD, strided=variant == "warp"):
+        saved = fused.PER_THREAD, fused.STRIDED
+        fused.PER_THREAD, fused.STRIDED = n, strided
         try:
             return fused.bias_leaky_relu(x, b, _SLOPE)
         finally:
-            fused.PER_THREAD = saved
+            fused.PER_THREAD, fused.STRIDED = saved
     return run
 
 
@@ -101,7 +104,7 @@ def main() -> None:
             with open(args.json, "w") as f:
                 json.dump(result, f, indent=1)
 
-    acts = ("torch", "warp x1", "warp")
+    acts = ("torch", "warp x1", "warp runs", "warp")
     print(f"# bias + LeakyReLU over the 10 encoder activations of one forward pass, {dtype}, on {machine(device)}")
     cols = [f"{v} ms" for v in acts] + [f"{v} GB/s" for v in acts]
     print(f"| input | batch | width | MB | {' | '.join(cols)} | max diff |")

@@ -112,15 +112,41 @@ PER_THREAD = 8
 """The most elements one thread of the bias + LeakyReLU kernel takes (see ``deepim_warp.kernels.pointwise``)."""
 
 
+STRIDED = True
+"""Let the bias + LeakyReLU kernel take its elements strided (coalesced) where that layout divides; False: always
+consecutive runs (the twelfth session's kernel; ``benchmarks/pointwise.py`` times both)."""
+
+
 def per_thread(numel: int, inner: int, channels: int) -> int:
-    """Elements per thread for the bias + LeakyReLU kernel: the largest power of two up to :data:`PER_THREAD`
-    that divides the run of elements sharing one channel (NCHW, ``inner`` > 1) or the channel count (NHWC,
-    ``inner`` 1), and so the element count."""
+    """Elements per thread for the bias + LeakyReLU kernel laid out as consecutive runs: the largest power of two
+    up to :data:`PER_THREAD` that divides the run of elements sharing one channel (NCHW, ``inner`` > 1) or the
+    channel count (NHWC, ``inner`` 1), and so the element count."""
     run = channels if inner == 1 else inner
     n = PER_THREAD
     while n > 1 and (run % n or numel % n):
         n //= 2
     return n
+
+
+def per_thread_strided(numel: int, inner: int, channels: int) -> int:
+    """Elements per thread for the kernel's strided layout: the largest power of two up to :data:`PER_THREAD`
+    that divides ``numel`` into a thread count that is a whole number of channel periods (``inner * channels``
+    elements), so each thread's elements share one channel; 1 where none does."""
+    n = PER_THREAD
+    while n > 1 and (numel % n or (numel // n) % (inner * channels)):
+        n //= 2
+    return n
+
+
+def work_layout(numel: int, inner: int, channels: int) -> tuple[int, int, int, int]:
+    """How the kernel covers ``numel`` elements: ``(per_thread, thread_step, elem_step, channel_step)``, strided
+    (coalesced, see ``deepim_warp.kernels.pointwise``) where that takes at least as many elements a thread as
+    consecutive runs do and :data:`STRIDED` is on, else consecutive runs."""
+    n = per_thread(numel, inner, channels)
+    ns = per_thread_strided(numel, inner, channels)
+    if STRIDED and ns >= n and ns > 1:
+        return ns, 1, numel // ns, 0
+    return n, n, 1, int(inner == 1)
 
 
 def _launch(x: torch.Tensor, bias: torch.Tensor, slope: float) -> torch.Tensor:
@@ -133,7 +159,7 @@ def _launch(x: torch.Tensor, bias: torch.Tensor, slope: float) -> torch.Tensor:
     yf, _ = _flat(y)
     b = bias.detach().to(_bias_dtype(x.dtype)).contiguous()
     if xf.numel():
-        n = per_thread(xf.numel(), inner, x.shape[1])
+        n, thread_step, elem_step, channel_step = work_layout(xf.numel(), inner, x.shape[1])
         wp.launch(
             _OVERLOADS[x.dtype],
             dim=xf.numel() // n,
@@ -144,7 +170,9 @@ def _launch(x: torch.Tensor, bias: torch.Tensor, slope: float) -> torch.Tensor:
                 x.shape[1],
                 float(slope),
                 n,
-                int(inner == 1),
+                thread_step,
+                elem_step,
+                channel_step,
                 wp.from_torch(yf, return_ctype=True),
             ],
             device=warp_device(x.device),

@@ -9,12 +9,24 @@ NHWC); ``inner`` is the distance between two channels in that order (H * W for N
 ``(i // inner) % channels`` of element ``i``. The arithmetic is in the bias' type (float32 for bfloat16 and
 float16 activations), rounded once to the activation's type on the store.
 
-Each thread takes ``per_thread`` consecutive elements, which the caller picks so that they share one channel
-(NCHW: ``inner`` a multiple of it) or run through consecutive channels (NHWC: ``channels`` a multiple of it;
-``channel_step`` 1), and so that it divides the element count: the channel's integer division and remainder are
-then paid once per ``per_thread`` elements instead of once per element. (With one element a thread, the H100
-profile of a batch-64 refinement had this kernel at 17.6 ms for its 40 calls; reading and writing the
-activations once should take about 4 ms at the H100's memory bandwidth, an estimate from their sizes.)
+Each thread takes ``per_thread`` elements, ``elem_step`` apart, the first at ``thread_step`` times its index, so
+the channel's integer division and remainder are paid once per ``per_thread`` elements instead of once per
+element. Two layouts of the work (the caller, ``deepim_warp.fused``, picks one and ``per_thread`` dividing the
+element count):
+
+- strided (``thread_step`` 1, ``elem_step`` the thread count, ``channel_step`` 0): neighbouring threads take
+  neighbouring elements at every step, so each load and store of a warp is one contiguous run (coalesced), and
+  all of a thread's elements lie one whole number of channel periods apart (the thread count a multiple of
+  ``channels`` for NHWC, of ``inner * channels`` for NCHW): one channel, one bias a thread;
+- consecutive (``thread_step`` = ``per_thread``, ``elem_step`` 1): a thread takes a run of neighbours that share
+  one channel (NCHW: ``inner`` a multiple of ``per_thread``; ``channel_step`` 0) or run through consecutive
+  channels (NHWC: ``channels`` a multiple of it; ``channel_step`` 1), so a warp's load touches 32 runs
+  ``per_thread`` elements apart: where the strided layout does not divide (NCHW with a batch not a multiple of
+  ``per_thread``).
+
+(With one element a thread, the H100 profile of a batch-64 refinement had this kernel at 17.6 ms for its 40
+calls; reading and writing the activations once should take about 4 ms at the H100's memory bandwidth, an
+estimate from their sizes.)
 """
 
 from typing import Any
@@ -33,16 +45,19 @@ def bias_leaky_relu_kernel(
     channels: int,
     slope: float,
     per_thread: int,
+    thread_step: int,
+    elem_step: int,
     channel_step: int,
     y: wp.array(dtype=Any),
 ):
-    i0 = wp.tid() * per_thread
+    i0 = wp.tid() * thread_step
     c = (i0 // inner) % channels
     for k in range(per_thread):
-        v = bias.dtype(x[i0 + k]) + bias[c + k * channel_step]
+        i = i0 + k * elem_step
+        v = bias.dtype(x[i]) + bias[c + k * channel_step]
         if v < bias.dtype(0.0):
             v = v * bias.dtype(slope)
-        y[i0 + k] = y.dtype(v)
+        y[i] = y.dtype(v)
 
 
 @wp.func

@@ -31,16 +31,33 @@ def test_matches_torch_bias_add_and_leaky_relu(device, gen, dtype, fmt):
 
 @pytest.mark.parametrize("shape", [(2, 16, 3, 5), (2, 12, 4, 6), (1, 8, 1, 1), (3, 6, 2, 2), (2, 32, 5, 3)])
 @pytest.mark.parametrize("fmt", [torch.contiguous_format, torch.channels_last])
-def test_several_elements_per_thread(device, gen, shape, fmt):
-    # Shapes whose channel runs take 8, 4, 2 and 1 elements per thread, in both layouts: every element once.
-    from deepim_warp.fused import per_thread
+@pytest.mark.parametrize("strided", [True, False])
+def test_several_elements_per_thread(device, gen, shape, fmt, strided, monkeypatch):
+    # Shapes whose channel runs take 8, 4, 2 and 1 elements per thread, in both memory layouts and both layouts
+    # of the work (strided where it divides, else consecutive runs): every element once, with its own channel.
+    import deepim_warp.fused as fused
 
+    monkeypatch.setattr(fused, "STRIDED", strided)
     x = torch.randn(*shape, generator=gen).to(device).contiguous(memory_format=fmt)
     b = torch.randn(shape[1], generator=gen).to(device)
     torch.testing.assert_close(bias_leaky_relu(x, b, 0.1), _reference(x, b, 0.1), rtol=0, atol=0)
-    _, c, h, w = shape
-    assert per_thread(x.numel(), 1, c) == {16: 8, 12: 4, 8: 8, 6: 2, 32: 8}[c]
-    assert per_thread(x.numel(), h * w, c) == {15: 1, 24: 8, 1: 8, 4: 4}[h * w]  # 1x1: both layouts are one
+    n, c, h, w = shape
+    assert fused.per_thread(x.numel(), 1, c) == {16: 8, 12: 4, 8: 8, 6: 2, 32: 8}[c]
+    assert fused.per_thread(x.numel(), h * w, c) == {15: 1, 24: 8, 1: 8, 4: 4}[h * w]  # 1x1: both layouts are one
+    # Strided: a thread count that is a whole number of channel periods (NHWC: the largest power of two up to 8
+    # dividing N * H * W; NCHW: dividing N).
+    assert fused.per_thread_strided(x.numel(), 1, c) == {30: 2, 48: 8, 1: 1, 12: 4}[n * h * w]
+    assert fused.per_thread_strided(x.numel(), h * w, c) == {2: 2, 1: 1, 3: 1}[n]
+
+
+def test_the_network_activations_take_the_strided_layout():
+    # A batch-64 encoder activation in channels_last (refinement at 480x640: conv1's output): 8 elements a
+    # thread, neighbouring threads on neighbouring elements, one channel a thread.
+    from deepim_warp.fused import work_layout
+
+    numel = 64 * 240 * 320 * 64
+    assert work_layout(numel, 1, 64) == (8, 1, numel // 8, 0)
+    assert work_layout(3 * 5 * 5 * 7, 5 * 7, 5) == (1, 1, 1, 0)  # (3, 5, 5, 7) NCHW: odd batch and plane, one a thread
 
 
 def test_an_odd_layout_is_handled(device, gen):
