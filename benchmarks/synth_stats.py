@@ -3,9 +3,10 @@
 Draws ``--batches`` batches with :func:`deepim_warp.training.synth.synthesize` (the preset's or a run's synthesis
 config) and reports, over all targets:
 
-- how many lie wholly outside the image (no projected vertex inside it) and how many the image border cuts (some
-  vertex projects outside it), at ``T_gt`` and at the initial pose ``T_init`` the first iteration renders;
-- the target's size on screen (its projected vertices' box, in pixels, clipped to the image) and its visible
+- how many lie wholly outside the image and how many the image border cuts (their projected vertices' box reaches
+  the border), at ``T_gt`` and at the initial pose ``T_init`` the first iteration renders, from
+  :func:`deepim_warp.refine.projected_bounds`, the bounds training's zoom box takes;
+- the target's size on screen (the diagonal of those bounds, clipped to the image, in pixels) and its visible
   fraction (occlusion; border-cut pixels are not counted as hidden, see :class:`SynthBatch`);
 - the initial poses' rotation and translation errors (paper 4.1's noise, after the redraws past the limit).
 
@@ -27,8 +28,8 @@ from deepim_warp.training.synth import synthesize
 from tqdm import tqdm
 
 from deepim_warp.bench import machine
-from deepim_warp.geometry import project_points, transform_points
 from deepim_warp.metrics import rotation_error, translation_error
+from deepim_warp.refine import projected_bounds
 
 
 def main() -> None:
@@ -53,26 +54,25 @@ def main() -> None:
 
     device = torch.device(args.device)
     assets = load_assets(args.assets, device)
-    vertices = [m.vertices.to(device) for m in assets.meshes]
     generator = torch.Generator().manual_seed(args.seed)
     rows: dict[str, list[torch.Tensor]] = {k: [] for k in (
         "outside_gt", "cut_gt", "outside_init", "cut_init", "size_gt", "visible", "rot_deg", "trans_cm")}
     for _ in tqdm(range(args.batches), desc="batches", unit="batch"):
         b = synthesize(assets, cfg.synth, args.batch_size, generator, device)
         H, W = b.image.shape[-2:]
-        for i in range(args.batch_size):
-            V = vertices[int(b.target[i])]
-            for key, T in (("gt", b.T_gt[i]), ("init", b.T_init[i])):
-                outside, cut, size = _on_screen(V, T.float(), b.K[i].float(), H, W)
-                rows[f"outside_{key}"].append(outside)
-                rows[f"cut_{key}"].append(cut)
-                if key == "gt":
-                    rows["size_gt"].append(size)
+        for key, T in (("gt", b.T_gt), ("init", b.T_init)):
+            bounds, seen = projected_bounds(assets.mesh_set, T.float(), b.K.float(), b.target.long()[:, None], (H, W))
+            # A clipped bound on the border: some vertex projects onto or past it (the vertices' own extremes lie
+            # there with probability zero).
+            edge = torch.tensor([-0.5, -0.5, W - 0.5, H - 0.5], device=bounds.device)
+            rows[f"outside_{key}"].append(~seen)
+            rows[f"cut_{key}"].append(seen & (bounds == edge).any(dim=-1))
+            if key == "gt":
+                rows["size_gt"].append(torch.where(seen, (bounds[:, 2:] - bounds[:, :2]).norm(dim=-1), 0.0))
         rows["visible"].append(b.visible_fraction.float())
         rows["rot_deg"].append(rotation_error(b.T_init.float(), b.T_gt.float()))
         rows["trans_cm"].append(translation_error(b.T_init.float(), b.T_gt.float()))
-    data = {k: torch.stack(v).float().cpu() if v[0].dim() == 0 else torch.cat(v).float().cpu()
-            for k, v in rows.items()}
+    data = {k: torch.cat(v).float().cpu() for k, v in rows.items()}
 
     n = int(data["visible"].numel())
     result = {
@@ -108,21 +108,6 @@ def main() -> None:
 
 
 _QNAMES = ("min", "p10", "median", "p90", "max")
-
-
-def _on_screen(V: torch.Tensor, T: torch.Tensor, K: torch.Tensor, H: int, W: int):
-    """(wholly outside the image, cut by its border, diagonal of the in-image part of the vertex box in px) of
-    the mesh vertices ``V`` at pose ``T``; vertices behind the camera count as outside."""
-    X = transform_points(T, V)
-    front = X[:, 2] > 1e-6
-    uv = project_points(X[front], K)
-    inside = ((uv >= -0.5) & (uv <= torch.tensor([W - 0.5, H - 0.5], device=uv.device))).all(dim=-1)
-    cut = bool((~front).any()) or not bool(inside.all())
-    if not bool(inside.any()):
-        return torch.tensor(True), torch.tensor(cut), torch.tensor(0.0)
-    lo = uv.amin(dim=0).clamp(min=-0.5)
-    hi = torch.minimum(uv.amax(dim=0), torch.tensor([W - 0.5, H - 0.5], device=uv.device))
-    return torch.tensor(False), torch.tensor(cut), (hi - lo).clamp(min=0).norm()
 
 
 def _pct(x: torch.Tensor) -> float:
