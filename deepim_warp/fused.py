@@ -122,18 +122,20 @@ def per_thread(numel: int, inner: int, channels: int) -> int:
     up to :data:`PER_THREAD` that divides the run of elements sharing one channel (NCHW, ``inner`` > 1) or the
     channel count (NHWC, ``inner`` 1), and so the element count."""
     run = channels if inner == 1 else inner
-    n = PER_THREAD
-    while n > 1 and (run % n or numel % n):
-        n //= 2
-    return n
+    return _most_per_thread(lambda n: run % n == 0 and numel % n == 0)
 
 
 def per_thread_strided(numel: int, inner: int, channels: int) -> int:
     """Elements per thread for the kernel's strided layout: the largest power of two up to :data:`PER_THREAD`
     that divides ``numel`` into a thread count that is a whole number of channel periods (``inner * channels``
     elements), so each thread's elements share one channel; 1 where none does."""
+    return _most_per_thread(lambda n: numel % n == 0 and (numel // n) % (inner * channels) == 0)
+
+
+def _most_per_thread(fits) -> int:
+    """The largest power of two up to :data:`PER_THREAD` for which ``fits(n)``, else 1."""
     n = PER_THREAD
-    while n > 1 and (numel % n or (numel // n) % (inner * channels)):
+    while n > 1 and not fits(n):
         n //= 2
     return n
 
