@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import traceback
+import warnings
+from collections.abc import Iterator
 
 import pytest
 import torch
@@ -72,6 +76,39 @@ def cuda_device() -> torch.device:
     if not torch.cuda.is_available():
         pytest.skip("needs a CUDA device")
     return torch.device("cuda")
+
+
+@contextlib.contextmanager
+def _sync_sites() -> Iterator[list[str]]:
+    """Where the host waits for the GPU inside the block: torch's sync debug mode warns at each synchronising
+    call (a read back, a nonzero(), a blocking host-to-device copy); each warning's project frames, innermost
+    first, become one entry of the yielded list, so a failure names every site, not only the first."""
+    sites: list[str] = []
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if "synchroniz" not in str(message):
+            return
+        frames = [f for f in traceback.extract_stack()[:-1]
+                  if any(f"/{d}/" in f.filename for d in ("deepim_warp", "training", "kernels"))]
+        sites.append(" <- ".join(f"{'/'.join(f.filename.split('/')[-2:])}:{f.lineno} {f.name}"
+                                 for f in reversed(frames[-4:])) or f"{filename}:{lineno}")
+
+    torch.cuda.synchronize()
+    with warnings.catch_warnings():  # restores showwarning and the filters on exit
+        warnings.simplefilter("always")
+        warnings.showwarning = show
+        torch.cuda.set_sync_debug_mode("warn")
+        try:
+            yield sites
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+
+
+@pytest.fixture
+def cuda_sync_sites(cuda_device):
+    """A context manager that yields the list of the places where the code inside it made the host wait for the
+    GPU (see :func:`_sync_sites`)."""
+    return _sync_sites
 
 
 @pytest.fixture

@@ -186,18 +186,19 @@ def test_bilinear_resize_bad_input_is_named():
         bilinear_resize(torch.zeros(1, 1, 4, 4), (0, 8))
 
 
-def _stack_parts(gen, b=2, h=5, w=7, chans=(3, 3, 1, 1)):
-    return [torch.rand(b, c, h, w, generator=gen) for c in chans]
+def _stack_parts(gen, b=2, h=5, w=7, chans=(3, 3, 1, 1), device="cpu"):
+    return [torch.rand(b, c, h, w, generator=gen).to(device) for c in chans]
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16])
 @pytest.mark.parametrize("chans", [(3, 3, 1, 1), (3, 3, 1, 1, 1, 1)])
-def test_stack_channels_last_equals_the_torch_writes(gen, dtype, chans):
-    # The kernel (on warp's CPU here) against stack_input's torch path: the same values, rounded once.
+def test_stack_channels_last_equals_the_torch_writes(device, gen, dtype, chans):
+    # The kernel (on warp's CPU here, on CUDA where a GPU is present) against stack_input's torch path: the
+    # same values, rounded once.
     from deepim_warp.fused import stack_channels_last
     from deepim_warp.network import stack_input
 
-    parts = _stack_parts(gen, chans=chans)
+    parts = _stack_parts(gen, chans=chans, device=device)
     shifts = [-0.5] * 4 + [0.0] * (len(chans) - 4)
     got = stack_channels_last(parts, dtype, shifts)
     want = stack_input(parts, channels_last=True, dtype=dtype, shifts=shifts)
@@ -208,12 +209,12 @@ def test_stack_channels_last_equals_the_torch_writes(gen, dtype, chans):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 @pytest.mark.parametrize("k", [3, 7])
-def test_stack_channels_last_writes_the_space_to_depth_layout(gen, dtype, k):
+def test_stack_channels_last_writes_the_space_to_depth_layout(device, gen, dtype, k):
     # The kernel's padded 2x2-block layout against the torch stack rearranged by space_to_depth_input.
     from deepim_warp.fused import stack_channels_last
     from deepim_warp.network import stack_input
 
-    parts = _stack_parts(gen, h=6, w=10)
+    parts = _stack_parts(gen, h=6, w=10, device=device)
     shifts = [-0.5, -0.5, 0.25, 0.0]
     got = stack_channels_last(parts, dtype, shifts, space_to_depth=k)
     want = space_to_depth_input(stack_input(parts, channels_last=True, dtype=dtype, shifts=shifts), k)
@@ -228,17 +229,18 @@ def test_stack_channels_last_writes_the_space_to_depth_layout(gen, dtype, k):
     assert torch.equal(got[0, 4 * 3 + 2 * dy + 1, i, 2], (parts[1][0, 0, 0, 2 * 2 + 1 - r - 1] - 0.5).to(dtype))
 
 
-def test_stack_channels_last_declines_what_it_cannot_write(gen):
+def test_stack_channels_last_declines_what_it_cannot_write(device, gen):
     from deepim_warp.fused import stack_channels_last
 
-    parts = _stack_parts(gen)
+    parts = _stack_parts(gen, device=device)
     zero = [0.0] * 4
     assert stack_channels_last(parts, torch.float64, zero) is None  # no float64 overload
     assert stack_channels_last([*parts[:3], parts[3] > 0.5], torch.float32, zero) is None  # a bool part
     nhwc = parts[0].contiguous(memory_format=torch.channels_last)
     assert stack_channels_last([nhwc, *parts[1:]], torch.float32, zero) is None  # not NCHW
     assert stack_channels_last(parts, torch.float32, zero, space_to_depth=7) is None  # odd width (7)
-    assert stack_channels_last(_stack_parts(gen, h=6, w=8), torch.float32, zero, space_to_depth=4) is None
+    even = _stack_parts(gen, h=6, w=8, device=device)
+    assert stack_channels_last(even, torch.float32, zero, space_to_depth=4) is None  # an even kernel size
     assert stack_channels_last(parts + parts[:3], torch.float32, zero + [0.0] * 3) is None  # 7 parts
     assert stack_channels_last([*parts[:3], parts[3][:, :, :4]], torch.float32, zero) is None  # another size
     grad = parts[0].clone().requires_grad_()

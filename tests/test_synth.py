@@ -302,16 +302,13 @@ def test_mask_dilation_is_kornias_square_and_cross_steps():
 
 
 @pytest.mark.parametrize("style", ["ycb", "occlusion"])
-def test_synthesis_on_cuda_never_waits_for_the_gpu(cuda_device, style):
-    # torch's sync debug mode raises on any operation that makes the host wait for the device: a blocking
+def test_synthesis_on_cuda_never_waits_for_the_gpu(cuda_device, cuda_sync_sites, style):
+    # torch's sync debug mode flags any operation that makes the host wait for the device: a blocking
     # host-to-device copy, a read back, a nonzero() on the device.
     assets = load_assets(device=cuda_device)
     _batch(assets, style=style, device=cuda_device, B=4)  # warm: kernels compiled, buffers cached
-    torch.cuda.synchronize()
-    torch.cuda.set_sync_debug_mode("error")
-    try:
+    with cuda_sync_sites() as sites:
         b = _batch(assets, seed=1, style=style, device=cuda_device, B=4, photo_background_prob=0.5, blur_prob=0.5)
-    finally:
-        torch.cuda.set_sync_debug_mode("default")
+    assert sites == [], "\n".join(sites)
     ref = _batch(assets, seed=1, style=style, device="cpu", B=4, photo_background_prob=0.5, blur_prob=0.5)
     assert torch.equal(b.T_init.cpu(), ref.T_init)  # drawn on the CPU: the same on every device

@@ -257,28 +257,25 @@ def test_nan_loss_with_fused_adam_skips_the_update_on_the_device(tmp_path, bundl
     assert [r["step"] for r in _rows(tmp_path / "run" / LOG_NAME)] == ["1"]
 
 
-def test_a_cuda_step_reads_back_once(cuda_device, tmp_path, monkeypatch):
-    # torch's sync debug mode counts the operations that make the host wait for the GPU: a step (synthesis,
+def test_a_cuda_step_reads_back_once(cuda_device, cuda_sync_sites, tmp_path, monkeypatch):
+    # torch's sync debug mode flags the operations that make the host wait for the GPU: a step (synthesis,
     # four iterations, their updates) should make one, the read of its losses at the end.
-    import warnings
-
-    real, counts = train_mod._step, []
+    real, sites = train_mod._step, []
 
     def counted(state, step, timer):
-        torch.cuda.synchronize()
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            torch.cuda.set_sync_debug_mode("warn")
+        with cuda_sync_sites() as found:
             try:
                 return real(state, step, timer)
             finally:
-                torch.cuda.set_sync_debug_mode("default")
-                counts.append([str(w.message)[:120] for w in caught if "synchroniz" in str(w.message)])
+                sites.append(found)
 
     monkeypatch.setattr(train_mod, "_step", counted)
     cfg = _cfg(tmp_path, "run", total_steps=3, log_interval=100)
     train(cfg, device=cuda_device, progress=False)
-    assert len(counts) == 3 and all(len(c) <= 1 for c in counts[1:]), counts  # the first step warms up
+    assert len(sites) == 3
+    for i, found in enumerate(sites[1:], 2):  # the first step warms up (kernels compiled, caches filled)
+        report = f"step {i}:\n" + "\n".join(found)
+        assert len(found) <= 1 and all(s.startswith("training/train.py") for s in found), report
 
 
 def _ddp_worker(rank: int, world: int, port: int, out_dir: str, bundle: str) -> None:

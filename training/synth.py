@@ -43,7 +43,7 @@ import torch
 import torch.nn.functional as F
 from deepim_warp.training.assets import Assets
 
-from deepim_warp.checks import check_float, check_shape
+from deepim_warp.checks import check_float, check_shape, trusted
 from deepim_warp.geometry import angular_distance, euler_to_rotation_matrix, rotation_matrix_to_euler
 from deepim_warp.render import Light, project_vertices, random_lights, rasterize, render
 from deepim_warp.transfer import to_device
@@ -684,6 +684,16 @@ def synthesize(
         raise ValueError(f"batch_size: expected an int >= 1, got {batch_size!r}")
     g = _check_generator(generator)
     device = torch.device(device)
+    # Every pose, intrinsic and image inside is made here, finite by construction: the renderer's value checks
+    # (which read the device back to the host) are skipped, so the synthesis never waits for the GPU.
+    with trusted():
+        return _draw_and_render(assets, config, batch_size, g, device)
+
+
+def _draw_and_render(
+    assets: Assets, config: SynthConfig, batch_size: int, g: torch.Generator, device: torch.device
+) -> SynthBatch:
+    """:func:`synthesize` after its argument checks."""
     B, (H, W) = batch_size, config.image_size
     gd = torch.Generator(device=device)
     gd.manual_seed(int(torch.randint(0, 2**62, (1,), generator=g)))
