@@ -18,7 +18,8 @@
 # Where the package is not installed (a GPU host with warp, kornia and trimesh on PYTHONPATH only), this
 # checkout is laid out as installed (deepim_warp/ with kernels/ and training/ inside) in a temporary folder
 # put first on PYTHONPATH, and Python runs with -P so the checkout itself does not shadow it. PYTHON (default
-# python3) runs everything; ASSETS=bundle.npz trains on a packed bundle instead of the bundled demo one.
+# python3) runs everything; ASSETS (default out/assets.npz, the bundle gpu_train.sh trains on, else the bundled
+# demo set) is the asset bundle the throughput rows synthesise their scenes from.
 set -u
 out=${1:?usage: gpu_suite.sh OUT_DIR [SECONDS]}
 budget=${2:-540}
@@ -27,6 +28,8 @@ repo=$(dirname "$here")
 mkdir -p "$out"
 t0=$(date +%s)
 . "$here/gpu_layout.sh"
+assets=${ASSETS:-$repo/out/assets.npz}
+[[ -f $assets ]] && a=(--assets "$assets") || { echo "no $assets: the throughput rows use the bundled demo assets"; a=(); }
 left() { echo $(( budget - ($(date +%s) - t0) )); }
 # cap WANT: seconds for the next step, at most WANT and what is left (earlier steps come first).
 cap() { local c=$1 l=$(( $(left) - 5 )); (( l < c )) && c=$l; (( c < 1 )) && c=1; echo "$c"; }
@@ -70,7 +73,7 @@ run refine "refine tables" 120 refine_cuda.txt 30 \
   --kernel-profile "$out/refine_kernels.txt" --json "$out/refine_cuda.json"
 run throughput "training throughput" 200 train_throughput.txt 15 \
   $py "$here/train_throughput.py" --device cuda --steps 20 --input-sizes 480x640 192x256 \
-  ${ASSETS:+--assets "$ASSETS"} --json "$out/train_throughput.json" --kernel-profile "$out/train_kernels.txt" \
+  "${a[@]}" --json "$out/train_throughput.json" --kernel-profile "$out/train_kernels.txt" \
   --conv1-s2d
 step "done"
 pack

@@ -80,8 +80,8 @@ def main() -> None:
             "shares": {p: med(f"share_{p}") for p in PHASES},
         })
 
-    print(f"machine: {machine(device)}; preset {args.preset}; {args.steps} steps per row, medians of "
-          f"{args.log_interval}-step intervals after the first")
+    print(f"machine: {machine(device)}; preset {args.preset}; assets {args.assets or 'the bundled demo set'}; "
+          f"{args.steps} steps per row, medians of {args.log_interval}-step intervals after the first")
     head = ["input", "conv1", "batch", "iters", "width", "samples/s", "sample-iters/s", "step ms"]
     head += [f"{p} %" for p in PHASES]
     print("| " + " | ".join(head) + " |")
@@ -95,8 +95,8 @@ def main() -> None:
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:
-            json.dump({"machine": machine(device), "preset": args.preset, "steps": args.steps, "rows": rows}, f,
-                      indent=1)
+            json.dump({"machine": machine(device), "preset": args.preset, "assets": args.assets, "steps": args.steps,
+                       "rows": rows}, f, indent=1)
         print(f"wrote {args.json}")
     if args.kernel_profile:  # last, so a call cut short keeps the rows above
         _kernel_profile(_config(args, *args.input_sizes[0]), device, args)
