@@ -155,8 +155,8 @@ def refine(
         model: a :class:`~deepim_warp.network.DeepIMNet`, or the path of a ``.safetensors`` file written by
             :func:`~deepim_warp.network.save_model` (loaded with :func:`~deepim_warp.network.load_model`;
             no pickle; a file is loaded once per device and kept while it is unchanged). None: the bundled
-            weights (``$DEEPIM_WARP_WEIGHTS`` overrides), a small model trained on the CPU: see the
-            README for what it scores.
+            weights (``$DEEPIM_WARP_WEIGHTS`` overrides), a half-width model trained for 20 minutes on one
+            GPU: see the README for what it scores.
         device: where to compute. Default: the device of the torch inputs (``image``, ``pose0``, ``K``,
             ``depth``) if one is not the CPU, else the model's device, else the CPU.
         return_history: also return a :class:`RefineResult`.
