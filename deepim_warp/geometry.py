@@ -29,6 +29,7 @@ and applied by :func:`delta_to_pose`, each with three variants selected by name 
 
 from __future__ import annotations
 
+import itertools
 from typing import Literal, get_args
 
 import torch
@@ -90,14 +91,18 @@ def _check_same_dtype(tensors: dict[str, torch.Tensor]) -> None:
 
 
 def _broadcast_leading(shapes: dict[str, tuple[int, ...]]) -> torch.Size:
-    """Broadcast the leading (batch) shapes of several arguments, naming them when they do not match."""
-    try:
-        return torch.broadcast_shapes(*shapes.values())
-    except RuntimeError:
-        listing = ", ".join(f"{n} {tuple(s)}" for n, s in shapes.items())
-        raise ShapeError(
-            f"{', '.join(shapes)}: leading (batch) dimensions do not broadcast: {listing}"
-        ) from None
+    """Broadcast the leading (batch) shapes of several arguments, naming them when they do not match.
+
+    The rule by hand: ``torch.broadcast_shapes`` imports ``torch._refs`` and with it sympy on its first call,
+    1.2 s of every command's start on the 2-core CPU."""
+    out: list[int] = []
+    for dims in itertools.zip_longest(*(tuple(s)[::-1] for s in shapes.values()), fillvalue=1):
+        sizes = {int(d) for d in dims if d != 1}
+        if len(sizes) > 1:
+            listing = ", ".join(f"{n} {tuple(s)}" for n, s in shapes.items())
+            raise ShapeError(f"{', '.join(shapes)}: leading (batch) dimensions do not broadcast: {listing}")
+        out.append(sizes.pop() if sizes else 1)
+    return torch.Size(out[::-1])
 
 
 def check_pose(T: torch.Tensor, name: str, atol: float | None = None) -> None:

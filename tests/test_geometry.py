@@ -353,3 +353,24 @@ def test_sanitize_delta_replaces_unusable_updates_by_no_change():
     assert ok.tolist() == [True, False, False, False]
     assert torch.equal(q[0], quat[0]) and torch.equal(t[0], trans[0])
     assert torch.equal(q[1:], torch.tensor([[1.0, 0, 0, 0]]).expand(3, 4)) and torch.equal(t[1:], torch.zeros(3, 3))
+
+
+def test_broadcast_leading_agrees_with_torch(gen):
+    # The hand-written broadcasting rule (no torch._refs import) against torch.broadcast_shapes, on random
+    # shapes of 0 to 3 dimensions with sizes 0, 1, 2 and 3, matching and not.
+    from deepim_warp.geometry import _broadcast_leading
+
+    sizes = torch.tensor([0, 1, 2, 3])
+    for _ in range(300):
+        shapes = {}
+        for name in ("a", "b", "c")[: int(torch.randint(1, 4, (1,), generator=gen))]:
+            nd = int(torch.randint(0, 4, (1,), generator=gen))
+            shapes[name] = tuple(int(v) for v in sizes[torch.randint(0, 4, (nd,), generator=gen)])
+        try:
+            want = torch.broadcast_shapes(*shapes.values())
+        except RuntimeError:
+            with pytest.raises(ShapeError, match="leading \\(batch\\) dimensions do not broadcast"):
+                _broadcast_leading(shapes)
+        else:
+            got = _broadcast_leading(shapes)
+            assert isinstance(got, torch.Size) and got == want, shapes
