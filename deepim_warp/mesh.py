@@ -283,8 +283,8 @@ def corner_normals(vertices: np.ndarray, faces: np.ndarray, crease_deg: float) -
     j_sorted = group_start + offset
     fi, fj = order[i_sorted] // 3, order[j_sorted] // 3
     keep = (unit[fi] * unit[fj]).sum(1) > np.cos(np.deg2rad(crease_deg))
-    acc = np.zeros((3 * F, 3))
-    np.add.at(acc, order[i_sorted[keep]], fn[fj[keep]])
+    tgt, src = order[i_sorted[keep]], fn[fj[keep]]  # each kept pair adds its face normal into its corner
+    acc = np.stack([np.bincount(tgt, weights=src[:, c], minlength=3 * F) for c in range(3)], 1)  # np.add.at's sums
     norm = np.linalg.norm(acc, axis=1, keepdims=True)
     acc = np.where(norm > 0, acc / np.maximum(norm, 1e-30), np.repeat(unit, 3, axis=0))
     return acc.reshape(F, 3, 3)
