@@ -86,7 +86,7 @@ def _sync_sites() -> Iterator[list[str]]:
     sites: list[str] = []
 
     def show(message, category, filename, lineno, file=None, line=None):
-        if "synchroniz" not in str(message):
+        if "called a synchronizing" not in str(message):  # not set_sync_debug_mode's own "prototype" notice
             return
         frames = [f for f in traceback.extract_stack()[:-1]
                   if any(f"/{d}/" in f.filename for d in ("deepim_warp", "training", "kernels"))]
