@@ -135,10 +135,12 @@ def _kernel_profile(cfg, device: torch.device, args, rows: int = 50) -> None:
         return
     averages = ready[0]
     table = averages.table(sort_by=sort, row_limit=rows, max_name_column_width=70)
+    # The step's phases ("phase:NAME", train.py) and the synthesis' stages within its synth phase ("synth:NAME").
     phases = ["| phase | calls | CPU total ms | device total ms |", "| --- | ---: | ---: | ---: |"]
-    for e in sorted((e for e in averages if e.key.startswith("phase:")), key=lambda e: e.key):
+    for e in sorted((e for e in averages if e.key.startswith(("phase:", "synth:"))), key=lambda e: e.key):
         dev_us = getattr(e, "device_time_total", getattr(e, "cuda_time_total", 0.0))
-        phases.append(f"| {e.key[6:]} | {e.count} | {e.cpu_time_total / 1e3:.1f} | {dev_us / 1e3:.1f} |")
+        name = e.key[6:] if e.key.startswith("phase:") else e.key
+        phases.append(f"| {name} | {e.count} | {e.cpu_time_total / 1e3:.1f} | {dev_us / 1e3:.1f} |")
     os.makedirs(os.path.dirname(os.path.abspath(args.kernel_profile)), exist_ok=True)
     with open(args.kernel_profile, "w") as f:
         f.write(f"## {steps} training steps, input {cfg.network.input_size}, batch {cfg.batch_size}, "

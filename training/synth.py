@@ -42,6 +42,7 @@ import kornia
 import torch
 import torch.nn.functional as F
 from deepim_warp.training.assets import Assets
+from torch.profiler import record_function
 
 from deepim_warp.checks import check_float, check_shape, trusted
 from deepim_warp.geometry import angular_distance, euler_to_rotation_matrix, rotation_matrix_to_euler
@@ -693,61 +694,70 @@ def synthesize(
 def _draw_and_render(
     assets: Assets, config: SynthConfig, batch_size: int, g: torch.Generator, device: torch.device
 ) -> SynthBatch:
-    """:func:`synthesize` after its argument checks."""
+    """:func:`synthesize` after its argument checks. Each stage is a ``synth:NAME`` range in a torch.profiler
+    trace (``benchmarks/train_throughput.py --kernel-profile`` lists their device time)."""
     B, (H, W) = batch_size, config.image_size
-    gd = torch.Generator(device=device)
-    gd.manual_seed(int(torch.randint(0, 2**62, (1,), generator=g)))
+    with record_function("synth:layout"):
+        gd = torch.Generator(device=device)
+        gd.manual_seed(int(torch.randint(0, 2**62, (1,), generator=g)))
 
-    ids, T64, K64 = _scene_layout(assets, config, B, g)
-    N = ids.shape[1]
-    mesh_set = assets.mesh_set
-    T = to_device(T64, device, torch.float32)
-    K = to_device(K64, device, torch.float32)
-    ids_d = to_device(ids, device)
+        ids, T64, K64 = _scene_layout(assets, config, B, g)
+        N = ids.shape[1]
+        mesh_set = assets.mesh_set
+        T = to_device(T64, device, torch.float32)
+        K = to_device(K64, device, torch.float32)
+        ids_d = to_device(ids, device)
 
-    # Visibility pass: the scene and the target alone, rasterized together (no shading).
-    ids2 = torch.cat([ids_d, torch.where(torch.arange(N, device=device) == 0, ids_d, -1)])
-    _, vpix, _ = project_vertices(mesh_set, torch.cat([T, T]), torch.cat([K, K]), ids2)
-    ras = rasterize(mesh_set, vpix, ids2, (H, W))
-    scene_slot, alone = ras.slot[:B], ras.slot[B:] == 0  # (B, H, W)
-    full = alone.sum((1, 2))
-    visible = (scene_slot == 0).sum((1, 2))
-    hidden = visible.float() < config.min_visible_fraction * full.float()
-    if N > 1:
-        # Remove whatever covers the target in the scenes that hide too much of it: one pass per occluder
-        # slot, on the device, with no host read (a test of hidden.any() and a nonzero() would wait for it).
-        cover = alone & hidden[:, None, None]
-        hit = torch.stack([(cover & (scene_slot == s)).any((1, 2)) for s in range(1, N)], 1)  # (B, N - 1)
-        ids_d = torch.cat([ids_d[:, :1], torch.where(hit, -1, ids_d[:, 1:])], 1)
-    T = torch.where((ids_d < 0)[..., None, None], torch.eye(4, device=device), T)
+    with record_function("synth:visibility"):
+        # Visibility pass: the scene and the target alone, rasterized together (no shading).
+        ids2 = torch.cat([ids_d, torch.where(torch.arange(N, device=device) == 0, ids_d, -1)])
+        _, vpix, _ = project_vertices(mesh_set, torch.cat([T, T]), torch.cat([K, K]), ids2)
+        ras = rasterize(mesh_set, vpix, ids2, (H, W))
+        scene_slot, alone = ras.slot[:B], ras.slot[B:] == 0  # (B, H, W)
+        full = alone.sum((1, 2))
+        visible = (scene_slot == 0).sum((1, 2))
+        hidden = visible.float() < config.min_visible_fraction * full.float()
+        if N > 1:
+            # Remove whatever covers the target in the scenes that hide too much of it: one pass per occluder
+            # slot, on the device, with no host read (a test of hidden.any() and a nonzero() would wait for it).
+            cover = alone & hidden[:, None, None]
+            hit = torch.stack([(cover & (scene_slot == s)).any((1, 2)) for s in range(1, N)], 1)  # (B, N - 1)
+            ids_d = torch.cat([ids_d[:, :1], torch.where(hit, -1, ids_d[:, 1:])], 1)
+        T = torch.where((ids_d < 0)[..., None, None], torch.eye(4, device=device), T)
 
-    # Background, light, the one render call.
-    kinds = torch.randint(0, 4, (B,), generator=g)
-    photo = torch.rand(B, generator=g) < config.photo_background_prob
-    if assets.backgrounds.shape[0] == 0:
-        photo[:] = False
-    kinds = torch.where(photo, -1, kinds)
-    bg = torch.empty(B, 3, H, W, device=device)
-    # Row indices from the CPU draw: a boolean index on the device would read it back (nonzero).
-    rows_photo, rows_proc = photo.nonzero()[:, 0], (~photo).nonzero()[:, 0]
-    if len(rows_photo):
-        photos = _photo_backgrounds(assets.backgrounds, len(rows_photo), (H, W), g, device)
-        bg.index_copy_(0, to_device(rows_photo, device), photos)
-    if len(rows_proc):
-        bg.index_copy_(0, to_device(rows_proc, device), _procedural_backgrounds(kinds[~photo], (H, W), g, gd, device))
-    light = random_lights(B, g, device) if config.random_light else Light()
-    out = render(mesh_set, T, K, (H, W), mesh_ids=ids_d, light=light, background=bg)
+    with record_function("synth:background"):
+        # Background and light, for the one shaded render call after.
+        kinds = torch.randint(0, 4, (B,), generator=g)
+        photo = torch.rand(B, generator=g) < config.photo_background_prob
+        if assets.backgrounds.shape[0] == 0:
+            photo[:] = False
+        kinds = torch.where(photo, -1, kinds)
+        bg = torch.empty(B, 3, H, W, device=device)
+        # Row indices from the CPU draw: a boolean index on the device would read it back (nonzero).
+        rows_photo, rows_proc = photo.nonzero()[:, 0], (~photo).nonzero()[:, 0]
+        if len(rows_photo):
+            photos = _photo_backgrounds(assets.backgrounds, len(rows_photo), (H, W), g, device)
+            bg.index_copy_(0, to_device(rows_photo, device), photos)
+        if len(rows_proc):
+            procedural = _procedural_backgrounds(kinds[~photo], (H, W), g, gd, device)
+            bg.index_copy_(0, to_device(rows_proc, device), procedural)
+        light = random_lights(B, g, device) if config.random_light else Light()
+    with record_function("synth:render"):
+        out = render(mesh_set, T, K, (H, W), mesh_ids=ids_d, light=light, background=bg)
 
-    instance = out.instance
-    mask_visible = (instance == 1).float()
-    frac = mask_visible.sum((1, 2, 3)) / full.clamp(min=1).float()  # 0 where the target covers no pixel
-    image = _augment(out.rgb.detach(), config, g, gd)
-    radius = torch.randint(0, config.mask_dilation_max_px + 1, (B,), generator=g)
-    mask = _dilate(mask_visible, radius)
-    T_gt = T[:, 0].contiguous()
-    # The noise is drawn on the CPU from the layout's own target poses (slot 0 is never removed, so they are
-    # T_gt's values), not from T_gt read back from the device.
-    T_init = to_device(sample_pose_noise(T64[:, 0].to(torch.float32), config, g), device)
+    with record_function("synth:augment"):
+        instance = out.instance
+        mask_visible = (instance == 1).float()
+        frac = mask_visible.sum((1, 2, 3)) / full.clamp(min=1).float()  # 0 where the target covers no pixel
+        image = _augment(out.rgb.detach(), config, g, gd)
+    with record_function("synth:mask"):
+        radius = torch.randint(0, config.mask_dilation_max_px + 1, (B,), generator=g)
+        mask = _dilate(mask_visible, radius)
+    with record_function("synth:noise"):
+        T_gt = T[:, 0].contiguous()
+        # The noise is drawn on the CPU from the layout's own target poses (slot 0 is never removed, so they are
+        # T_gt's values), not from T_gt read back from the device.
+        T_init = to_device(sample_pose_noise(T64[:, 0].to(torch.float32), config, g), device)
     return SynthBatch(
         image=image,
         mask=mask,
