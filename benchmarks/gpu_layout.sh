@@ -20,6 +20,12 @@ if ! (cd / && $py -c "import deepim_warp.kernels" 2>/dev/null); then
   py="$py -P"
   echo "package laid out in $layout"
 fi
+# asset_args: sets the array `a` to `--assets FILE` for ASSETS (default out/assets.npz in the checkout) where that
+# file exists, else to nothing (the bundled demo set), saying so. One rule for every script's training and eval.
+asset_args() {
+  local f=${ASSETS:-$repo/out/assets.npz}
+  if [[ -f $f ]]; then a=(--assets "$f"); else echo "no $f: the bundled demo assets"; a=(); fi
+}
 pack() {
   [[ -n ${PACK:-} ]] || return 0
   mkdir -p "$(dirname "$PACK")" && tar -czf "$PACK.part" --exclude='*.safetensors' --exclude='overlays_*.png' -C "$out" . && mv -f "$PACK.part" "$PACK"

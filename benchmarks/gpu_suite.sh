@@ -28,8 +28,7 @@ repo=$(dirname "$here")
 mkdir -p "$out"
 t0=$(date +%s)
 . "$here/gpu_layout.sh"
-assets=${ASSETS:-$repo/out/assets.npz}
-[[ -f $assets ]] && a=(--assets "$assets") || { echo "no $assets: the throughput rows use the bundled demo assets"; a=(); }
+asset_args
 left() { echo $(( budget - ($(date +%s) - t0) )); }
 # cap WANT: seconds for the next step, at most WANT and what is left (earlier steps come first).
 cap() { local c=$1 l=$(( $(left) - 5 )); (( l < c )) && c=$l; (( c < 1 )) && c=1; echo "$c"; }

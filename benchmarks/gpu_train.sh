@@ -28,8 +28,7 @@ repo=$(dirname "$here")
 mkdir -p "$out"
 . "$here/gpu_layout.sh"
 cd "$repo"
-assets=${ASSETS:-out/assets.npz}
-[[ -f $assets ]] && a=(--assets "$assets") || { echo "no $assets: the bundled demo assets"; a=(); }
+asset_args
 cli="$py -m deepim_warp.cli"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/gpu.txt"
 if [[ -f $run/checkpoint.pt || ( -f $run/snapshot.safetensors && -f $run/snapshot_aux.safetensors ) ]]; then
