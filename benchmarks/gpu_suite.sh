@@ -6,14 +6,16 @@
 #      benchmarks/pointwise.py --device cuda (bias + LeakyReLU and the auxiliary heads' upsampling, alone);
 #   3. benchmarks/render.py --device cuda (the rendering table; JSON rewritten after every row);
 #   4. benchmarks/refine.py --device cuda --cuda-graph --conv1-s2d --kernel-profile (the refinement tables);
-#   5. benchmarks/train_throughput.py --device cuda (the training throughput and phase shares, at the
+#   5. benchmarks/raster_queue.py --device cuda (the large-triangle queue's settings on the training scenes'
+#      visibility pass, for the demo set and ASSETS);
+#   6. benchmarks/train_throughput.py --device cuda (the training throughput and phase shares, at the
 #      target's 480x640 network input and at the h100_20min preset's 192x256, then at 480x640 with conv1 as a
 #      space-to-depth convolution; and a kernel profile of three steps at 480x640, per phase).
 # Each step gets what is left of the budget (a step cut short keeps what it wrote; the tests at most a quarter
 # of it, so a short call still reaches the tables); outputs go to OUT_DIR.
 #
 # Usage: bash benchmarks/gpu_suite.sh OUT_DIR [SECONDS] (default 540). STEPS (default "tests conv1 pointwise
-# render refine throughput") picks the steps, so a host that may be taken back mid-call can run them as several short
+# render refine queue throughput") picks the steps, so a host that may be taken back mid-call can run them as several short
 # calls; PACK=FILE.tgz keeps an archive of OUT_DIR up to date after every step (see gpu_layout.sh).
 # Where the package is not installed (a GPU host with warp, kornia and trimesh on PYTHONPATH only), this
 # checkout is laid out as installed (deepim_warp/ with kernels/ and training/ inside) in a temporary folder
@@ -33,7 +35,7 @@ left() { echo $(( budget - ($(date +%s) - t0) )); }
 # cap WANT: seconds for the next step, at most WANT and what is left (earlier steps come first).
 cap() { local c=$1 l=$(( $(left) - 5 )); (( l < c )) && c=$l; (( c < 1 )) && c=1; echo "$c"; }
 step() { pack; echo "[$(( $(date +%s) - t0 ))s] $*" | tee -a "$out/timeline.txt"; }
-steps=" ${STEPS:-tests conv1 pointwise render refine throughput} "
+steps=" ${STEPS:-tests conv1 pointwise render refine queue throughput} "
 for s in $steps; do
   case $s in tests|conv1|pointwise|render|refine|throughput) ;;
     *) echo "gpu_suite.sh: STEPS: unknown step '$s' (expected tests, conv1, pointwise, render, refine, throughput)" >&2; exit 2;;
@@ -70,6 +72,8 @@ run render "render table" 90 render_cuda.txt 40 \
 run refine "refine tables" 120 refine_cuda.txt 30 \
   $py "$here/refine.py" --device cuda --repeats 10 --batch 1,16,64 --cuda-graph --conv1-s2d \
   --kernel-profile "$out/refine_kernels.txt" --json "$out/refine_cuda.json"
+run queue "large-triangle queue table" 60 raster_queue_cuda.txt 40 \
+  $py "$here/raster_queue.py" --device cuda --assets demo "${a[@]:1}" --json "$out/raster_queue_cuda.json"
 run throughput "training throughput" 200 train_throughput.txt 15 \
   $py "$here/train_throughput.py" --device cuda --steps 20 --input-sizes 480x640 192x256 \
   "${a[@]}" --json "$out/train_throughput.json" --kernel-profile "$out/train_kernels.txt" \

@@ -253,6 +253,13 @@ def project_vertices(
     return X_cam, _project(X_cam, Kb.to(T.dtype)), ids
 
 
+QUEUE_MAX = 1 << 22
+"""Most entries of the large-triangle queue (12 bytes each: a 48 MiB buffer at most)."""
+LARGE_GROUPS, LARGE_SPREAD = 4096, 32
+"""CUDA launch of the large-triangle kernel: ``LARGE_GROUPS`` queue items in flight, ``LARGE_SPREAD`` threads
+(one warp) sharing each item's tiles (``benchmarks/raster_queue.py``)."""
+
+
 def _zbuffer(
     mesh_set: MeshSet,
     verts_pix: torch.Tensor,
@@ -262,8 +269,14 @@ def _zbuffer(
     near: float,
     far: float,
     cull_backfaces: bool,
+    queue_cap: int | None = None,
+    groups: int | None = None,
+    spread: int | None = None,
 ) -> torch.Tensor:
-    """Run the rasterization kernels; returns the (B, H, W) int64 z-buffer of ``depth << 32 | id`` keys."""
+    """Run the rasterization kernels; returns the (B, H, W) int64 z-buffer of ``depth << 32 | id`` keys.
+
+    ``queue_cap``, ``groups`` and ``spread`` override the large-triangle queue's capacity and the launch of
+    its kernel (``benchmarks/raster_queue.py`` compares settings); None: the defaults below."""
     if not (0 < near < far):
         raise ValueError(f"near, far: expected 0 < near < far, got near={near}, far={far}")
     if far >= 2.0 ** (63 - 32 - _raster.DEPTH_BITS):
@@ -276,12 +289,16 @@ def _zbuffer(
     slot_mesh = mesh_ids.to(torch.int32).contiguous()
     fmax = mesh_set.max_faces
     zbuf = torch.full((B, H, W), _raster.EMPTY_KEY, dtype=torch.int64, device=device)
-    # Large-triangle queue: room for 64 per view and slot (more than a closed mesh shows); any overflow
-    # is rasterized by the triangle's own thread, slower but still correct.
-    queue_cap = max(1, min(B * N * fmax, max(1024, 64 * B * N)))
+    # Large-triangle queue: room for every triangle of every slot up to QUEUE_MAX entries; only past that is
+    # a large triangle rasterized by its own thread (slower, still correct). Its kernel's grid is fixed.
+    if queue_cap is None:
+        queue_cap = min(B * N * fmax, QUEUE_MAX)
+    queue_cap = max(1, queue_cap)
+    cuda = device.type == "cuda"
+    groups = min(queue_cap, groups or (LARGE_GROUPS if cuda else 1))
+    spread = spread or (LARGE_SPREAD if cuda else 1)
     queue = torch.empty(queue_cap, 3, dtype=torch.int32, device=device)
     queue_count = torch.zeros(1, dtype=torch.int32, device=device)
-    spread = 128 if device.type == "cuda" else 1
 
     w_verts = wp.from_torch(verts32, dtype=wp.vec3)
     w_faces = wp.from_torch(faces, dtype=wp.vec3i)
@@ -300,8 +317,8 @@ def _zbuffer(
     )
     wp.launch(
         _raster.raster_large_kernel,
-        dim=(queue_cap, spread),
-        inputs=[w_verts, w_faces, w_slot, rp, w_queue, w_qcount, spread, w_zbuf],
+        dim=(groups, spread),
+        inputs=[w_verts, w_faces, w_slot, rp, w_queue, w_qcount, groups, spread, w_zbuf],
         **common,
     )
     return zbuf

@@ -11,7 +11,10 @@ The pipeline (driven from ``deepim_warp.render``):
    ``LARGE_TRI_PIXELS`` pixels is not looped over by its own thread: it is appended to a queue.
 2. ``raster_large_kernel`` splits each queued triangle's box into ``TILE x TILE`` pixel tiles and spreads
    the tiles over ``spread`` threads, so a few huge triangles (a box close to the camera) do not leave one
-   thread looping over a whole image while the others idle.
+   thread looping over a whole image while the others idle. A fixed grid of ``groups x spread`` threads
+   walks the queue (group g takes items g, g + groups, ...), so the launch does not grow with the queue's
+   capacity; a tile that one edge of the triangle leaves wholly outside is skipped before its pixels are
+   tested (long thin triangles, whose boxes are mostly empty, cost about their area).
 3. ``resolve_kernel`` turns the z-buffer into per-pixel slot and face indices (-1 where empty).
 
 Coverage rules, for every triangle:
@@ -268,6 +271,35 @@ def raster_triangles_kernel(
     raster_box(t, b, tri_id, t.umin, t.umax, t.vmin, t.vmax, zbuf)
 
 
+@wp.func
+def edge_misses_tile(xa: wp.int64, ya: wp.int64, xb: wp.int64, yb: wp.int64, own: wp.int64,
+                     pu0: wp.int64, pu1: wp.int64, pv0: wp.int64, pv1: wp.int64) -> int:
+    """1 if edge a->b has every pixel centre of the tile with corners (pu0..pu1, pv0..pv1) (fixed point)
+    outside: the edge function is linear, so its largest value over the tile is at a corner."""
+    dx = xb - xa
+    dy = yb - ya
+    e = wp.max(wp.max(dx * (pv0 - ya) - dy * (pu0 - xa), dx * (pv0 - ya) - dy * (pu1 - xa)),
+               wp.max(dx * (pv1 - ya) - dy * (pu0 - xa), dx * (pv1 - ya) - dy * (pu1 - xa)))
+    if e + own > wp.int64(0):
+        return 0
+    return 1
+
+
+@wp.func
+def tile_outside(t: TriSetup, u0: int, u1: int, v0: int, v1: int) -> int:
+    """1 if one edge of ``t`` leaves every pixel centre of the tile (u0..u1, v0..v1) outside (conservative:
+    0 does not promise a covered pixel)."""
+    pu0 = wp.int64(u0) * _SUB
+    pu1 = wp.int64(u1) * _SUB
+    pv0 = wp.int64(v0) * _SUB
+    pv1 = wp.int64(v1) * _SUB
+    if edge_misses_tile(t.x1, t.y1, t.x2, t.y2, owns_edge(t.x1, t.y1, t.x2, t.y2), pu0, pu1, pv0, pv1) == 1:
+        return 1
+    if edge_misses_tile(t.x2, t.y2, t.x0, t.y0, owns_edge(t.x2, t.y2, t.x0, t.y0), pu0, pu1, pv0, pv1) == 1:
+        return 1
+    return edge_misses_tile(t.x0, t.y0, t.x1, t.y1, owns_edge(t.x0, t.y0, t.x1, t.y1), pu0, pu1, pv0, pv1)
+
+
 @wp.kernel
 def raster_large_kernel(
     verts: wp.array3d(dtype=wp.vec3),
@@ -276,25 +308,29 @@ def raster_large_kernel(
     rp: RasterParams,
     queue: wp.array(dtype=wp.vec3i),
     queue_count: wp.array(dtype=wp.int32),
+    groups: int,
     spread: int,
     zbuf: wp.array3d(dtype=wp.int64),
 ):
-    """Thread (q, k) rasterizes tiles k, k + spread, ... of queued large triangle q."""
-    q, k = wp.tid()
-    if q >= wp.min(queue_count[0], queue.shape[0]):
-        return
-    item = queue[q]
-    b = item[0]
-    s = item[1]
-    f = item[2]
-    t = load_triangle(verts, faces, b, s, slot_mesh[b, s], f, rp)
-    tri_id = wp.int64(s * rp.faces_per_slot + f)
-    ntx = (t.umax - t.umin) // _TILE + 1
-    nty = (t.vmax - t.vmin) // _TILE + 1
-    for tile in range(k, ntx * nty, spread):
-        u0 = t.umin + (tile % ntx) * _TILE
-        v0 = t.vmin + (tile // ntx) * _TILE
-        raster_box(t, b, tri_id, u0, wp.min(u0 + _TILE - 1, t.umax), v0, wp.min(v0 + _TILE - 1, t.vmax), zbuf)
+    """Thread (g, k) rasterizes tiles k, k + spread, ... of queued large triangles g, g + groups, ..."""
+    g, k = wp.tid()
+    n = wp.min(queue_count[0], queue.shape[0])
+    for q in range(g, n, groups):
+        item = queue[q]
+        b = item[0]
+        s = item[1]
+        f = item[2]
+        t = load_triangle(verts, faces, b, s, slot_mesh[b, s], f, rp)
+        tri_id = wp.int64(s * rp.faces_per_slot + f)
+        ntx = (t.umax - t.umin) // _TILE + 1
+        nty = (t.vmax - t.vmin) // _TILE + 1
+        for tile in range(k, ntx * nty, spread):
+            u0 = t.umin + (tile % ntx) * _TILE
+            v0 = t.vmin + (tile // ntx) * _TILE
+            u1 = wp.min(u0 + _TILE - 1, t.umax)
+            v1 = wp.min(v0 + _TILE - 1, t.vmax)
+            if tile_outside(t, u0, u1, v0, v1) == 0:
+                raster_box(t, b, tri_id, u0, u1, v0, v1, zbuf)
 
 
 @wp.kernel

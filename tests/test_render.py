@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from deepim_warp.kernels.raster import EMPTY_KEY
 from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
@@ -451,6 +452,59 @@ def test_large_triangles_close_to_camera_match_ray_caster(device):
     assert int((m ^ mr).sum()) <= 6
     both = m & mr
     assert float((out.depth[:, 0][both] - depth_ref[both]).abs().max()) < 1e-5
+
+
+def _sliver_scene(seed: int, n_tri: int = 40, size=(90, 120)):
+    """Projected triangles (1, 1, 3 n_tri, 3) spanning most of the image, many long and thin (boxes mostly
+    empty), at random depths, with their mesh; every box is larger than the large-triangle threshold."""
+    rng = np.random.default_rng(seed)
+    Hs, Ws = size
+    a = rng.uniform([-5, -5], [Ws + 5, Hs + 5], (n_tri, 2))
+    b = rng.uniform([-5, -5], [Ws + 5, Hs + 5], (n_tri, 2))
+    c = a + rng.uniform(-3, 3, (n_tri, 2))  # near a: a sliver from a towards b
+    c[::4] = rng.uniform([0, 0], [Ws, Hs], (len(c[::4]), 2))  # some wide ones too
+    xy = np.stack([a, b, c], 1)
+    z = rng.uniform(0.5, 2.0, (n_tri, 3, 1))
+    verts = torch.tensor(np.concatenate([xy, z], 2).reshape(-1, 3), dtype=torch.float32)
+    faces = torch.arange(3 * n_tri).reshape(n_tri, 3)
+    mesh = mesh_from_trimesh(trimesh.Trimesh(verts.numpy(), faces.numpy(), process=False), "m", 10,
+                             torch.tensor([0.5, 0.5, 0.5]), "slivers", 0, 1.0)
+    return mesh, verts[None, None], xy
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_large_triangle_queue_and_tile_skipping_match_a_reference(device, seed):
+    """Long thin and wide triangles through the large-triangle queue (tiles one edge leaves outside skipped,
+    a small grid walking the queue) give the same z-buffer as every triangle rasterized by its own thread
+    (a queue of one entry), and the coverage of a float64 edge-function test of every pixel centre."""
+    from deepim_warp.mesh import as_mesh_set
+    from deepim_warp.render import _zbuffer
+
+    size = (90, 120)
+    mesh, vpix, xy = _sliver_scene(seed, size=size)
+    ids = torch.zeros(1, 1, dtype=torch.long, device=device)
+    vpix = vpix.to(device)
+    args = (as_mesh_set(mesh), vpix, ids, *size, 0.01, 100.0, False)
+    queued = _zbuffer(*args)
+    for groups, spread in ((1, 1), (3, 5), (None, None)):
+        assert torch.equal(_zbuffer(*args, groups=groups, spread=spread), queued), (groups, spread)
+    own_thread = _zbuffer(*args, queue_cap=1)
+    assert torch.equal(queued, own_thread)
+    # Coverage against float64: pixel centres inside any triangle (those within 1e-6 px of an edge skipped).
+    vv, uu = np.mgrid[0:size[0], 0:size[1]]
+    p = np.stack([uu.ravel(), vv.ravel()], 1).astype(np.float64)
+    inside = np.zeros(len(p), bool)
+    near_edge = np.zeros(len(p), bool)
+    for tri in xy:
+        e = [(tri[(j + 1) % 3, 0] - tri[j, 0]) * (p[:, 1] - tri[j, 1])
+             - (tri[(j + 1) % 3, 1] - tri[j, 1]) * (p[:, 0] - tri[j, 0]) for j in range(3)]
+        e = np.stack(e) / np.hypot(*(np.roll(tri, -1, 0) - tri).T)[:, None]  # signed distances, px
+        inside |= (e > 0).all(0) | (e < 0).all(0)
+        near_edge |= (np.abs(e) < 1e-3).any(0) & ((e > -1e-3).all(0) | (e < 1e-3).all(0))
+    drawn = (queued != EMPTY_KEY).cpu().numpy().ravel()
+    ok = ~near_edge
+    assert inside[ok].sum() > 0.3 * ok.sum()  # the triangles cover a good part of the image
+    assert (drawn[ok] == inside[ok]).all()
 
 
 def test_fused_kernel_matches_torch_path(device):
