@@ -50,6 +50,7 @@ __all__ = [
     "random_lights",
     "rasterize",
     "render",
+    "zbuffer",
 ]
 
 
@@ -385,6 +386,27 @@ def coverage(
     return _zbuffer(mesh_set, verts_pix, mesh_ids, H, W, near, far, cull_backfaces) != _raster.EMPTY_KEY
 
 
+def zbuffer(
+    meshes: Mesh | Sequence[Mesh] | MeshSet,
+    verts_pix: torch.Tensor,
+    mesh_ids: torch.Tensor,
+    size: tuple[int, int],
+    near: float = 0.01,
+    far: float = 100.0,
+    cull_backfaces: bool = False,
+) -> torch.Tensor:
+    """The rasterizer's ``(B, H, W)`` int64 z-buffer (arguments as :func:`rasterize`), unresolved.
+
+    Each pixel holds ``depth_q << 32 | slot * max_faces + face`` of its nearest triangle (``depth_q`` the
+    camera depth in steps of ``2**-DEPTH_BITS`` m, ``max_faces`` the mesh set's), or
+    ``deepim_warp.kernels.raster.EMPTY_KEY`` where nothing is drawn. :func:`render` takes it back
+    (``zbuffer=``) to shade these views without rasterizing them again.
+    """
+    mesh_set = as_mesh_set(meshes)
+    H, W = _check_size(size)
+    return _zbuffer(mesh_set, verts_pix, mesh_ids, H, W, near, far, cull_backfaces)
+
+
 def barycentrics(
     verts_pix: torch.Tensor,
     faces: torch.Tensor,
@@ -433,6 +455,7 @@ def render(
     cull_backfaces: bool = False,
     differentiable: bool | None = None,
     outputs: Sequence[str] | None = None,
+    zbuffer: torch.Tensor | None = None,
 ) -> RenderOutput:
     """Render B views of a scene of N object slots with one z-buffer per view (objects occlude each other).
 
@@ -457,6 +480,9 @@ def render(
         outputs: the :class:`RenderOutput` fields wanted (names from :data:`OUTPUTS`; default all); the
             others are None. The fused path then skips their work: e.g. ``("rgb", "mask", "depth")`` writes
             no barycentrics and makes no int64 id images (what refinement and training read).
+        zbuffer: the ``(B, H, W)`` z-buffer of these views from :func:`zbuffer` (same meshes, poses, intrinsics,
+            slots, size and depth range; a slot may since have been emptied, -1 in ``mesh_ids``, where no pixel
+            shows it): these views are shaded from it, not rasterized again. The fused path only.
 
     Returns:
         A :class:`RenderOutput` in ``T_co``'s dtype and device. Gradients flow to ``T_co``, ``K``, vertex
@@ -474,11 +500,18 @@ def render(
     lt = (light or Light()).per_view(B, device, dtype)
     if differentiable is None:
         differentiable = dtype != torch.float32 or (torch.is_grad_enabled() and _wants_grad(mesh_set, T_co, K, lt))
+    if zbuffer is not None:
+        if differentiable:
+            raise ValueError("zbuffer: only the fused path (differentiable=False, float32, no gradient) takes one")
+        check_shape(zbuffer, (B, H, W), "zbuffer")
+        if zbuffer.dtype != torch.int64 or zbuffer.device != device:
+            raise TypeError(f"zbuffer: expected int64 on {device}, got {zbuffer.dtype} on {zbuffer.device}")
     if not differentiable:
         if dtype != torch.float32:
             raise TypeError(f"T_co: the fused (differentiable=False) path renders float32, got {dtype}")
         out = _render_fused(mesh_set, X_cam, verts_pix, T, ids, (H, W), lt,
-                            float((light or Light()).shininess), shading, near, far, cull_backfaces, wanted)
+                            float((light or Light()).shininess), shading, near, far, cull_backfaces, wanted,
+                            zbuffer)
         return _select(_with_background(out, background, H, W), wanted)
     ras = rasterize(mesh_set, verts_pix, ids, (H, W), near=near, far=far, cull_backfaces=cull_backfaces)
 
@@ -598,17 +631,19 @@ def _render_fused(
     far: float,
     cull_backfaces: bool,
     wanted: frozenset[str] = frozenset(OUTPUTS),
+    zbuf: torch.Tensor | None = None,
 ) -> RenderOutput:
-    """Rasterize, then resolve + interpolate + shade in one warp kernel (float32, no gradient).
-
-    Barycentrics and the int64 id images are made only where ``wanted``; the background pass needs ``mask``.
+    """Rasterize (unless given ``zbuf``), then resolve + interpolate + shade in one warp kernel (float32, no
+    gradient). Barycentrics and the int64 id images are made only where ``wanted``; the background pass needs
+    ``mask``.
     """
     H, W = size
     B = ids.shape[0]
     device = T.device
     f32 = torch.float32
     with torch.no_grad():
-        zbuf = _zbuffer(mesh_set, verts_pix, ids, H, W, near, far, cull_backfaces)
+        if zbuf is None:
+            zbuf = _zbuffer(mesh_set, verts_pix, ids, H, W, near, far, cull_backfaces)
         faces, _ = mesh_set.face_buffers(device)
         atlas, tex_info = mesh_set.texture_atlas(device)
         normals = mesh_set.padded_normals(device, f32)

@@ -26,6 +26,7 @@ from deepim_warp.render import (
     random_lights,
     rasterize,
     render,
+    zbuffer,
 )
 
 H, W = 120, 160
@@ -505,6 +506,27 @@ def test_large_triangle_queue_and_tile_skipping_match_a_reference(device, seed):
     ok = ~near_edge
     assert inside[ok].sum() > 0.3 * ok.sum()  # the triangles cover a good part of the image
     assert (drawn[ok] == inside[ok]).all()
+
+
+def test_render_from_a_given_zbuffer_equals_rendering(device):
+    meshes = [make_box((0.08, 0.1, 0.06)), make_sphere(0.05, 2)]
+    T = torch.stack([random_poses(4, seed=8), random_poses(4, seed=9)], 1).to(device)
+    K = K0.to(device)
+    _, verts_pix, ids = project_vertices(meshes, T, K)
+    keys = zbuffer(meshes, verts_pix, ids, (H, W))
+    assert keys.shape == (4, H, W) and keys.dtype == torch.int64
+    assert torch.equal(keys != EMPTY_KEY, coverage(meshes, verts_pix, ids, (H, W)))
+    light = random_lights(4, torch.Generator().manual_seed(0), device)
+    a = render(meshes, T, K, (H, W), light=light, differentiable=False)
+    b = render(meshes, T, K, (H, W), light=light, differentiable=False, zbuffer=keys)
+    for f in OUTPUTS:
+        assert torch.equal(getattr(a, f), getattr(b, f)), f
+    with pytest.raises(ValueError, match="zbuffer"):
+        render(meshes, T, K, (H, W), differentiable=True, zbuffer=keys)
+    with pytest.raises(ShapeError, match="zbuffer"):
+        render(meshes, T, K, (H, W), differentiable=False, zbuffer=keys[:2])
+    with pytest.raises(TypeError, match="zbuffer"):
+        render(meshes, T, K, (H, W), differentiable=False, zbuffer=keys.int())
 
 
 def test_fused_kernel_matches_torch_path(device):

@@ -130,6 +130,18 @@ def test_occlusion_scenes_hold_three_to_eight_objects(assets):
         assert len(ids) == len(set(ids))  # no object twice in one scene (the split has enough)
 
 
+@pytest.mark.parametrize("style", ["ycb", "single", "occlusion"])
+def test_the_scene_render_is_a_fresh_render_of_the_final_scene(assets, style):
+    # Two-slot scenes are shaded from the visibility pass's z-buffers (the scene's, or its target's alone
+    # where the occluder was removed); they must be what rendering the final scene afresh gives.
+    b = _batch(assets, style=style, B=8, seed=5, min_visible_fraction=0.7)
+    if style == "ycb":
+        assert (b.mesh_ids[:, 1] < 0).any() and (b.mesh_ids[:, 1] >= 0).any()  # both cases are in the batch
+    fresh = render(assets.mesh_set, b.poses, b.K, SIZE, mesh_ids=b.mesh_ids)
+    assert torch.equal(b.instance, fresh.instance)
+    assert torch.equal(b.depth, fresh.depth)
+
+
 def test_one_render_call_per_batch(assets, monkeypatch):
     calls = []
     real = synth.render

@@ -17,9 +17,11 @@ initial (rendered) pose:
 3. Rendering. One :func:`~deepim_warp.render.render` call per batch draws every object of every scene
    (``mesh_ids (B, N)`` with -1 for empty slots), with a random light per image and the background
    replaced by a real photo from the bundle or a procedural image (noise, gradient, stripes, checks). A
-   visibility-only :func:`~deepim_warp.render.rasterize` pass before it measures how much of the target
+   visibility-only :func:`~deepim_warp.render.zbuffer` pass before it measures how much of the target
    each scene leaves visible: a scene that hides more than ``1 - min_visible_fraction`` of the target
-   loses the objects in front of it (so every sample has a usable observed mask).
+   loses the objects in front of it (so every sample has a usable observed mask). Scenes of at most two
+   slots (``"ycb"``, ``"single"``) are then shaded from that pass's z-buffers (the scene's, or the target's
+   alone where its occluder went), not rasterized again.
 4. Observation. Colour (brightness, contrast, saturation, hue), Gaussian blur and pixel noise through
    kornia; the target's visible mask from the instance map, randomly dilated by up to 10 px (3x3 max-pooling
    steps, alternating square and cross); the scene's depth.
@@ -41,12 +43,13 @@ from typing import Literal
 import kornia
 import torch
 import torch.nn.functional as F
+from deepim_warp.kernels.raster import EMPTY_KEY
 from deepim_warp.training.assets import Assets
 from torch.profiler import record_function
 
 from deepim_warp.checks import check_float, check_shape, trusted
 from deepim_warp.geometry import angular_distance, euler_to_rotation_matrix, rotation_matrix_to_euler
-from deepim_warp.render import Light, project_vertices, random_lights, rasterize, render
+from deepim_warp.render import Light, project_vertices, random_lights, render, zbuffer
 from deepim_warp.transfer import to_device
 
 __all__ = ["SynthBatch", "SynthConfig", "draw_euler_noise", "sample_pose_noise", "synthesize"]
@@ -712,17 +715,21 @@ def _draw_and_render(
         # Visibility pass: the scene and the target alone, rasterized together (no shading).
         ids2 = torch.cat([ids_d, torch.where(torch.arange(N, device=device) == 0, ids_d, -1)])
         _, vpix, _ = project_vertices(mesh_set, torch.cat([T, T]), torch.cat([K, K]), ids2)
-        ras = rasterize(mesh_set, vpix, ids2, (H, W))
-        scene_slot, alone = ras.slot[:B], ras.slot[B:] == 0  # (B, H, W)
+        keys = zbuffer(mesh_set, vpix, ids2, (H, W))
+        slot = torch.where(keys == EMPTY_KEY, -1, (keys & 0xFFFFFFFF) // mesh_set.max_faces)  # (2B, H, W)
+        scene_slot, alone = slot[:B], slot[B:] == 0
         full = alone.sum((1, 2))
         visible = (scene_slot == 0).sum((1, 2))
         hidden = visible.float() < config.min_visible_fraction * full.float()
+        final_keys = keys[:B]
         if N > 1:
             # Remove whatever covers the target in the scenes that hide too much of it: one pass per occluder
             # slot, on the device, with no host read (a test of hidden.any() and a nonzero() would wait for it).
             cover = alone & hidden[:, None, None]
             hit = torch.stack([(cover & (scene_slot == s)).any((1, 2)) for s in range(1, N)], 1)  # (B, N - 1)
             ids_d = torch.cat([ids_d[:, :1], torch.where(hit, -1, ids_d[:, 1:])], 1)
+            # Two slots: a scene that lost its occluder is its target alone, already rasterized.
+            final_keys = torch.where(hit[:, :1, None], keys[B:], keys[:B]) if N == 2 else None
         T = torch.where((ids_d < 0)[..., None, None], torch.eye(4, device=device), T)
 
     with record_function("synth:background"):
@@ -743,7 +750,8 @@ def _draw_and_render(
             bg.index_copy_(0, to_device(rows_proc, device), procedural)
         light = random_lights(B, g, device) if config.random_light else Light()
     with record_function("synth:render"):
-        out = render(mesh_set, T, K, (H, W), mesh_ids=ids_d, light=light, background=bg)
+        out = render(mesh_set, T, K, (H, W), mesh_ids=ids_d, light=light, background=bg, differentiable=False,
+                     outputs=("rgb", "depth", "instance"), zbuffer=final_keys)
 
     with record_function("synth:augment"):
         instance = out.instance
