@@ -8,7 +8,9 @@ noise) and then runs ``train_iter`` **iterations** on it. Iteration ``i``:
 1. *zoom* (no gradient): the zoom box of paper eq. 1 from the bounds of the object at the current pose in
    the full image (its projected vertices clipped to the image, :func:`deepim_warp.refine.projected_bounds`,
    as :func:`deepim_warp.refine.refine` takes them at test time) **and** the observed (visible) mask's, as
-   training has both; its crop intrinsics ``K_crop``; the observed image, mask and depth resampled in the box;
+   training has both; its crop intrinsics ``K_crop``; the observed image and mask resampled bilinearly in the
+   box, the observed depth by its nearest pixel (it only serves the flow target's occlusion test, which wants a
+   depth that some surface has, not a blend across an occluder's edge; one sampling pass, not three);
 2. *render*: the mesh rendered straight into the crop at the network size with ``K_crop`` (RGB, mask, depth)
    under the default headlight, the light refine() renders with;
 3. targets: the flow from the rendered crop to the observed one (:func:`deepim_warp.flow.flow_target`, from
@@ -366,7 +368,7 @@ def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
             crops = {"rgb": image, "mask": mask_obs, "depth": depth_obs}
             if cfg.observed_mask_input == "observed":
                 crops["mask_dilated"] = mask_dilated
-            obs = zoom(crops, box, out_size=(h, w)).crops
+            obs = zoom(crops, box, out_size=(h, w), modes={"depth": "nearest"}).crops
         with timer("render"), torch.no_grad():
             rend = render(state.objects.mesh_set, T, K_crop, (h, w), mesh_ids=mesh_ids, near=_NEAR, far=_FAR,
                           outputs=("rgb", "mask", "depth"))
