@@ -295,6 +295,29 @@ def test_pose_noise_is_device_independent_for_a_seed(device):
     assert b.device.type == device.type
     torch.testing.assert_close(a, b.cpu(), rtol=0, atol=0)
 
+def test_colour_jitter_is_kornias_chain_where_nothing_saturates():
+    # The one affine map per image against kornia's steps (brightness, contrast, the chroma scaled and
+    # rotated in YUV), on colours that no step pushes out of [0, 1]; blur and noise off.
+    cfg = SynthConfig(blur_prob=0.0, noise_std=0.0)
+    img = 0.3 + 0.4 * torch.rand(5, 3, 16, 20, generator=torch.Generator().manual_seed(0))
+    out = synth._augment(img, cfg, torch.Generator().manual_seed(1), torch.Generator().manual_seed(2))
+    g = torch.Generator().manual_seed(1)
+    u = lambda lo, hi: lo + (hi - lo) * torch.rand(5, generator=g)
+    ref = kornia.enhance.adjust_brightness(img, u(-cfg.brightness, cfg.brightness))
+    ref = kornia.enhance.adjust_contrast(ref, u(1 - cfg.contrast, 1 + cfg.contrast))
+    sat = u(1 - cfg.saturation, 1 + cfg.saturation)[:, None, None]
+    hue = u(-cfg.hue, cfg.hue)[:, None, None] * 2 * math.pi
+    y, cu, cv = kornia.color.rgb_to_yuv(ref).unbind(1)
+    cu, cv = sat * (cu * hue.cos() - cv * hue.sin()), sat * (cu * hue.sin() + cv * hue.cos())
+    ref = kornia.color.yuv_to_rgb(torch.stack([y, cu, cv], 1))
+    assert 0 < ref.min() and ref.max() < 1  # no clamp bound anywhere
+    torch.testing.assert_close(out, ref, atol=1e-5, rtol=0)
+    # saturating inputs are clamped to [0, 1]; noise moves pixels and stays inside
+    loud = synth._augment(torch.rand(5, 3, 16, 20) * 3 - 1, SynthConfig(noise_std=0.2), torch.Generator(),
+                          torch.Generator())
+    assert loud.min() >= 0 and loud.max() <= 1 and ((loud > 0) & (loud < 1)).any()
+
+
 def test_mask_dilation_is_kornias_square_and_cross_steps():
     """_dilate against kornia.morphology.dilation applied per sample, r steps alternating square and cross."""
     g = torch.Generator().manual_seed(0)

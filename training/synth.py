@@ -22,9 +22,9 @@ initial (rendered) pose:
    loses the objects in front of it (so every sample has a usable observed mask). Scenes of at most two
    slots (``"ycb"``, ``"single"``) are then shaded from that pass's z-buffers (the scene's, or the target's
    alone where its occluder went), not rasterized again.
-4. Observation. Colour (brightness, contrast, saturation, hue), Gaussian blur and pixel noise through
-   kornia; the target's visible mask from the instance map, randomly dilated by up to 10 px (3x3 max-pooling
-   steps, alternating square and cross); the scene's depth.
+4. Observation. Colour (brightness, contrast, saturation, hue; one affine map per image in kornia's YUV),
+   Gaussian blur (kornia) and pixel noise; the target's visible mask from the instance map, randomly dilated
+   by up to 10 px (3x3 max-pooling steps, alternating square and cross); the scene's depth.
 5. Initial pose (paper 4.1): each Euler angle of the ground truth + N(0, 15 deg^2), redrawn while the
    angular distance to the ground truth exceeds 45 deg; translation + N(0, 1 cm), N(0, 1 cm), N(0, 5 cm)
    (:func:`sample_pose_noise`).
@@ -599,24 +599,43 @@ def _procedural_backgrounds(kind: torch.Tensor, size, g: torch.Generator, gd: to
     return (out + grain).clamp(0, 1)
 
 
-def _augment(img: torch.Tensor, config: SynthConfig, g: torch.Generator, gd: torch.Generator) -> torch.Tensor:
-    """Colour jitter, blur and noise per image (kornia), parameters drawn from ``g`` (CPU) and ``gd`` (device).
+def _colour_maps(B: int, config: SynthConfig, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per image, the colour jitter as one affine map ``rgb -> A rgb + o``: ``A`` (B, 3, 3), ``o`` (B, 3) (CPU).
 
-    Brightness (additive) and contrast (multiplicative) through ``kornia.enhance``; saturation and hue as a
-    scaling and a rotation of the chroma plane in YUV (``kornia.color``), a linear map that costs a fraction
-    of the HSV round trip; Gaussian blur (``kornia.filters``) on the images drawn for it; pixel noise.
+    Brightness ``b`` (additive, as ``kornia.enhance.adjust_brightness``), contrast ``c`` (multiplicative, as
+    ``kornia.enhance.adjust_contrast``), then saturation ``s`` and hue ``h`` as a scaling and a rotation of the
+    chroma plane in kornia's YUV (``kornia.color``, whose matrices are read off by converting the unit
+    colours): ``A = c Y2R diag(1, s R(h)) R2Y`` and ``o = A (b, b, b)``. The factors are drawn from ``g``.
     """
-    B = img.shape[0]
+    u = lambda lo, hi: lo + (hi - lo) * torch.rand(B, generator=g)
+    b = u(-config.brightness, config.brightness)
+    c = u(1 - config.contrast, 1 + config.contrast)
+    sat = u(1 - config.saturation, 1 + config.saturation)
+    hue = u(-config.hue, config.hue) * 2 * math.pi
+    eye = torch.eye(3).reshape(3, 3, 1, 1)
+    r2y = kornia.color.rgb_to_yuv(eye)[..., 0, 0].T  # column j: the YUV of unit colour j
+    y2r = kornia.color.yuv_to_rgb(eye)[..., 0, 0].T
+    chroma = torch.zeros(B, 3, 3)
+    chroma[:, 0, 0] = 1
+    chroma[:, 1, 1], chroma[:, 1, 2] = sat * hue.cos(), -sat * hue.sin()
+    chroma[:, 2, 1], chroma[:, 2, 2] = sat * hue.sin(), sat * hue.cos()
+    A = c[:, None, None] * (y2r @ chroma @ r2y)
+    return A, (A @ b[:, None, None].expand(B, 3, 1))[..., 0]
+
+
+def _augment(img: torch.Tensor, config: SynthConfig, g: torch.Generator, gd: torch.Generator) -> torch.Tensor:
+    """Colour jitter, blur and noise per image, parameters drawn from ``g`` (CPU) and ``gd`` (device).
+
+    The colour jitter (brightness, contrast, saturation, hue: :func:`_colour_maps`) is one affine map per image,
+    applied in one batched matrix product and clamped to [0, 1] once (kornia's functions clamp after each
+    step, so where a step saturates a pixel the results differ; a chain of them is some ten full-image passes,
+    this is two); then Gaussian blur (``kornia.filters``) on the images drawn for it; then pixel noise.
+    """
+    B, C, H, W = img.shape
     dev = img.device
-    u = lambda lo, hi: to_device(lo + (hi - lo) * torch.rand(B, generator=g), dev)
-    out = kornia.enhance.adjust_brightness(img, u(-config.brightness, config.brightness))
-    out = kornia.enhance.adjust_contrast(out, u(1 - config.contrast, 1 + config.contrast))
-    sat = u(1 - config.saturation, 1 + config.saturation)[:, None, None]
-    hue = u(-config.hue, config.hue)[:, None, None] * 2 * math.pi
-    yuv = kornia.color.rgb_to_yuv(out)
-    y, cu, cv = yuv[:, 0], yuv[:, 1], yuv[:, 2]
-    cu, cv = sat * (cu * hue.cos() - cv * hue.sin()), sat * (cu * hue.sin() + cv * hue.cos())
-    out = kornia.color.yuv_to_rgb(torch.stack([y, cu, cv], 1)).clamp(0, 1)
+    A, o = _colour_maps(B, config, g)
+    out = torch.baddbmm(to_device(o, dev)[:, :, None], to_device(A, dev), img.reshape(B, C, H * W))
+    out = out.view(B, C, H, W).clamp_(0, 1)
     blur = torch.rand(B, generator=g) < config.blur_prob
     sigma = config.blur_sigma[0] + (config.blur_sigma[1] - config.blur_sigma[0]) * torch.rand(B, generator=g)
     if bool(blur.any()):
@@ -625,8 +644,8 @@ def _augment(img: torch.Tensor, config: SynthConfig, g: torch.Generator, gd: tor
         s = sigma[blur][:, None].expand(-1, 2)  # on the CPU: kornia checks it there and copies it without a wait
         out = out.index_copy(0, sel, kornia.filters.gaussian_blur2d(out[sel], (ks, ks), s))
     std = to_device(config.noise_std * torch.rand(B, generator=g), dev)
-    out = out + std[:, None, None, None] * torch.randn(out.shape, generator=gd, device=dev)
-    return out.clamp(0, 1)
+    noise = torch.randn(out.shape, generator=gd, device=dev)
+    return out.addcmul_(noise, std[:, None, None, None]).clamp_(0, 1)
 
 
 def _dilate(mask: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
