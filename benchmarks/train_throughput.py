@@ -122,9 +122,9 @@ def _kernel_profile(cfg, device: torch.device, args, rows: int = 50) -> None:
         cfg = dataclasses.replace(cfg, out_dir=tmp, log_interval=10**6, checkpoint_interval=10**9,
                                   time_budget_minutes=None, total_steps=max(cfg.total_steps, steps + 1))
         try:
-            ready: list = []  # the active window's averages, taken when it closes
+            ready: list = []  # the active window's averages and per-range kernels, taken when it closes
             with profile(activities=activities, schedule=schedule(wait=0, warmup=1, active=steps, repeat=1),
-                         on_trace_ready=lambda p: ready.append(p.key_averages())) as prof:
+                         on_trace_ready=lambda p: ready.append((p.key_averages(), _kernels_by_range(p)))) as prof:
                 train(cfg, device=device, max_steps=steps + 1, assets_path=args.assets, progress=False,
                       export=False, on_step=prof.step)
         except Exception as e:  # a profiler without device support must not cost the timing rows
@@ -133,7 +133,7 @@ def _kernel_profile(cfg, device: torch.device, args, rows: int = 50) -> None:
     if not ready:
         print("--kernel-profile: the profiler returned no trace")
         return
-    averages = ready[0]
+    averages, by_range = ready[0]
     table = averages.table(sort_by=sort, row_limit=rows, max_name_column_width=70)
     # The step's phases ("phase:NAME", train.py) and the synthesis' stages within its synth phase ("synth:NAME").
     phases = ["| phase | calls | CPU total ms | device total ms |", "| --- | ---: | ---: | ---: |"]
@@ -144,8 +144,45 @@ def _kernel_profile(cfg, device: torch.device, args, rows: int = 50) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(args.kernel_profile)), exist_ok=True)
     with open(args.kernel_profile, "w") as f:
         f.write(f"## {steps} training steps, input {cfg.network.input_size}, batch {cfg.batch_size}, "
-                f"{cfg.train_iter} iterations ({machine(device)})\n\n" + "\n".join(phases) + f"\n\n{table}\n")
+                f"{cfg.train_iter} iterations ({machine(device)})\n\n" + "\n".join(phases) + "\n\n"
+                + by_range + f"\n\n{table}\n")
     print(f"wrote {args.kernel_profile}")
+
+
+def _kernels_by_range(prof, top: int = 8) -> str:
+    """Markdown: per phase / synthesis stage, its ``top`` device kernels by total time.
+
+    A kernel belongs to the innermost ``phase:`` or ``synth:`` range whose device-side span (the annotation the
+    profiler puts on the GPU timeline) contains it; kernels outside every range (autograd's backward runs on
+    its own thread) are listed under "(no range)". Returns a note instead where the trace has no device
+    events (a CPU run) or the profiler's event API differs.
+    """
+    try:
+        from torch.autograd import DeviceType
+
+        events = [e for e in prof.events() if e.device_type != DeviceType.CPU]
+        spans = [e for e in events if e.name.startswith(("phase:", "synth:"))]
+        kernels = [e for e in events if not e.name.startswith(("phase:", "synth:", "ProfilerStep"))]
+        if not kernels:
+            return "(no device kernels in the trace)"
+        spans.sort(key=lambda e: e.time_range.end - e.time_range.start)  # innermost first
+        totals: dict[str, dict[str, list[float]]] = {}
+        for k in kernels:
+            a, b = k.time_range.start, k.time_range.end
+            owner = next((s.name for s in spans if s.time_range.start <= a and b <= s.time_range.end), "(no range)")
+            entry = totals.setdefault(owner, {}).setdefault(k.name, [0.0, 0])
+            entry[0] += b - a
+            entry[1] += 1
+        out = ["| range | kernel | calls | device ms |", "| --- | --- | ---: | ---: |"]
+        for owner in sorted(totals):
+            ranked = sorted(totals[owner].items(), key=lambda kv: -kv[1][0])
+            out.append(f"| **{owner}** | all {sum(v[1] for _, v in ranked)} kernels | | "
+                       f"**{sum(v[0] for _, v in ranked) / 1e3:.2f}** |")
+            for name, (us, n) in ranked[:top]:
+                out.append(f"| | {name[:80]} | {n} | {us / 1e3:.2f} |")
+        return "\n".join(out)
+    except Exception as e:  # never cost the rest of the profile
+        return f"(kernels by range failed: {type(e).__name__}: {e})"
 
 
 if __name__ == "__main__":
