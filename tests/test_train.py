@@ -257,9 +257,47 @@ def test_nan_loss_with_fused_adam_skips_the_update_on_the_device(tmp_path, bundl
     assert [r["step"] for r in _rows(tmp_path / "run" / LOG_NAME)] == ["1"]
 
 
-def test_a_cuda_step_reads_back_once(cuda_device, cuda_sync_sites, tmp_path, monkeypatch):
+def test_nan_loss_is_reported_with_its_own_step_when_read_a_step_late(tmp_path, bundle, monkeypatch):
+    # Fused Adam (the CUDA path, forced on the CPU) and no checkpoint or log row to read the losses sooner:
+    # step 2's are read while step 3 is queued; the error still names step 2, whose updates were all skipped,
+    # and nothing is written.
+    monkeypatch.setattr(train_mod, "_fused_adam", lambda device: True)
+    real = train_mod.synthesize
+    calls, seen = [], []
+
+    def poisoned(*args, **kwargs):
+        batch = real(*args, **kwargs)
+        calls.append(1)
+        if len(calls) == 2:
+            batch.image = torch.full_like(batch.image, float("nan"))
+        return batch
+
+    monkeypatch.setattr(train_mod, "synthesize", poisoned)
+    monkeypatch.setattr(torch.optim.Adam, "step", _adam_spy(calls, seen))
+    cfg = _cfg(tmp_path, "run", total_steps=6, checkpoint_interval=100, log_interval=100)
+    with pytest.raises(NonFiniteLossError, match="step 2, iteration 0") as info:
+        train(cfg, device="cpu", assets_path=bundle, progress=False)
+    assert info.value.step == 2
+    n = cfg.train_iter
+    assert seen[n:2 * n] == [(2, 1.0, True)] * n  # step 2: every update skipped
+    assert len(calls) == 3 and seen[2 * n:] == [(3, 0.0, False)] * n  # step 3 ran before the read
+    assert not (tmp_path / "run" / CHECKPOINT_NAME).exists() and _rows(tmp_path / "run" / LOG_NAME) == []
+
+
+def test_losses_read_a_step_late_log_the_same_rows(tmp_path, bundle):
+    # The log rows' loss terms are the steps' own, whatever the read order: the same seed with a log row every
+    # step (each step read at once) and every 3 steps (read a step late, then the rest at the row) agree.
+    a = train(_cfg(tmp_path, "a", total_steps=6, log_interval=1), device="cpu", assets_path=bundle, progress=False)
+    b = train(_cfg(tmp_path, "b", total_steps=6, log_interval=3), device="cpu", assets_path=bundle, progress=False)
+    keys = ["loss", "pose", "flow", "mask", "pose_init"]
+    for rows, k in ((b.rows[0], slice(0, 3)), (b.rows[1], slice(3, 6))):
+        for key in keys:
+            assert rows[key] == pytest.approx(sum(r[key] for r in a.rows[k]) / 3, rel=1e-6), key
+
+
+def test_a_cuda_step_never_waits_for_the_gpu(cuda_device, cuda_sync_sites, tmp_path, monkeypatch):
     # torch's sync debug mode flags the operations that make the host wait for the GPU: a step (synthesis,
-    # four iterations, their updates) should make one, the read of its losses at the end.
+    # four iterations, their updates) should make none; its losses are read by the loop, a step later.
     real, sites = train_mod._step, []
 
     def counted(state, step, timer):
@@ -275,7 +313,7 @@ def test_a_cuda_step_reads_back_once(cuda_device, cuda_sync_sites, tmp_path, mon
     assert len(sites) == 3
     for i, found in enumerate(sites[1:], 2):  # the first step warms up (kernels compiled, caches filled)
         report = f"step {i}:\n" + "\n".join(found)
-        assert len(found) <= 1 and all(s.startswith("training/train.py") for s in found), report
+        assert found == [], report
 
 
 def _ddp_worker(rank: int, world: int, port: int, out_dir: str, bundle: str) -> None:

@@ -33,7 +33,14 @@ This also bounds the memory to one iteration. The next iteration's pose comes fr
 update, as in an unrolled graph. An update whose loss or network output is not finite is never applied:
 :class:`NonFiniteLossError` is raised (on every rank) with the step and the iteration, and nothing is
 written, so the last checkpoint stays the last good state. (On CUDA, with fused Adam, the bad update is
-skipped on the device and the error comes at the end of the step: no host read per iteration.)
+skipped on the device and the error comes when the step's losses are read: no host read per iteration.)
+
+**The host reads a step's losses one step late.** Reading them makes the host wait until the GPU has run
+every kernel queued so far, and the GPU then idles while the host draws and launches the next step's first
+kernels. So the loop launches step ``s + 1`` before it reads step ``s``'s losses (:class:`_StepLosses`), and
+the GPU always has a step queued. A log row, a checkpoint and the end of the run read every pending step
+first, so each row, checkpoint and error covers exactly the steps before it; a non-finite step is reported
+with its own step number, at most one step late, its updates skipped on the device meanwhile.
 
 Logging (rank 0 only): ``log.csv`` gets a row every ``log_interval`` steps with every loss term (averaged
 over the interval, the iterations and the ranks), the pose loss of the initial poses (``pose_init``, no
@@ -330,13 +337,43 @@ class _ProgressBar:
         self.bar.close()
 
 
-def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
-    """Synthesise a batch and run ``train_iter`` iterations, each with one update; returns the loss terms.
+@dataclass
+class _StepLosses:
+    """A step's loss terms, still on the device: :meth:`read` brings them to the host (a wait for the GPU).
+
+    ``values`` is the ``(train_iter, 5 or 8)`` tensor of :func:`_step`: per iteration the total, pose, flow and
+    mask terms, with fused Adam its skip flag and non-finite counts of the network's quaternion and
+    translation, and last the initial poses' pose loss.
+    """
+
+    step: int
+    values: torch.Tensor
+    deferred: bool
+    train_iter: int
+
+    def read(self) -> dict[str, float]:
+        """The loss terms by name (means over the iterations; ``pose_init``; ``pose_itK`` per iteration), or
+        :class:`NonFiniteLossError` for the step's first bad iteration (fused Adam skipped its updates)."""
+        values = self.values.tolist()  # the step's one read back to the host
+        for it, row in enumerate(values if self.deferred else ()):
+            if row[4]:
+                _raise_nonfinite(self.step, it, row[:4], row[5], row[6])
+        sums = {"loss": 0.0, "pose": 0.0, "flow": 0.0, "mask": 0.0, "pose_init": values[0][-1]}
+        for it, row in enumerate(values):
+            for k, v in zip(("loss", "pose", "flow", "mask"), row[:4], strict=True):
+                sums[k] += v / self.train_iter
+            sums[f"pose_it{it}"] = row[1]
+        return sums
+
+
+def _step(state: _State, step: int, timer: _Timer) -> _StepLosses:
+    """Synthesise a batch and run ``train_iter`` iterations, each with one update; returns the loss terms,
+    still on the device (:class:`_StepLosses`: nothing in the step waits for the GPU on CUDA).
 
     A non-finite loss or network output is never applied. With fused Adam the iteration's flag goes to the
-    optimiser on the device (``found_inf``: the update, moments and step count are left as they were) and the
-    step reads all its flags back with its losses, once, at its end, raising :class:`NonFiniteLossError` for
-    the first bad iteration; otherwise each iteration reads its flag before its update.
+    optimiser on the device (``found_inf``: the update, moments and step count are left as they were) and
+    :meth:`_StepLosses.read` raises :class:`NonFiniteLossError` for the first bad iteration; otherwise each
+    iteration reads its flag before its update.
     """
     cfg = state.config
     dev = state.ctx.device
@@ -354,7 +391,6 @@ def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
     syms = None if state.objects.symmetries is None else state.objects.symmetries[mesh_idx]
     T = batch.T_init.float()
 
-    sums = {"loss": 0.0, "pose": 0.0, "flow": 0.0, "mask": 0.0}
     with torch.no_grad():
         pose_init = state.ctx.all_reduce_mean(point_matching_loss(T, T_gt, points, syms).reshape(1))
     per_iter, flags = [], []
@@ -416,18 +452,9 @@ def _step(state: _State, step: int, timer: _Timer) -> dict[str, float]:
     rows = torch.stack(per_iter)  # (train_iter, 4)
     if deferred:
         rows = torch.cat([rows, torch.stack(flags)], 1)  # + (bad, quat and trans non-finite counts)
-    # + the initial poses' loss in every row: the step's one read back to the host
-    values = torch.cat([rows, pose_init.reshape(1, 1).to(rows.dtype).expand(len(rows), 1)], 1).tolist()
-    for it, row in enumerate(values if deferred else ()):
-        if row[4]:
-            _raise_nonfinite(step, it, row[:4], row[5], row[6])
-    sums["pose_init"] = values[0][-1]
-    values = [row[:4] for row in values]
-    for it, row in enumerate(values):
-        for k, v in zip(("loss", "pose", "flow", "mask"), row, strict=True):
-            sums[k] += v / cfg.train_iter
-        sums[f"pose_it{it}"] = row[1]
-    return sums
+    # + the initial poses' loss in every row
+    values = torch.cat([rows, pose_init.reshape(1, 1).to(rows.dtype).expand(len(rows), 1)], 1)
+    return _StepLosses(step, values, deferred, cfg.train_iter)
 
 
 def _raise_nonfinite(step: int, it: int, values: list[float], quat_nonfinite: float, trans_nonfinite: float):
@@ -860,6 +887,14 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
     t_interval = time.perf_counter()
     steps_in_interval = 0
     step_times: list[float] = []
+    pending: list[_StepLosses] = []  # launched steps whose losses the host has not read yet (at most one)
+
+    def read_pending() -> None:
+        """Read the launched steps' losses into the interval's sums (the host waits for those steps)."""
+        while pending:
+            for k, v in pending.pop(0).read().items():
+                interval[k] = interval.get(k, 0.0) + v
+
     try:
         with _StopSignal() as stop:
             while not done():
@@ -877,7 +912,9 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
                 timer.active = (step + 1) % config.log_interval == 0
                 timer.steps += int(timer.active)
                 with trusted():  # the step checks its own outputs; no value checks that sync per call
-                    sums = _step(state, step + 1, timer)
+                    losses = _step(state, step + 1, timer)
+                read_pending()  # the step before: the GPU has this step queued meanwhile
+                pending.append(losses)
                 step += 1
                 steps_in_interval += 1
                 if on_step is not None:
@@ -887,10 +924,9 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
                     dt = ctx.max(dt)  # every rank counts the same time, so all stop at the same step
                 step_times.append(dt)
                 train_seconds += dt
-                for k, v in sums.items():
-                    interval[k] = interval.get(k, 0.0) + v
 
                 if step % config.log_interval == 0 or done():
+                    read_pending()
                     wall = time.perf_counter() - t_interval
                     scenes = steps_in_interval * config.batch_size * ctx.world_size
                     row = {"step": step, "lr": lr}
@@ -931,6 +967,7 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
                     bar.advance(step, train_seconds)
 
                 if step % config.checkpoint_interval == 0 and not done():
+                    read_pending()  # a checkpoint follows only steps whose losses were read
                     _save_checkpoint(state, step, train_seconds, ckpt_path)
                     result.checkpoint_path = ckpt_path if ctx.is_main else None
                 if ctx.any(stop.fired):
@@ -944,6 +981,7 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
                     if ctx.any(time.perf_counter() - t_start + need > 60.0 * max_minutes):
                         result.stop_reason = "max_minutes"
                         break
+        read_pending()  # the last step's (the end of the run, or a stop)
     finally:
         if bar is not None:
             bar.close()
