@@ -648,23 +648,34 @@ def _augment(img: torch.Tensor, config: SynthConfig, g: torch.Generator, gd: tor
     return out.addcmul_(noise, std[:, None, None, None]).clamp_(0, 1)
 
 
+def _neighbour_max(x: torch.Tensor, src: torch.Tensor, dim: int) -> torch.Tensor:
+    """``x`` made the larger of itself and ``src`` shifted by one pixel either way along ``dim`` (in place; what
+    falls outside the image adds nothing)."""
+    n = x.shape[dim]
+    for a, b in ((slice(1, n), slice(0, n - 1)), (slice(0, n - 1), slice(1, n))):
+        xa, sb = x.narrow(dim, a.start, a.stop - a.start), src.narrow(dim, b.start, b.stop - b.start)
+        torch.maximum(xa, sb, out=xa)
+    return x
+
+
 def _dilate(mask: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
     """Dilate each (1, H, W) mask by its ``radius`` (B,) pixels: 3x3 steps alternating square and cross, an
     octagon close to a disk of that radius (what ``kornia.morphology.dilation`` with those two kernels gives,
-    step by step; ``tests/test_synth.py`` compares them). A step is max-pooling (a square: one 3x3 pool; a
-    cross: the larger of a 3x1 and a 1x3 pool), where kornia's general dilation makes nine shifted copies;
-    step k only touches the masks whose radius is at least k, chosen on the CPU (``radius`` is a CPU tensor)
-    and copied to the device without a wait (:func:`~deepim_warp.transfer.to_device`)."""
+    step by step; ``tests/test_synth.py`` compares them). A step is a few in-place maxima with the mask shifted
+    by one pixel (a square: along the rows, then the columns of that; a cross: the rows and the columns of the
+    mask itself), where kornia's general dilation makes nine shifted copies and CPU max-pooling computes
+    indices; step k only touches the masks whose radius is at least k, chosen on the CPU (``radius`` is a CPU
+    tensor) and copied to the device without a wait (:func:`~deepim_warp.transfer.to_device`)."""
     radius = radius.cpu()
     out = mask.clone()
     live = (radius > 0).nonzero()[:, 0]
     cur = mask[to_device(live, mask.device)]
     for k in range(1, int(radius.max()) + 1 if len(radius) else 1):
-        if k % 2:
-            cur = F.max_pool2d(cur, 3, stride=1, padding=1)
-        else:
-            cur = torch.maximum(F.max_pool2d(cur, (3, 1), stride=1, padding=(1, 0)),
-                                F.max_pool2d(cur, (1, 3), stride=1, padding=(0, 1)))
+        rows = _neighbour_max(cur.clone(), cur, -1)
+        if k % 2:  # square: the rows' maxima, then their columns'
+            cur = _neighbour_max(rows.clone(), rows, -2)
+        else:  # cross: the rows' maxima and the columns' of the mask itself
+            cur = _neighbour_max(rows, cur, -2)
         done = radius[live] == k  # CPU tensors; their indices go to the device without a wait
         if done.any():
             d, keep = done.nonzero()[:, 0], (~done).nonzero()[:, 0]
