@@ -746,17 +746,20 @@ def _draw_and_render(
         ids2 = torch.cat([ids_d, torch.where(torch.arange(N, device=device) == 0, ids_d, -1)])
         _, vpix, _ = project_vertices(mesh_set, torch.cat([T, T]), torch.cat([K, K]), ids2)
         keys = zbuffer(mesh_set, vpix, ids2, (H, W))
-        slot = torch.where(keys == EMPTY_KEY, -1, (keys & 0xFFFFFFFF) // mesh_set.max_faces)  # (2B, H, W)
-        scene_slot, alone = slot[:B], slot[B:] == 0
+        # A key's low 32 bits are slot * max_faces + face (all ones where empty, past every slot): slot s shows
+        # where they lie in [s F, (s + 1) F). The target-alone views draw slot 0 only.
+        F_, tri = mesh_set.max_faces, keys[:B] & 0xFFFFFFFF  # (B, H, W)
+        alone = keys[B:] != EMPTY_KEY
         full = alone.sum((1, 2))
-        visible = (scene_slot == 0).sum((1, 2))
+        visible = (tri < F_).sum((1, 2))
         hidden = visible.float() < config.min_visible_fraction * full.float()
         final_keys = keys[:B]
         if N > 1:
             # Remove whatever covers the target in the scenes that hide too much of it: one pass per occluder
             # slot, on the device, with no host read (a test of hidden.any() and a nonzero() would wait for it).
             cover = alone & hidden[:, None, None]
-            hit = torch.stack([(cover & (scene_slot == s)).any((1, 2)) for s in range(1, N)], 1)  # (B, N - 1)
+            hit = torch.stack([(cover & (tri >= s * F_) & (tri < (s + 1) * F_)).any((1, 2)) for s in range(1, N)],
+                              1)  # (B, N - 1)
             ids_d = torch.cat([ids_d[:, :1], torch.where(hit, -1, ids_d[:, 1:])], 1)
             # Two slots: a scene that lost its occluder is its target alone, already rasterized.
             final_keys = torch.where(hit[:, :1, None], keys[B:], keys[:B]) if N == 2 else None
