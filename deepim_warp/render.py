@@ -605,7 +605,8 @@ def _with_background(out: RenderOutput, background: torch.Tensor | None, H: int,
     check_float(background, "background")
     bg = background if background.dim() == 4 else background[None]
     check_shape(bg, ("*", 3, H, W), "background")
-    out.rgb = out.rgb + (1 - out.mask) * bg.to(device=out.rgb.device, dtype=out.rgb.dtype)
+    # One pass (the mask is 0 or 1, and the objects' RGB is 0 where it is 0); gradients reach both images.
+    out.rgb = torch.where(out.mask > 0, out.rgb, bg.to(device=out.rgb.device, dtype=out.rgb.dtype))
     return out
 
 
