@@ -529,6 +529,21 @@ def test_render_from_a_given_zbuffer_equals_rendering(device):
         render(meshes, T, K, (H, W), differentiable=False, zbuffer=keys.int())
 
 
+@pytest.mark.parametrize("differentiable", [False, True])
+def test_background_fills_exactly_the_empty_pixels(device, differentiable):
+    box = make_box((0.08, 0.1, 0.06))
+    T = random_poses(2, seed=3).to(device)
+    bg = torch.rand(2, 3, H, W, device=device, requires_grad=differentiable)
+    plain = render(box, T, K0.to(device), (H, W), differentiable=differentiable)
+    out = render(box, T, K0.to(device), (H, W), background=bg, differentiable=differentiable)
+    fg = plain.mask.bool().expand(-1, 3, -1, -1)
+    assert fg.any() and (~fg).any()
+    assert torch.equal(out.rgb[fg], plain.rgb[fg]) and torch.equal(out.rgb[~fg], bg[~fg])
+    if differentiable:
+        out.rgb.sum().backward()
+        assert torch.equal(bg.grad, (~fg).float())  # the background's gradient reaches only what shows
+
+
 def test_fused_kernel_matches_torch_path(device):
     """The fused warp shading kernel and the differentiable torch path give the same render."""
     box = make_box((0.06, 0.05, 0.04), color=(0.3, 0.6, 0.9))
