@@ -40,7 +40,9 @@ every kernel queued so far, and the GPU then idles while the host draws and laun
 kernels. So the loop launches step ``s + 1`` before it reads step ``s``'s losses (:class:`_StepLosses`), and
 the GPU always has a step queued. A log row, a checkpoint and the end of the run read every pending step
 first, so each row, checkpoint and error covers exactly the steps before it; a non-finite step is reported
-with its own step number, at most one step late, its updates skipped on the device meanwhile.
+with its own step number, at most one step late, its updates skipped on the device meanwhile. (Under DDP the
+loop's per-step agreement on stopping, and on the step time where a time budget is set, is an all-reduce read
+back at once, which still waits for the queued step: one more place to defer, not yet done.)
 
 Logging (rank 0 only): ``log.csv`` gets a row every ``log_interval`` steps with every loss term (averaged
 over the interval, the iterations and the ranks), the pose loss of the initial poses (``pose_init``, no
@@ -343,18 +345,35 @@ class _StepLosses:
 
     ``values`` is the ``(train_iter, 5 or 8)`` tensor of :func:`_step`: per iteration the total, pose, flow and
     mask terms, with fused Adam its skip flag and non-finite counts of the network's quaternion and
-    translation, and last the initial poses' pose loss.
+    translation, and last the initial poses' pose loss. On CUDA it is copied, at the end of its step, into
+    pinned host memory without a wait, and ``ready`` marks where that copy sits in the stream: reading waits
+    for that point only, not for the kernels queued after it (a ``.tolist()`` of the device tensor would wait
+    for the next step too, and the GPU would drain again).
     """
 
     step: int
     values: torch.Tensor
     deferred: bool
     train_iter: int
+    ready: torch.cuda.Event | None = None
+
+    @classmethod
+    def of(cls, step: int, values: torch.Tensor, deferred: bool, train_iter: int) -> _StepLosses:
+        """The step's losses, their copy to the host queued where ``values`` is on CUDA."""
+        if values.device.type != "cuda":
+            return cls(step, values, deferred, train_iter)
+        host = torch.empty(values.shape, dtype=values.dtype, pin_memory=True)
+        host.copy_(values, non_blocking=True)
+        ready = torch.cuda.Event()
+        ready.record()
+        return cls(step, host, deferred, train_iter, ready)
 
     def read(self) -> dict[str, float]:
         """The loss terms by name (means over the iterations; ``pose_init``; ``pose_itK`` per iteration), or
         :class:`NonFiniteLossError` for the step's first bad iteration (fused Adam skipped its updates)."""
-        values = self.values.tolist()  # the step's one read back to the host
+        if self.ready is not None:
+            self.ready.synchronize()  # the host waits for this step's kernels, not for the next step's
+        values = self.values.tolist()
         for it, row in enumerate(values if self.deferred else ()):
             if row[4]:
                 _raise_nonfinite(self.step, it, row[:4], row[5], row[6])
@@ -454,7 +473,7 @@ def _step(state: _State, step: int, timer: _Timer) -> _StepLosses:
         rows = torch.cat([rows, torch.stack(flags)], 1)  # + (bad, quat and trans non-finite counts)
     # + the initial poses' loss in every row
     values = torch.cat([rows, pose_init.reshape(1, 1).to(rows.dtype).expand(len(rows), 1)], 1)
-    return _StepLosses(step, values, deferred, cfg.train_iter)
+    return _StepLosses.of(step, values, deferred, cfg.train_iter)
 
 
 def _raise_nonfinite(step: int, it: int, values: list[float], quat_nonfinite: float, trans_nonfinite: float):
