@@ -3,6 +3,7 @@ step fails fast, which is all these tests need)."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -99,3 +100,14 @@ def test_train_rejects_a_bad_EVAL_N_before_training(tmp_path):
     assert r.returncode == 2
     assert "EVAL_N" in r.stderr and "'some'" in r.stderr
     assert not (tmp_path / "out").exists() and not (tmp_path / "run").exists()  # nothing started
+
+
+def test_raster_queue_benchmark_agrees_across_settings_on_cpu(tmp_path):
+    # Every queue setting must give the same z-buffer as the default (the script raises otherwise); one scene.
+    out = tmp_path / "rq.json"
+    r = subprocess.run([sys.executable, str(BENCH / "raster_queue.py"), "--device", "cpu", "--batch", "1",
+                        "--repeat", "1", "--json", str(out)], capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    doc = json.loads(out.read_text())
+    assert doc["complete"] and {row["setting"] for row in doc["rows"]} >= {"default", "capped"}
+    assert all(row["queued_per_view"] > 0 for row in doc["rows"])
