@@ -381,9 +381,7 @@ def coverage(
     The same z-buffer as :func:`rasterize` (arguments as there), read as "not empty": no slot, face or mesh
     images are made, which is most of the memory traffic of a visibility-only pass.
     """
-    mesh_set = as_mesh_set(meshes)
-    H, W = _check_size(size)
-    return _zbuffer(mesh_set, verts_pix, mesh_ids, H, W, near, far, cull_backfaces) != _raster.EMPTY_KEY
+    return zbuffer(meshes, verts_pix, mesh_ids, size, near, far, cull_backfaces) != _raster.EMPTY_KEY
 
 
 def zbuffer(

@@ -24,7 +24,7 @@ initial (rendered) pose:
    alone where its occluder went), not rasterized again.
 4. Observation. Colour (brightness, contrast, saturation, hue; one affine map per image in kornia's YUV),
    Gaussian blur (kornia) and pixel noise; the target's visible mask from the instance map, randomly dilated
-   by up to 10 px (3x3 max-pooling steps, alternating square and cross); the scene's depth.
+   by up to 10 px (3x3 steps, alternating square and cross); the scene's depth.
 5. Initial pose (paper 4.1): each Euler angle of the ground truth + N(0, 15 deg^2), redrawn while the
    angular distance to the ground truth exceeds 45 deg; translation + N(0, 1 cm), N(0, 1 cm), N(0, 5 cm)
    (:func:`sample_pose_noise`).
@@ -651,10 +651,10 @@ def _augment(img: torch.Tensor, config: SynthConfig, g: torch.Generator, gd: tor
 def _neighbour_max(x: torch.Tensor, src: torch.Tensor, dim: int) -> torch.Tensor:
     """``x`` made the larger of itself and ``src`` shifted by one pixel either way along ``dim`` (in place; what
     falls outside the image adds nothing)."""
-    n = x.shape[dim]
-    for a, b in ((slice(1, n), slice(0, n - 1)), (slice(0, n - 1), slice(1, n))):
-        xa, sb = x.narrow(dim, a.start, a.stop - a.start), src.narrow(dim, b.start, b.stop - b.start)
-        torch.maximum(xa, sb, out=xa)
+    n = x.shape[dim] - 1
+    for a, b in ((1, 0), (0, 1)):  # x[a : a + n] against src[b : b + n]: the neighbour before, then after
+        xa = x.narrow(dim, a, n)
+        torch.maximum(xa, src.narrow(dim, b, n), out=xa)
     return x
 
 
