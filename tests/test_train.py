@@ -191,18 +191,23 @@ def test_max_minutes_checkpoints_and_stops(tmp_path, bundle):
     assert more.step == 2 and more.stop_reason == "max_steps"
 
 
-def test_nan_loss_is_reported_with_its_step_and_nothing_corrupt_is_saved(tmp_path, bundle, monkeypatch):
-    real = train_mod.synthesize
-    calls = []
+def _poison_second_step(monkeypatch) -> list:
+    """Make the second synthesised batch's observed images NaN; returns the list that counts the batches."""
+    real, calls = train_mod.synthesize, []
 
     def poisoned(*args, **kwargs):
         batch = real(*args, **kwargs)
         calls.append(1)
-        if len(calls) == 2:  # the second step's observed images are NaN
+        if len(calls) == 2:
             batch.image = torch.full_like(batch.image, float("nan"))
         return batch
 
     monkeypatch.setattr(train_mod, "synthesize", poisoned)
+    return calls
+
+
+def test_nan_loss_is_reported_with_its_step_and_nothing_corrupt_is_saved(tmp_path, bundle, monkeypatch):
+    _poison_second_step(monkeypatch)
     cfg = _cfg(tmp_path, "run", total_steps=4, checkpoint_interval=1)
     with pytest.raises(NonFiniteLossError, match="step 2, iteration 0") as info:
         train(cfg, device="cpu", assets_path=bundle, progress=False)
@@ -233,17 +238,7 @@ def test_nan_loss_with_fused_adam_skips_the_update_on_the_device(tmp_path, bundl
     # non-finite update leaves every parameter as it was, and the step raises at its end for its first bad
     # iteration.
     monkeypatch.setattr(train_mod, "_fused_adam", lambda device: True)
-    real = train_mod.synthesize
-    calls, seen = [], []
-
-    def poisoned(*args, **kwargs):
-        batch = real(*args, **kwargs)
-        calls.append(1)
-        if len(calls) == 2:
-            batch.image = torch.full_like(batch.image, float("nan"))
-        return batch
-
-    monkeypatch.setattr(train_mod, "synthesize", poisoned)
+    calls, seen = _poison_second_step(monkeypatch), []
     monkeypatch.setattr(torch.optim.Adam, "step", _adam_spy(calls, seen))
     cfg = _cfg(tmp_path, "run", total_steps=4, checkpoint_interval=1)
     with pytest.raises(NonFiniteLossError, match="step 2, iteration 0") as info:
@@ -262,17 +257,7 @@ def test_nan_loss_is_reported_with_its_own_step_when_read_a_step_late(tmp_path, 
     # step 2's are read while step 3 is queued; the error still names step 2, whose updates were all skipped,
     # and nothing is written.
     monkeypatch.setattr(train_mod, "_fused_adam", lambda device: True)
-    real = train_mod.synthesize
-    calls, seen = [], []
-
-    def poisoned(*args, **kwargs):
-        batch = real(*args, **kwargs)
-        calls.append(1)
-        if len(calls) == 2:
-            batch.image = torch.full_like(batch.image, float("nan"))
-        return batch
-
-    monkeypatch.setattr(train_mod, "synthesize", poisoned)
+    calls, seen = _poison_second_step(monkeypatch), []
     monkeypatch.setattr(torch.optim.Adam, "step", _adam_spy(calls, seen))
     cfg = _cfg(tmp_path, "run", total_steps=6, checkpoint_interval=100, log_interval=100)
     with pytest.raises(NonFiniteLossError, match="step 2, iteration 0") as info:
