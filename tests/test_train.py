@@ -7,7 +7,9 @@ import dataclasses
 import json
 import math
 import os
+import signal
 import socket
+import time
 
 import pytest
 import torch
@@ -345,6 +347,36 @@ def test_ddp_two_process_gloo_keeps_weights_identical(tmp_path, bundle):
     assert ckpt["world_size"] == 2 and len(ckpt["rng"]) == 2
     assert not torch.equal(ckpt["rng"][0]["synth"], ckpt["rng"][1]["synth"])
     assert [r["step"] for r in _rows(out / LOG_NAME)] == ["1", "2"]
+
+
+def _ddp_stop_worker(rank: int, world: int, port: int, out_dir: str, bundle: str) -> None:
+    # Rank 1 is the slow one (0.2 s more a step) and gets SIGTERM during its second step.
+    _ddp_env(rank, world, port)
+    steps = []
+
+    def on_step():
+        steps.append(1)
+        if rank == 1:
+            time.sleep(0.2)
+            if len(steps) == 2:
+                os.kill(os.getpid(), signal.SIGTERM)
+
+    cfg = dataclasses.replace(tiny(), out_dir=out_dir, total_steps=50, time_budget_minutes=30.0,
+                              checkpoint_interval=100)  # no checkpoint (it reads the agreement) before the end
+    res = train(cfg, device="cpu", assets_path=bundle, progress=False, on_step=on_step)
+    torch.save({"step": res.step, "reason": res.stop_reason,
+                "state": {k: v.clone() for k, v in res.model.state_dict().items()}},
+               os.path.join(out_dir, f"stop{rank}.pt"))
+
+
+def test_ddp_ranks_agree_a_step_late_on_the_stop_and_on_the_slowest_time(tmp_path, bundle):
+    out = _spawn_two(_ddp_stop_worker, tmp_path, bundle)
+    r0, r1 = torch.load(out / "stop0.pt"), torch.load(out / "stop1.pt")
+    # The request during step 2 is agreed on with step 2's figures, read after step 3 was launched.
+    assert (r0["step"], r0["reason"]) == (r1["step"], r1["reason"]) == (3, "signal")
+    assert all(torch.equal(r0["state"][k], r1["state"][k]) for k in r0["state"])
+    ckpt = load_checkpoint(out / CHECKPOINT_NAME)
+    assert ckpt["step"] == 3 and ckpt["train_seconds"] >= 3 * 0.2  # rank 0 counted rank 1's slow steps
 
 
 def _ddp_nan_worker(rank: int, world: int, port: int, out_dir: str, bundle: str) -> None:

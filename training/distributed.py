@@ -10,12 +10,32 @@ same code.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
 import torch.distributed as dist
 
-__all__ = ["DistContext", "init_distributed", "shutdown_distributed"]
+__all__ = ["DistContext", "Reduced", "init_distributed", "shutdown_distributed"]
+
+
+class Reduced:
+    """Host values reduced over the ranks by :meth:`DistContext.max_later`, read with :meth:`read`.
+
+    The all-reduce is queued when this is made; :meth:`read` waits for it to finish and nothing more (on CUDA
+    it sits in the stream behind the work queued before it, not behind what was queued after).
+    """
+
+    def __init__(self, values: torch.Tensor, work=None, ready: torch.cuda.Event | None = None):
+        self._values, self._work, self._ready = values, work, ready
+
+    def read(self) -> list[float]:
+        """The reduced values (the host waits for the all-reduce)."""
+        if self._work is not None:
+            self._work.wait()
+        if self._ready is not None:
+            self._ready.synchronize()
+        return self._values.tolist()
 
 
 @dataclass(frozen=True)
@@ -77,6 +97,24 @@ class DistContext:
         t = torch.tensor([float(value)], dtype=torch.float64, device=self.device)
         dist.all_reduce(t, op=dist.ReduceOp.MAX)
         return float(t.item())
+
+    def max_later(self, values: Sequence[float]) -> Reduced:
+        """The elementwise largest of the host ``values`` over all ranks, read later with :meth:`Reduced.read`
+        (float64). Unlike :meth:`max` this queues the all-reduce without waiting: a training step's host
+        figures (its time, a stop request) are agreed on while the GPU still runs the step's kernels, and read
+        one step later (on CUDA the values travel through pinned memory, so neither copy waits for the GPU)."""
+        host = torch.tensor([float(v) for v in values], dtype=torch.float64)
+        if not self.distributed:
+            return Reduced(host)
+        if self.device.type != "cuda":
+            return Reduced(host, work=dist.all_reduce(host, op=dist.ReduceOp.MAX, async_op=True))
+        dev = host.pin_memory().to(self.device, non_blocking=True)
+        dist.all_reduce(dev, op=dist.ReduceOp.MAX)  # the stream waits for it on the device; the host does not
+        out = torch.empty(host.shape, dtype=host.dtype, pin_memory=True)
+        out.copy_(dev, non_blocking=True)
+        ready = torch.cuda.Event()
+        ready.record()
+        return Reduced(out, ready=ready)
 
     def gather_objects(self, obj) -> list:
         """Every rank's ``obj`` (picklable), in rank order, on every rank."""

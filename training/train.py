@@ -40,9 +40,11 @@ every kernel queued so far, and the GPU then idles while the host draws and laun
 kernels. So the loop launches step ``s + 1`` before it reads step ``s``'s losses (:class:`_StepLosses`), and
 the GPU always has a step queued. A log row, a checkpoint and the end of the run read every pending step
 first, so each row, checkpoint and error covers exactly the steps before it; a non-finite step is reported
-with its own step number, at most one step late, its updates skipped on the device meanwhile. (Under DDP the
-loop's per-step agreement on stopping, and on the step time where a time budget is set, is an all-reduce read
-back at once, which still waits for the queued step: one more place to defer, not yet done.)
+with its own step number, at most one step late, its updates skipped on the device meanwhile. Under DDP the
+ranks agree each step on its time (the slowest rank's) and on a stop (a signal or ``max_minutes`` on any
+rank) with an all-reduce that is likewise read one step late (:meth:`DistContext.max_later`), so every rank
+stops at the same step, at most one step after the request, and ``train_seconds`` trails by a step between
+checkpoints (a checkpoint reads it first).
 
 Logging (rank 0 only): ``log.csv`` gets a row every ``log_interval`` steps with every loss term (averaged
 over the interval, the iterations and the ranks), the pose loss of the initial poses (``pose_init``, no
@@ -83,7 +85,7 @@ import time
 import typing
 import warnings
 from collections.abc import Iterator
-from contextlib import contextmanager, nullcontext
+from contextlib import contextmanager, nullcontext, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -91,7 +93,7 @@ import torch
 from deepim_warp.training.assets import load_assets
 from deepim_warp.training.config import TrainConfig, config_from_dict
 from deepim_warp.training.curves import CURVES_NAME, plot_curves
-from deepim_warp.training.distributed import DistContext, init_distributed, shutdown_distributed
+from deepim_warp.training.distributed import DistContext, Reduced, init_distributed, shutdown_distributed
 from deepim_warp.training.synth import synthesize
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
@@ -907,12 +909,30 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
     steps_in_interval = 0
     step_times: list[float] = []
     pending: list[_StepLosses] = []  # launched steps whose losses the host has not read yet (at most one)
+    # Each step's time and stop requests, agreed over the ranks (max) and read one step late under DDP
+    # (:meth:`DistContext.max_later`); a single process reads its own at once.
+    agreeing: list[Reduced] = []
+    in_flight = 1 if ctx.distributed else 0
 
     def read_pending() -> None:
         """Read the launched steps' losses into the interval's sums (the host waits for those steps)."""
         while pending:
             for k, v in pending.pop(0).read().items():
                 interval[k] = interval.get(k, 0.0) + v
+
+    def settle(keep: int) -> str | None:
+        """Read the agreed step figures but the last ``keep``: the steps' time into ``train_seconds`` and a stop
+        any rank asked for (the reason; ``None`` to go on)."""
+        nonlocal train_seconds
+        reason = None
+        while len(agreeing) > keep:
+            dt, signalled, over = agreeing.pop(0).read()
+            train_seconds += dt  # every rank counts the same time, so all stop at the same step
+            if reason is None and signalled:
+                reason = "signal"
+            elif reason is None and over:
+                reason = "max_minutes"
+        return reason
 
     try:
         with _StopSignal() as stop:
@@ -939,10 +959,16 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
                 if on_step is not None:
                     on_step()
                 dt = time.perf_counter() - t_step
-                if config.time_budget_minutes is not None:
-                    dt = ctx.max(dt)  # every rank counts the same time, so all stop at the same step
                 step_times.append(dt)
-                train_seconds += dt
+                over = False
+                if max_minutes is not None:
+                    # One more step (two where the ranks agree a step late) and the checkpoint, with slack;
+                    # the median ignores the first steps' kernel compilation.
+                    recent = sorted(step_times[-20:])
+                    need = (3.0 + in_flight) * recent[len(recent) // 2] + 15.0
+                    over = time.perf_counter() - t_start + need > 60.0 * max_minutes
+                agreeing.append(ctx.max_later([dt, stop.fired, over]))
+                reason = settle(keep=in_flight)
 
                 if step % config.log_interval == 0 or done():
                     read_pending()
@@ -985,25 +1011,23 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
                 if bar is not None:
                     bar.advance(step, train_seconds)
 
-                if step % config.checkpoint_interval == 0 and not done():
-                    read_pending()  # a checkpoint follows only steps whose losses were read
-                    _save_checkpoint(state, step, train_seconds, ckpt_path)
-                    result.checkpoint_path = ckpt_path if ctx.is_main else None
-                if ctx.any(stop.fired):
-                    result.stop_reason = "signal"
+                if step % config.checkpoint_interval == 0:
+                    read_pending()  # a checkpoint follows only steps whose losses and time were read
+                    reason = settle(keep=0) or reason
+                    if not done():
+                        _save_checkpoint(state, step, train_seconds, ckpt_path)
+                        result.checkpoint_path = ckpt_path if ctx.is_main else None
+                if reason is not None:
+                    result.stop_reason = reason
                     break
-                if max_minutes is not None:
-                    # One more step and the checkpoint, with slack; the median ignores the first steps'
-                    # kernel compilation.
-                    recent = sorted(step_times[-20:])
-                    need = 3.0 * recent[len(recent) // 2] + 15.0
-                    if ctx.any(time.perf_counter() - t_start + need > 60.0 * max_minutes):
-                        result.stop_reason = "max_minutes"
-                        break
         read_pending()  # the last step's (the end of the run, or a stop)
+        settle(keep=0)  # its time; a stop asked for meanwhile changes nothing now
     finally:
         if bar is not None:
             bar.close()
+        for agreed in agreeing:  # an error left an agreement in flight (on every rank: errors are agreed on)
+            with suppress(RuntimeError):  # a collective must finish before its group goes; a failure of its
+                agreed.read()  # own is not the error to report
 
     result.step = step
     result.finished = done()
