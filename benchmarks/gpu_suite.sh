@@ -35,11 +35,12 @@ left() { echo $(( budget - ($(date +%s) - t0) )); }
 # cap WANT: seconds for the next step, at most WANT and what is left (earlier steps come first).
 cap() { local c=$1 l=$(( $(left) - 5 )); (( l < c )) && c=$l; (( c < 1 )) && c=1; echo "$c"; }
 step() { pack; echo "[$(( $(date +%s) - t0 ))s] $*" | tee -a "$out/timeline.txt"; }
-steps=" ${STEPS:-tests conv1 pointwise render refine queue throughput} "
+all_steps="tests conv1 pointwise render refine queue throughput"  # every step below, in their order
+steps=" ${STEPS:-$all_steps} "
 for s in $steps; do
-  case $s in tests|conv1|pointwise|render|refine|throughput) ;;
-    *) echo "gpu_suite.sh: STEPS: unknown step '$s' (expected tests, conv1, pointwise, render, refine, throughput)" >&2; exit 2;;
-  esac
+  if [[ " $all_steps " != *" $s "* ]]; then
+    echo "gpu_suite.sh: STEPS: unknown step '$s' (expected some of: $all_steps)" >&2; exit 2
+  fi
 done
 want() { [[ $steps == *" $1 "* ]]; }
 

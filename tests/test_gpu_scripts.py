@@ -72,21 +72,23 @@ def test_pack_is_off_without_PACK(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no archive written anywhere else either
 
 
-def test_suite_runs_only_the_chosen_steps_and_packs(tmp_path):
+@pytest.mark.parametrize("step, label, log", [("render", "render table", "render_cuda.txt"),
+                                              ("queue", "large-triangle queue table", "raster_queue_cuda.txt")])
+def test_suite_runs_only_the_chosen_steps_and_packs(tmp_path, step, label, log):
     out, pack = tmp_path / "out", tmp_path / "suite.tgz"
     subprocess.run(
         ["bash", str(BENCH / "gpu_suite.sh"), str(out), "40"],
-        env=_env(STEPS="render", PACK=str(pack)),
+        env=_env(STEPS=step, PACK=str(pack)),
         check=True,
         capture_output=True,
         timeout=120,
     )
     timeline = (out / "timeline.txt").read_text().splitlines()
-    assert [line.split("] ", 1)[1] for line in timeline] == ["render table", "done"]
+    assert [line.split("] ", 1)[1] for line in timeline] == [label, "done"]
     assert not (out / "tests_cuda.txt").exists() and not (out / "refine_cuda.txt").exists()
     with tarfile.open(pack) as tar:
         names = {n.lstrip("./") for n in tar.getnames()}
-    assert {"timeline.txt", "render_cuda.txt", "gpu.txt"} <= names
+    assert {"timeline.txt", log, "gpu.txt"} <= names
 
 
 def test_train_rejects_a_bad_EVAL_N_before_training(tmp_path):
