@@ -62,7 +62,7 @@ run() {
 
 run tests "tests (CUDA cases)" $(( budget / 4 < 120 ? budget / 4 : 120 )) tests_cuda.txt 6 \
   env -C "$repo" $py -m pytest -q -p no:cacheprovider tests/test_render.py tests/test_refine.py \
-  tests/test_network.py tests/test_fused.py tests/test_flow.py tests/test_synth.py tests/test_train.py \
+  tests/test_network.py tests/test_fused.py tests/test_flow.py tests/test_synth.py tests/test_train.py tests/test_transfer.py \
   -k "cuda or coverage or outputs or raycast or graph or channels"
 run conv1 "conv1 table" 60 conv1_cuda.txt 20 \
   $py "$here/conv1.py" --device cuda --batch 64 16 --json "$out/conv1_cuda.json"

@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 import torch
 import torch.distributed as dist
 
+from deepim_warp.transfer import to_device, to_host_later
+
 __all__ = ["DistContext", "Reduced", "init_distributed", "shutdown_distributed"]
 
 
@@ -90,30 +92,19 @@ class DistContext:
             dist.all_reduce(out, op=dist.ReduceOp.MAX)
         return out
 
-    def max(self, value: float) -> float:
-        """The largest ``value`` over all ranks (``value`` itself when single-process)."""
-        if not self.distributed:
-            return float(value)
-        t = torch.tensor([float(value)], dtype=torch.float64, device=self.device)
-        dist.all_reduce(t, op=dist.ReduceOp.MAX)
-        return float(t.item())
-
     def max_later(self, values: Sequence[float]) -> Reduced:
         """The elementwise largest of the host ``values`` over all ranks, read later with :meth:`Reduced.read`
-        (float64). Unlike :meth:`max` this queues the all-reduce without waiting: a training step's host
-        figures (its time, a stop request) are agreed on while the GPU still runs the step's kernels, and read
-        one step later (on CUDA the values travel through pinned memory, so neither copy waits for the GPU)."""
+        (float64). The all-reduce is queued without waiting: a training step's host figures (its time, a stop
+        request) are agreed on while the GPU still runs the step's kernels, and read one step later (on CUDA the
+        values travel through pinned memory, so neither copy waits for the GPU)."""
         host = torch.tensor([float(v) for v in values], dtype=torch.float64)
         if not self.distributed:
             return Reduced(host)
         if self.device.type != "cuda":
             return Reduced(host, work=dist.all_reduce(host, op=dist.ReduceOp.MAX, async_op=True))
-        dev = host.pin_memory().to(self.device, non_blocking=True)
+        dev = to_device(host, self.device)
         dist.all_reduce(dev, op=dist.ReduceOp.MAX)  # the stream waits for it on the device; the host does not
-        out = torch.empty(host.shape, dtype=host.dtype, pin_memory=True)
-        out.copy_(dev, non_blocking=True)
-        ready = torch.cuda.Event()
-        ready.record()
+        out, ready = to_host_later(dev)
         return Reduced(out, ready=ready)
 
     def gather_objects(self, obj) -> list:

@@ -110,6 +110,7 @@ from deepim_warp.mesh import MeshSet
 from deepim_warp.network import DeepIMNet, count_parameters, load_model, save_model
 from deepim_warp.refine import projected_bounds
 from deepim_warp.render import render
+from deepim_warp.transfer import to_host_later
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
 __all__ = [
@@ -362,12 +363,7 @@ class _StepLosses:
     @classmethod
     def of(cls, step: int, values: torch.Tensor, deferred: bool, train_iter: int) -> _StepLosses:
         """The step's losses, their copy to the host queued where ``values`` is on CUDA."""
-        if values.device.type != "cuda":
-            return cls(step, values, deferred, train_iter)
-        host = torch.empty(values.shape, dtype=values.dtype, pin_memory=True)
-        host.copy_(values, non_blocking=True)
-        ready = torch.cuda.Event()
-        ready.record()
+        host, ready = to_host_later(values)
         return cls(step, host, deferred, train_iter, ready)
 
     def read(self) -> dict[str, float]:
