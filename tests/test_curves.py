@@ -88,6 +88,7 @@ def test_cli_plot_only(tmp_path, capsys):
     run.mkdir()
     _write_log(run / "log.csv", _rows())
     assert main(["train", "--out-dir", str(run), "--plot-only"]) == 0
-    assert Image.open(run / "curves.png").size == (1200, 608) and "curves.png" in capsys.readouterr().out
+    with Image.open(run / "curves.png") as img:
+        assert img.size == (1200, 608) and "curves.png" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="--plot-only: log: no training log"):
         main(["train", "--out-dir", str(tmp_path / "none"), "--plot-only"])

@@ -76,7 +76,8 @@ def test_two_steps_end_to_end(tmp_path, bundle):
         assert float(r["share_render"]) > 0  # the crop render is timed
 
     assert TrainConfig.from_json(out / "config.json") == cfg
-    assert Image.open(out / CURVES_NAME).size[0] > 0  # the learning curves are drawn with the checkpoint
+    with Image.open(out / CURVES_NAME) as img:  # the learning curves are drawn with the checkpoint
+        assert img.size[0] > 0
     ckpt = load_checkpoint(out / CHECKPOINT_NAME)
     assert ckpt["step"] == 2 and ckpt["config"] == cfg and len(ckpt["rng"]) == 1
 
