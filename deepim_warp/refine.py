@@ -130,6 +130,7 @@ def refine(
     depth=None,
     obj_idx=None,
     layout: Literal["auto", "CHW", "HWC"] = "auto",
+    K_per: Literal["auto", "image", "object"] = "auto",
     light: Light | None = None,
     mode: DeltaMode = "disentangled",
     amp: bool | None = None,
@@ -146,7 +147,9 @@ def refine(
             (CHW) or ``(H, W, 3)`` / ``(N, H, W, 3)`` (HWC), a numpy array or a torch tensor; uint8 in
             [0, 255] or float in [0, 1]. When both layouts fit the shape (``(3, H, 3)``) pass ``layout``.
         K: ``(3, 3)``, ``(N, 3, 3)`` (per image) or ``(B, 3, 3)`` (per object) intrinsics in pixels (OpenCV,
-            pixel centres at integer coordinates), numpy or torch.
+            pixel centres at integer coordinates), numpy or torch. When ``N == B`` and ``image_ids`` maps
+            objects to other images, say which is meant with ``K_per`` (where the readings differ, "auto"
+            raises rather than guess).
         mesh: a :class:`~deepim_warp.mesh.Mesh` shared by all objects, or a list of ``B`` meshes (one per
             object; repeated meshes are rendered from one packed copy).
         pose0: ``(4, 4)`` or ``(B, 4, 4)`` float32/float64 initial ``T_co`` (object to camera, metres),
@@ -168,6 +171,7 @@ def refine(
             rejected by an RGB one.
         obj_idx: ``(B,)`` int object index for a network with separate per-object heads.
         layout: ``"auto"`` (tell CHW from HWC by the shape), ``"CHW"`` or ``"HWC"``.
+        K_per: ``"auto"`` (tell per-image from per-object ``K`` by its length), ``"image"`` or ``"object"``.
         light: the light used to render (default: :class:`~deepim_warp.render.Light`'s headlight).
         mode: the delta parameterisation the network was trained with (``"disentangled"``, paper 3.3).
         amp: run the network under bfloat16 autocast. None: on CUDA yes, on CPU no.
@@ -202,6 +206,8 @@ def refine(
         raise ValueError(f"batch_size: expected None or an int >= 1, got {batch_size!r}")
     if layout not in ("auto", "CHW", "HWC"):
         raise ValueError(f"layout: expected 'auto', 'CHW' or 'HWC', got {layout!r}")
+    if K_per not in ("auto", "image", "object"):
+        raise ValueError(f"K_per: expected 'auto', 'image' or 'object', got {K_per!r}")
     if mode not in get_args(DeltaMode):
         raise ValueError(f"mode: expected one of {get_args(DeltaMode)}, got {mode!r}")
     if light is not None and not isinstance(light, Light):
@@ -235,10 +241,10 @@ def refine(
     imgs, img_layout = _prepare_images(image, layout, dev)
     N, H, W = imgs.shape[0], imgs.shape[-2], imgs.shape[-1]
     ids_img = _prepare_image_ids(image_ids, N, B, dev)
-    K_obj = _prepare_K(K, N, B, ids_img, dev)
+    K_obj = _prepare_K(K, N, B, ids_img, dev, K_per)
     mesh_set, mesh_ids = _prepare_meshes(mesh, B, dev)
     depth_obs = _prepare_depth(depth, cfg.use_depth, N, H, W, dev)
-    obj = _prepare_obj_idx(obj_idx, B, dev)
+    obj = _prepare_obj_idx(obj_idx, B, cfg.num_objects, dev)
     T = _orthonormalise(T0.to(dev))
     far = T[:, 2, 3] > _MM_HINT_M
     if bool(far.any()):
@@ -855,17 +861,20 @@ def _orthonormalise(T: torch.Tensor) -> torch.Tensor:
 
 def _prepare_images(image, layout: str, dev: torch.device) -> tuple[torch.Tensor, str]:
     x = _to_tensor(image, "image")
+    shape = tuple(x.shape)  # as given (a list or array too), for the messages
     if x.dim() not in (3, 4):
         raise ShapeError(
-            f"image: expected (3, H, W), (H, W, 3), (N, 3, H, W) or (N, H, W, 3), got shape {tuple(x.shape)}"
+            f"image: expected (3, H, W), (H, W, 3), (N, 3, H, W) or (N, H, W, 3), got shape {shape}"
         )
+    if x.numel() == 0:
+        raise ShapeError(f"image: expected at least one image of at least one pixel, got shape {shape}")
     if x.dim() == 3:
         x = x[None]
     first, last = x.shape[1], x.shape[3]
     if layout == "auto":
         if first == 3 and last == 3:
             raise ShapeError(
-                f"image: shape {tuple(image.shape)} fits both CHW and HWC (3 channels first and 3 columns "
+                f"image: shape {shape} fits both CHW and HWC (3 channels first and 3 columns "
                 "last, or 3 rows); pass layout='CHW' or layout='HWC'"
             )
         if first == 3:
@@ -874,10 +883,10 @@ def _prepare_images(image, layout: str, dev: torch.device) -> tuple[torch.Tensor
             layout = "HWC"
         else:
             raise ShapeError(
-                f"image: expected 3 colour channels first (CHW) or last (HWC), got shape {tuple(image.shape)}"
+                f"image: expected 3 colour channels first (CHW) or last (HWC), got shape {shape}"
             )
     elif (layout == "CHW" and first != 3) or (layout == "HWC" and last != 3):
-        raise ShapeError(f"image: layout={layout!r} needs 3 channels there, got shape {tuple(image.shape)}")
+        raise ShapeError(f"image: layout={layout!r} needs 3 channels there, got shape {shape}")
     if layout == "HWC":
         x = x.permute(0, 3, 1, 2)
     if x.dtype == torch.uint8:
@@ -918,7 +927,7 @@ def _prepare_image_ids(image_ids, N: int, B: int, dev: torch.device) -> torch.Te
     return ids
 
 
-def _prepare_K(K, N: int, B: int, ids_img: torch.Tensor, dev: torch.device) -> torch.Tensor:
+def _prepare_K(K, N: int, B: int, ids_img: torch.Tensor, dev: torch.device, per: str = "auto") -> torch.Tensor:
     Kt = _to_tensor(K, "K")
     if not Kt.is_floating_point():
         if Kt.dtype == torch.bool or Kt.is_complex():
@@ -931,7 +940,19 @@ def _prepare_K(K, N: int, B: int, ids_img: torch.Tensor, dev: torch.device) -> t
     if Kt.dim() == 2 or Kt.shape[0] == 1:
         return Kt.reshape(1, 3, 3).expand(B, 3, 3)
     n = Kt.shape[0]
-    if n == N:
+    if per == "image" and n != N:
+        raise ShapeError(f"K: K_per='image' needs one per image ({N}, 3, 3), got {tuple(Kt.shape)}")
+    if per == "object" and n != B:
+        raise ShapeError(f"K: K_per='object' needs one per object ({B}, 3, 3), got {tuple(Kt.shape)}")
+    if n == N and n == B and per == "auto":
+        per_image = Kt.index_select(0, ids_img)
+        if not torch.equal(per_image, Kt):  # image_ids maps objects to other images, and the K's differ
+            raise ShapeError(
+                f"K: shape {tuple(Kt.shape)} fits both one per image and one per object ({N} images, {B} "
+                "objects), and the two readings differ under image_ids; pass K_per='image' or K_per='object'"
+            )
+        return Kt
+    if n == N and per != "object":
         return Kt.index_select(0, ids_img)
     if n == B:
         return Kt
@@ -1002,11 +1023,18 @@ def _prepare_depth(depth, use_depth: bool, N: int, H: int, W: int, dev: torch.de
     return d
 
 
-def _prepare_obj_idx(obj_idx, B: int, dev: torch.device) -> torch.Tensor | None:
+def _prepare_obj_idx(obj_idx, B: int, num_objects: int, dev: torch.device) -> torch.Tensor | None:
     if obj_idx is None:
         return None
     o = _to_tensor(obj_idx, "obj_idx")
     if o.is_floating_point() or o.is_complex() or o.dtype == torch.bool:
         raise TypeError(f"obj_idx: expected an integer tensor or array, got {o.dtype}")
     check_shape(o, (B,), "obj_idx")
-    return o.to(device=dev, dtype=torch.int64)
+    o = o.to(device=dev, dtype=torch.int64)
+    # Checked here: the iterations run the network under trusted(), which skips its own range check.
+    if B and bool(((o < 0) | (o >= num_objects)).any()):
+        raise ValueError(
+            f"obj_idx: expected values in [0, {num_objects}) (the model's config.num_objects), got min "
+            f"{int(o.min())}, max {int(o.max())}"
+        )
+    return o

@@ -389,6 +389,27 @@ def test_objects_in_several_images_match_refining_each_alone(gen, box, sphere):
         torch.testing.assert_close(T[i], alone, rtol=0, atol=1e-5)
 
 
+def test_K_per_image_or_per_object_when_both_fit(gen, box, sphere):
+    net = _sensitive(_net())
+    imgs = _image(gen, n=2)
+    K2 = torch.stack([_K(), _K() * torch.tensor([[1.1], [1.1], [1.0]])])
+    T0 = _poses([(0.0, 0.0, 0.5), (0.02, 0.0, 0.5)])
+    meshes, ids = [box, sphere], torch.tensor([1, 0])  # object 0 in image 1, object 1 in image 0
+    with pytest.raises(ShapeError, match="K_per"):
+        refine(imgs, K2, meshes, T0, iters=1, model=net, image_ids=ids)
+    by_object = refine(imgs, K2, meshes, T0, iters=1, model=net, image_ids=ids, K_per="object")
+    by_image = refine(imgs, K2, meshes, T0, iters=1, model=net, image_ids=ids, K_per="image")
+    for i in range(2):
+        img = imgs[int(ids[i])]
+        torch.testing.assert_close(by_object[i], refine(img, K2[i], meshes[i], T0[i], iters=1, model=net),
+                                   rtol=0, atol=1e-5)
+        torch.testing.assert_close(by_image[i], refine(img, K2[int(ids[i])], meshes[i], T0[i], iters=1, model=net),
+                                   rtol=0, atol=1e-5)
+    assert not torch.allclose(by_object, by_image)  # the two readings really differ here
+    same = refine(imgs, _K().expand(2, 3, 3), meshes, T0, iters=1, model=net, image_ids=ids)  # equal K's: no doubt
+    torch.testing.assert_close(same, refine(imgs, _K(), meshes, T0, iters=1, model=net, image_ids=ids))
+
+
 def test_one_image_per_object_and_per_object_K(gen, box):
     net = _sensitive(_net())
     imgs = _image(gen, n=2)
@@ -598,6 +619,9 @@ def _bad_cases():
         ("image", {"image": torch.full((3, H, W), float("nan"))}, ValueError),
         ("image", {"image": torch.zeros(3, H, W, dtype=torch.int16)}, TypeError),
         ("image", {"image": "image.png"}, TypeError),
+        ("image", {"image": torch.rand(3, 0, 0)}, ShapeError),
+        ("image", {"image": [[[0.5] * W] * H] * 4}, ShapeError),  # a nested list of the wrong shape
+        ("image", {"image": np.zeros((0, 3, H, W), np.float32)}, ShapeError),
         ("K", {"K": K0}, ValueError),
         ("K", {"K": _K()[:2]}, ShapeError),
         ("K", {"K": _K().expand(2, 3, 3)}, ShapeError),
@@ -615,6 +639,10 @@ def _bad_cases():
         ("image_ids", {"image_ids": torch.tensor([0, 0])}, ShapeError),
         ("layout", {"layout": "NCHW"}, ValueError),
         ("obj_idx", {"obj_idx": torch.zeros(2, dtype=torch.int64)}, ShapeError),
+        ("obj_idx", {"obj_idx": torch.tensor([0, 0, 1])}, ValueError),  # the model has 1 object
+        ("obj_idx", {"obj_idx": torch.tensor([-1, 0, 0])}, ValueError),
+        ("K_per", {"K_per": "camera"}, ValueError),
+        ("K", {"K": _K().expand(3, 3, 3), "K_per": "image"}, ShapeError),  # 1 image
         ("image_ids", {"image_ids": torch.zeros(3)}, TypeError),
         ("mode", {"mode": "euler"}, ValueError),
         ("light", {"light": "sun"}, TypeError),
