@@ -113,6 +113,7 @@ __all__ = [
     "NetworkConfig",
     "count_parameters",
     "default_weights_path",
+    "depth_parts",
     "load_model",
     "save_model",
     "stack_input",
@@ -503,6 +504,21 @@ class DeepIMNet(nn.Module):
         if cfg.regressor == "shared":
             return None
         return obj_idx.to(device=device, dtype=torch.long)
+
+
+def depth_parts(rendered: torch.Tensor, observed: torch.Tensor, T: torch.Tensor) -> list[torch.Tensor]:
+    """The depth variant's two input channels (8, 9 of :data:`INPUT_CHANNELS`) from the zoomed depth crops:
+    rendered and observed depth minus the current pose's ``t_z``, 0 where a crop has no depth. One definition
+    for refinement and training.
+
+    Args:
+        rendered: ``(B, 1, h, w)`` rendered depth crop at pose ``T``, metres, 0 where empty.
+        observed: ``(B, 1, h, w)`` observed depth crop, metres, 0 where unknown.
+        T: ``(B, 4, 4)`` the current (rendered) poses.
+    """
+    tz = T[:, 2, 3].float()[:, None, None, None]
+    d_r, d_o = rendered.float(), observed.float()
+    return [torch.where(d_r > 0, d_r - tz, 0.0), torch.where(d_o > 0, d_o - tz, 0.0)]
 
 
 def stack_input(parts: list[torch.Tensor], channels_last: bool = False, dtype: torch.dtype | None = None,

@@ -60,7 +60,7 @@ import torch
 from deepim_warp.checks import ShapeError, check_finite, check_intrinsics, check_shape, finite, trusted
 from deepim_warp.geometry import DeltaMode, check_pose, delta_to_pose, sanitize_delta
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
-from deepim_warp.network import WEIGHTS_ENV, DeepIMNet, default_weights_path, load_model
+from deepim_warp.network import WEIGHTS_ENV, DeepIMNet, default_weights_path, depth_parts, load_model
 from deepim_warp.render import Light, coverage, project_vertices, render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
@@ -685,9 +685,7 @@ def _network_input(ctx: _Context, obs: dict[str, torch.Tensor], rend, T: torch.T
     mask = rend.mask
     parts = [obs["rgb"], rend.rgb, mask, mask]  # no observed mask at test time: the rendered one
     if ctx.net.config.use_depth:
-        tz = T[:, 2, 3].float()[:, None, None, None]
-        d_r, d_o = rend.depth.float(), obs["depth"]
-        parts += [torch.where(d_r > 0, d_r - tz, 0.0), torch.where(d_o > 0, d_o - tz, 0.0)]
+        parts += depth_parts(rend.depth, obs["depth"], T)
     # written once, centred and (under autocast) in bfloat16: for forward(..., centered=True)
     return ctx.net.make_input(parts, dtype=torch.bfloat16 if ctx.amp else torch.float32)
 

@@ -93,6 +93,34 @@ def test_two_steps_end_to_end(tmp_path, bundle):
     assert any(not torch.equal(init[k], trained[k]) for k in init)
 
 
+def test_depth_variant_trains_on_the_scene_depth_relative_to_the_pose(tmp_path, bundle, monkeypatch):
+    cfg = replace_path(_cfg(tmp_path, "depth", total_steps=2), "network.use_depth", True)
+    seen = []
+    make_input = DeepIMNet.make_input
+
+    def spy(self, parts, dtype=None):
+        seen.append([p.detach().clone() for p in parts])
+        return make_input(self, parts, dtype)
+
+    monkeypatch.setattr(DeepIMNet, "make_input", spy)
+    res = train(cfg, device="cpu", assets_path=bundle, progress=False)
+    assert res.finished and res.step == 2
+    assert len(seen) == 2 * cfg.train_iter and all(len(p) == 6 for p in seen)
+    for parts in seen:
+        d_rend, d_obs, rend_mask = parts[4], parts[5], parts[3]
+        # rendered depth minus t_z: nonzero exactly on the rendered mask, within the object's extent of 0
+        assert torch.equal(d_rend != 0, rend_mask > 0)
+        assert d_rend.abs().max() < 0.5
+        assert (d_obs != 0).float().mean() > 0.1  # the observed scene depth in the crop (0 on the background)
+    exported = load_model(tmp_path / "depth" / MODEL_NAME)
+    assert exported.config.use_depth and exported.config.in_channels == 10
+
+
+def test_separate_regressor_is_rejected_by_name():
+    with pytest.raises(ValueError, match="network.regressor"):
+        replace_path(replace_path(tiny(), "network.num_objects", 3), "network.regressor", "separate")
+
+
 def test_resume_continues_with_identical_next_step(tmp_path, bundle):
     cfg = _cfg(tmp_path, "a", total_steps=3)
     full = train(cfg, device="cpu", assets_path=bundle, progress=False)

@@ -187,6 +187,12 @@ class TrainConfig:
             raise ValueError(f"init_weights: expected None or a non-empty path string, got {self.init_weights!r}")
         if not isinstance(self.out_dir, str) or not self.out_dir:
             raise ValueError(f"out_dir: expected a non-empty path string, got {self.out_dir!r}")
+        if self.network.regressor == "separate" and self.network.num_objects > 1:
+            raise ValueError(
+                "network.regressor: 'separate' (one head per object, the paper's Table 2 'sep.') is not trained "
+                "by this program: it maps no bundle object to a head, and a per-object head could not refine the "
+                "unseen objects; train with regressor='shared'"
+            )
         if self.loss.beta > 0 and not self.network.aux_heads:
             raise ValueError("network.aux_heads: the flow loss (loss.beta > 0) needs the auxiliary heads; "
                              "set network.aux_heads=True or loss.beta=0")

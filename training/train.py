@@ -18,7 +18,9 @@ noise) and then runs ``train_iter`` **iterations** on it. Iteration ``i``:
    observed visible mask;
 4. *forward*: the 8-channel stack (observed RGB, rendered RGB, observed-mask channel, rendered mask; the
    observed-mask channel is set by :attr:`TrainConfig.observed_mask_input`: by default the rendered mask, as
-   refine() feeds at test time), the network with its auxiliary heads under bf16 autocast on CUDA, the
+   refine() feeds at test time; the depth variant adds the rendered and the observed depth relative to the
+   pose's ``t_z``, :func:`deepim_warp.network.depth_parts`, the observed one, the scene's noise-free depth,
+   cropped as refine() crops it), the network with its auxiliary heads under bf16 autocast on CUDA, the
    update applied to the current pose (:func:`deepim_warp.geometry.delta_to_pose`), and
    :func:`deepim_warp.losses.deepim_loss`: point matching on the mesh's sampled points (against the closest
    symmetric target where the bundle gives symmetries), flow EPE, mask BCE against the visible mask;
@@ -107,7 +109,7 @@ from deepim_warp.flow import flow_target
 from deepim_warp.geometry import delta_to_pose, sanitize_delta
 from deepim_warp.losses import deepim_loss, point_matching_loss
 from deepim_warp.mesh import MeshSet
-from deepim_warp.network import DeepIMNet, count_parameters, load_model, save_model
+from deepim_warp.network import DeepIMNet, count_parameters, depth_parts, load_model, save_model
 from deepim_warp.refine import projected_bounds
 from deepim_warp.render import render
 from deepim_warp.transfer import to_host_later
@@ -421,6 +423,8 @@ def _step(state: _State, step: int, timer: _Timer) -> _StepLosses:
             crops = {"rgb": image, "mask": mask_obs, "depth": depth_obs}
             if cfg.observed_mask_input == "observed":
                 crops["mask_dilated"] = mask_dilated
+            if cfg.network.use_depth:  # the network's depth crop as refine() makes it (zoom's "depth" mode);
+                crops["depth_input"] = depth_obs  # the flow target's stays nearest-neighbour
             obs = zoom(crops, box, out_size=(h, w), modes={"depth": "nearest"}).crops
         with timer("render"), torch.no_grad():
             rend = render(state.objects.mesh_set, T, K_crop, (h, w), mesh_ids=mesh_ids, near=_NEAR, far=_FAR,
@@ -429,7 +433,10 @@ def _step(state: _State, step: int, timer: _Timer) -> _StepLosses:
             flow_tgt, flow_valid = flow_target(rend.depth, K_crop, T, T_gt, depth_obs_crop=obs["depth"])
             mask_tgt = (obs["mask"] > 0.5).float()
             mask_in = rend.mask if cfg.observed_mask_input == "rendered" else obs["mask_dilated"]
-            x = state.model.make_input([obs["rgb"], rend.rgb, mask_in, rend.mask], dtype=_input_dtype(state))
+            parts = [obs["rgb"], rend.rgb, mask_in, rend.mask]
+            if cfg.network.use_depth:
+                parts += depth_parts(rend.depth, obs["depth_input"], T)
+            x = state.model.make_input(parts, dtype=_input_dtype(state))
 
         with timer("forward"):
             with _autocast(state):
