@@ -81,6 +81,7 @@ def point_matching_loss(
     points: torch.Tensor,
     symmetries: torch.Tensor | None = None,
     reduction: Literal["mean", "none"] = "mean",
+    max_elements: int = 1 << 24,
 ) -> torch.Tensor:
     """Point matching loss: mean over points of ``||(R x + t) - (R_hat x + t_hat)||_1`` (paper eq. 4).
 
@@ -94,8 +95,11 @@ def point_matching_loss(
             (the paper samples 3000). Converted to ``T_pred``'s dtype.
         symmetries: None, or (S, 4, 4) / (B, S, 4, 4) object-frame symmetry transforms; the set must hold
             the identity (pad per-sample sets with identities). Each sample's loss is the minimum over the
-            equivalent targets ``T_tgt @ S_k``. Cost: B * S * N point differences.
+            equivalent targets ``T_tgt @ S_k``: the closest target is picked without gradient (in chunks of
+            at most about ``max_elements`` coordinates: B * S * N point differences in all) and the loss
+            is taken against it, which is the minimum and its gradient (at an exact tie, the first target's).
         reduction: ``"mean"`` (scalar) or ``"none"`` (B,).
+        max_elements: memory bound of the no-gradient search over the symmetric targets.
 
     Returns:
         Scalar loss, or (B,) with ``reduction="none"``; metres.
@@ -103,9 +107,19 @@ def point_matching_loss(
     B, R_c, t_c = _candidates(T_pred, T_tgt, symmetries)
     P = _check_points(points, B, T_pred)
     X_pred = P @ T_pred[:, :3, :3].transpose(-1, -2) + T_pred[:, None, :3, 3]  # (B, N, 3)
-    X_tgt = P[:, None] @ R_c.transpose(-1, -2) + t_c[..., None, :]  # (B, S, N, 3)
-    per = (X_pred[:, None] - X_tgt).abs().sum(-1).mean(-1)  # (B, S)
-    return _reduce(per.amin(dim=1), reduction)
+    if R_c.shape[1] > 1:
+        with torch.no_grad():
+            per_k = torch.empty(B, R_c.shape[1], dtype=X_pred.dtype, device=X_pred.device)
+            step = max(1, max_elements // max(1, 3 * B * P.shape[-2]))
+            for k in range(0, R_c.shape[1], step):
+                X_k = P[:, None] @ R_c[:, k:k + step].transpose(-1, -2) + t_c[:, k:k + step, None, :]
+                per_k[:, k:k + step] = (X_pred.detach()[:, None] - X_k).abs().sum(-1).mean(-1)
+            best = per_k.argmin(dim=1)
+        rows = torch.arange(B, device=best.device)
+        R_c, t_c = R_c[rows, best][:, None], t_c[rows, best][:, None]
+    X_tgt = P[:, None] @ R_c.transpose(-1, -2) + t_c[..., None, :]  # (B, 1, N, 3)
+    per = (X_pred[:, None] - X_tgt).abs().sum(-1).mean(-1)  # (B, 1)
+    return _reduce(per[:, 0], reduction)
 
 
 def dist_loss(

@@ -130,6 +130,37 @@ def test_point_matching_per_sample_symmetries(gen):
         point_matching_loss(turned, T_tgt, pts, symmetries=S[:, :, :3])
 
 
+def test_point_matching_over_many_symmetries_is_the_brute_force_minimum(gen):
+    """360 turns about z (a continuous symmetry, 1 degree steps) with half turns about x: the chunked search
+    gives the minimum over all 720 targets and the gradient of that minimum, per sample."""
+    B = 5
+    T_tgt = _random_pose(gen, B)
+    turns = _T(_rot(torch.stack([torch.zeros(360), torch.zeros(360), torch.arange(360) * math.pi / 180], 1)),
+               torch.zeros(360, 3))
+    flip = _T(_rot([math.pi, 0.0, 0.0]), [0.0, 0.0, 0.0])
+    S = torch.cat([turns, turns @ flip])
+    near = torch.tensor([37, 500, 0, 200, 719])  # each sample near one chosen target
+    T_pred = T_tgt.clone()
+    T_pred[:, :3, :3] = T_tgt[:, :3, :3] @ S[near, :3, :3] @ _rot(torch.randn(B, 3, generator=gen, dtype=F64) * 0.05)
+    T_pred[:, :3, 3] = T_tgt[:, :3, 3] + torch.randn(B, 3, generator=gen, dtype=F64) * 0.01
+    pts = _points(gen)
+    X_pred = lambda T: pts @ T[:, :3, :3].transpose(-1, -2) + T[:, None, :3, 3]  # (B, N, 3)
+    T_all = T_tgt[:, None] @ S[None]  # (B, 720, 4, 4)
+    X_all = torch.einsum("bkij,nj->bkni", T_all[..., :3, :3], pts) + T_all[..., None, :3, 3]
+    brute = (X_pred(T_pred)[:, None] - X_all).abs().sum(-1).mean(-1)  # (B, 720)
+    best = brute.argmin(1)
+    assert (best >= 360).tolist() == (near >= 360).tolist()  # a flipped target where the pose is flipped
+    for max_elements in (1 << 24, 3 * B * len(pts) * 7):  # in one piece, and in chunks of 7 targets
+        T_req = T_pred.clone().requires_grad_(True)
+        per = point_matching_loss(T_req, T_tgt, pts, symmetries=S, reduction="none", max_elements=max_elements)
+        torch.testing.assert_close(per.detach(), brute.amin(1), rtol=0, atol=1e-14)
+        per.sum().backward()
+        T_ref = T_pred.clone().requires_grad_(True)
+        ref = (X_pred(T_ref) - X_all[torch.arange(B), best]).abs().sum(-1).mean(-1)
+        ref.sum().backward()
+        torch.testing.assert_close(T_req.grad, T_ref.grad, rtol=0, atol=1e-14)
+
+
 def test_point_matching_bad_inputs(gen):
     T = _random_pose(gen, 2)
     with pytest.raises(ShapeError, match="T_pred"):
