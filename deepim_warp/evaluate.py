@@ -181,7 +181,8 @@ def synthetic_source(
 
     return EvalSource(
         name=split, meshes=list(assets.meshes), object_keys=list(assets.names),
-        symmetries=[None] * len(assets.meshes), chunks=chunks, size=n,
+        symmetries=list(assets.symmetries) if assets.symmetries is not None else [None] * len(assets.meshes),
+        chunks=chunks, size=n,
         info={"kind": "synthetic", "split": split, "n": n, "seed": seed, "chunk": chunk,
               "assets": getattr(assets, "path", "")},
     )

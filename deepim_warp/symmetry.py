@@ -2,22 +2,25 @@
 
 A symmetry ``S (4, 4)`` maps the model onto itself, so a pose ``T_co`` and ``T_co @ S`` render identically.
 Symmetry sets are ``(S, 4, 4)`` tensors whose first entry is the identity, in metres. They come from BOP
-``models_info.json`` entries (:func:`symmetries_from_bop`) and serve the metrics (errors against the closest
-symmetric ground truth) and the training loss (the closest of the equivalent targets, paper section 4.4),
-both through :func:`closest_symmetric_pose`.
+``models_info.json`` entries (:func:`symmetries_from_bop`) or from the mesh itself (:func:`find_symmetries`:
+the turns under which its shape *and* its colours map onto themselves, which is what makes two renders
+equal) and serve the metrics (errors against the closest symmetric ground truth) and the training loss (the
+closest of the equivalent targets, paper section 4.5), both through :func:`closest_symmetric_pose`.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Mapping, Sequence
 
+import numpy as np
 import torch
 
 from deepim_warp.checks import ShapeError, check_rotation, check_same_device, check_shape
 from deepim_warp.geometry import check_pose
 
-__all__ = ["closest_symmetric_pose", "symmetric_pose_distances", "symmetries_from_bop"]
+__all__ = ["closest_symmetric_pose", "find_symmetries", "symmetric_pose_distances", "symmetries_from_bop"]
 
 _MM = 1e-3  # metres per millimetre
 
@@ -141,6 +144,288 @@ def symmetries_from_bop(
         if not any(bool((flat[i] - flat[j]).abs().max() < 1e-9) for j in keep):
             keep.append(i)
     return syms[keep].to(dtype=dtype, device=device)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# symmetries found on the mesh
+
+_FOLDS = (2, 3, 4, 5, 6, 8)  # the n-fold turns tried about each candidate axis
+_CONTINUOUS_PROBES = (23.0, 47.0, 91.0, 137.0, 173.0)  # degrees: an axis passing all of them is continuous
+
+
+def find_symmetries(
+    mesh,
+    *,
+    shape_tol: float = 0.003,
+    outlier_tol: float = 0.015,
+    color_tol: float = 0.01,
+    color_outlier_tol: float = 0.1,
+    normal_tol: float = 0.05,
+    continuous_steps: int = 360,
+    samples: int = 4000,
+    reference: int = 40000,
+    seed: int = 0,
+    max_transforms: int = 1440,
+) -> torch.Tensor:
+    """The turns under which a mesh looks the same, shape and colours: its symmetry set, identity first.
+
+    Two poses ``T`` and ``T @ S`` render the same image exactly when ``S`` maps the surface onto itself with
+    its colours (the light is the camera's, so shading follows). That is tested on surface samples: ``samples``
+    points with their colours (vertex colours, the texture, or the uniform colour) are turned by a candidate
+    ``S`` and matched to their nearest neighbours among ``reference`` independent samples of the same surface.
+    ``S`` is a symmetry when, in excess of what the identity scores (the sampling's own spacing),
+
+    - the mean distance is under ``shape_tol`` times the diameter,
+    - the 98th percentile of the distance is under ``outlier_tol`` times the diameter (a small part that moves,
+      such as a mug's handle, is caught here even when the mean hardly moves), and
+    - the mean absolute colour difference (RGB in [0, 1], averaged over the channels) is under ``color_tol``,
+      and its 99th percentile under ``color_outlier_tol`` (a small mark that moves, such as an LED), and
+    - the mean of ``1 - cos`` of the angle between the turned and the matched surface normals, which set the
+      shading, is under ``normal_tol`` (a thin object whose two sides differ: a ruler's bevelled edge is a
+      small distance but a large change of normals).
+
+    Candidate axes go through the surface's area centroid along its principal axes, and also, where two or
+    three principal moments are equal within 5% (a square section, a cylinder, a cube), along directions
+    every 3 degrees in that plane or about 8 degrees apart over the sphere. About each axis: turns by 1/2,
+    1/3, 1/4, 1/5, 1/6 and 1/8 (over the sphere 1/2 to 1/5); an axis that passes five unrelated angles is
+    continuous and is discretised into ``continuous_steps`` turns (1 degree by default: the closest target
+    the loss picks is then within half a degree). The set returned is a group, every element of which
+    passes the test: the accepted turns join it one by one, the best first, each with every product it
+    makes, and a turn that would bring in a product that fails (turns that only nearly pass, on a thin or
+    nearly round object, do) or more than ``max_transforms`` elements is left out. An object that looks the
+    same about two axes (a plain sphere) keeps the turns about one of them, with a warning.
+
+    The defaults were set on the packed YCB scans (see ``benchmarks/RESULTS.md``): on a surface of 10 to 30 cm a
+    mean shift of 0.3% of the diameter is about half a millimetre, under a pixel at a metre; the procedural
+    colours of the untextured scans break most of their shape's symmetries, as intended.
+
+    Args:
+        mesh: a :class:`~deepim_warp.mesh.Mesh`.
+        shape_tol, outlier_tol, color_tol, color_outlier_tol, normal_tol: the thresholds above.
+        continuous_steps: turns per continuous axis.
+        samples, reference: surface samples turned and matched against.
+        seed: the samples' seed (the result is deterministic).
+        max_transforms: the most transforms returned.
+
+    Returns:
+        ``(S, 4, 4)`` float32 CPU transforms in the model frame (metres), ``S >= 1``, ``[0]`` the identity; a
+        turn about an axis through the centroid ``c`` is ``x -> R (x - c) + c``.
+
+    Raises:
+        TypeError: ``mesh`` is not a Mesh.
+        ValueError: a non-positive tolerance or count, or a mesh without area.
+    """
+    from scipy.spatial import cKDTree
+
+    from deepim_warp.mesh import Mesh
+
+    if not isinstance(mesh, Mesh):
+        raise TypeError(f"mesh: expected a deepim_warp.Mesh, got {type(mesh).__name__}")
+    for name, v in (("shape_tol", shape_tol), ("outlier_tol", outlier_tol), ("color_tol", color_tol),
+                    ("color_outlier_tol", color_outlier_tol), ("normal_tol", normal_tol)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < math.inf:
+            raise ValueError(f"{name}: expected a number > 0, got {v!r}")
+    for name, v in (("continuous_steps", continuous_steps), ("samples", samples), ("reference", reference),
+                    ("max_transforms", max_transforms)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name}: expected an int >= 1, got {v!r}")
+
+    V = mesh.vertices.detach().double().cpu().numpy()
+    F = mesh.faces.detach().long().cpu().numpy()
+    tri = V[F]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    total = float(area.sum())
+    if not total > 0:
+        raise ValueError(f"mesh: {mesh.name!r} has no surface area (all {len(F)} faces are degenerate)")
+    # Area centroid and second moments of the surface, exact per triangle (uniform density).
+    c = (area[:, None] * tri.mean(1)).sum(0) / total
+    t0 = tri - c
+    s = t0.sum(1)
+    M = (area[:, None, None] * (np.einsum("fki,fkj->fij", t0, t0) + np.einsum("fi,fj->fij", s, s)) / 12.0).sum(0)
+    moments, axes = np.linalg.eigh(M / total)
+
+    rng = np.random.default_rng(seed)
+    P_ref, C_ref, N_ref = _surface_samples(mesh, V, F, area, reference, rng)
+    P, C, N = _surface_samples(mesh, V, F, area, samples, rng)
+    tree = cKDTree(P_ref)
+    d = float(mesh.diameter)
+
+    def score(R: np.ndarray, n: int) -> tuple[float, float, float, float, float]:
+        dist, j = tree.query((P[:n] - c) @ R.T + c)
+        dc = np.abs(C_ref[j] - C[:n]).mean(1)
+        dn = 1.0 - ((N[:n] @ R.T) * N_ref[j]).sum(1)  # 1 - cos of the normals' angle: the shading
+        return (float(dist.mean()), float(np.quantile(dist, 0.98)), float(dc.mean()), float(np.quantile(dc, 0.99)),
+                float(dn.mean()))
+
+    floor = score(np.eye(3), samples)
+    limits = (shape_tol * d, outlier_tol * d, color_tol, color_outlier_tol, normal_tol)
+    quick = min(samples, 100)  # most candidates fail by far: a first look at a few samples, all at once
+    bound = 0.05 * d  # a farther neighbour counts as this far (a quicker search, and a failing look anyway)
+    d_q, j_q = tree.query(P[:quick])
+    floor_quick = (d_q.mean(), np.abs(C_ref[j_q] - C[:quick]).mean())
+
+    def plausible(Rs: list[np.ndarray]) -> np.ndarray:
+        """(K,) bool: the turns that the first ``quick`` samples do not already rule out."""
+        if not Rs:
+            return np.zeros(0, bool)
+        Y = np.einsum("kij,nj->kni", np.stack(Rs), P[:quick] - c) + c
+        dist, j = tree.query(Y.reshape(-1, 3), distance_upper_bound=bound, workers=-1)
+        j = np.minimum(j, len(P_ref) - 1)  # (missing neighbours: their colour term no longer matters)
+        mean = np.minimum(dist, bound).reshape(len(Rs), quick).mean(1)
+        col = np.abs(C_ref[j].reshape(len(Rs), quick, 3) - C[None, :quick]).mean((1, 2))
+        return (mean - floor_quick[0] <= 3 * limits[0]) & (col - floor_quick[1] <= 3 * limits[2])
+
+    verdicts: dict[bytes, bool] = {}
+
+    def passes(R: np.ndarray) -> bool:
+        key = np.round(R, 6).tobytes()
+        if key not in verdicts:
+            verdicts[key] = bool(plausible([R])[0]) and all(
+                v - f < lim for v, f, lim in zip(score(R, samples), floor, limits))
+        return verdicts[key]
+
+    # Which turns an axis can have follows from the second moments, which every symmetry preserves: a turn
+    # other than a half turn (and a continuous one) needs equal moments across the axis, unless all three are.
+    candidates, round_ = _candidate_axes(moments, axes)
+    round_axes = [a for a, r in zip(candidates, round_) if r]
+    probes = [_turn(a, math.radians(g)) for a in round_axes for g in _CONTINUOUS_PROBES]
+    ok = plausible(probes).reshape(len(round_axes), len(_CONTINUOUS_PROBES)).all(1) if round_axes else []
+    continuous = [a for a, o in zip(round_axes, ok) if o
+                  and all(passes(_turn(a, math.radians(g))) for g in _CONTINUOUS_PROBES)]
+    continuous = _distinct_axes(continuous)
+    if len(continuous) > 1:
+        warnings.warn(
+            f"mesh {mesh.name!r} looks the same under turns about {len(continuous)} axes (a sphere): only the "
+            "turns about the first are kept", stacklevel=2,
+        )
+        continuous = continuous[:1]
+    generators: list[np.ndarray] = []
+    if continuous:
+        a = continuous[0]
+        generators_step = _turn(a, 2.0 * math.pi / continuous_steps)
+        generators.append(generators_step)
+        # What a single continuous axis allows besides: half turns about axes perpendicular to it.
+        u = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        w = np.cross(a, u)
+        for k in range(60):
+            t = math.pi * k / 60
+            b = math.cos(t) * u + math.sin(t) * w
+            if passes(_turn(b, math.pi)):
+                generators.append(_turn(b, math.pi))
+                break  # one such flip generates the rest with the continuous turns
+    else:
+        folds = _FOLDS if len(candidates) < 100 else (2, 3, 4, 5)  # over the sphere: the polyhedral turns
+        turns = [_turn(a, 2.0 * math.pi / n) for a, r in zip(candidates, round_) for n in (folds if r else (2,))]
+        generators = [R for R, o in zip(turns, plausible(turns)) if o and passes(R)]
+    # A symmetry set is a group: each product of two symmetries is one too. Turns that only nearly pass (a
+    # thin or nearly round object) break that, and their products drift away from the object. So the
+    # generators join one by one, best first, and one whose closure holds a product that fails is left out.
+    generators.sort(key=lambda R: score(R, samples)[0])
+    group, kept = np.eye(3)[None], []
+    for R in generators:
+        if np.abs(group.reshape(-1, 9) - R.reshape(1, 9)).max(axis=1).min() < 1e-6:
+            continue  # already a product of the kept ones
+        trial = _closure([*kept, R], passes, max_transforms)
+        if trial is not None:
+            group, kept = trial, [*kept, R]
+    if continuous and not any(R is generators_step for R in kept):
+        warnings.warn(f"mesh {mesh.name!r}: its turns about the axis {continuous[0].round(3).tolist()} pass the "
+                      f"probes but not all {continuous_steps} steps; that axis is left out", stacklevel=2)
+    out = np.tile(np.eye(4), (len(group), 1, 1))
+    out[:, :3, :3] = group
+    out[:, :3, 3] = c - group @ c
+    return torch.from_numpy(out).float()
+
+
+def _surface_samples(mesh, V, F, area, n: int, rng) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``n`` points uniform over the surface (area-weighted faces, uniform barycentrics), their colours and
+    their shading normals (the mesh's corner normals interpolated, as the renderer shades)."""
+    f = rng.choice(len(F), size=n, p=area / area.sum())
+    tri = V[F[f]]
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    w = np.stack([1.0 - s, s * (1.0 - r2), s * r2], axis=1)  # (n, 3) barycentrics
+    points = np.einsum("nk,nkj->nj", w, tri)
+    normals = np.einsum("nk,nkj->nj", w, mesh.normals.detach().double().cpu().numpy()[f])
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    if mesh.vertex_colors is not None:
+        vc = mesh.vertex_colors.detach().double().cpu().numpy()
+        colors = np.einsum("nk,nkj->nj", w, vc[F[f]])
+    elif mesh.texture is not None and mesh.uvs is not None:
+        uv = np.einsum("nk,nkj->nj", w, mesh.uvs.detach().double().cpu().numpy()[F[f]])
+        tex = mesh.texture.detach().double().cpu().numpy()  # (3, Ht, Wt), row 0 the top (v = 1)
+        ht, wt = tex.shape[1:]
+        col = np.clip(np.round((uv[:, 0] % 1.0) * wt - 0.5), 0, wt - 1).astype(np.int64)
+        row = np.clip(np.round((1.0 - uv[:, 1] % 1.0) * ht - 0.5), 0, ht - 1).astype(np.int64)
+        colors = tex[:, row, col].T
+    else:
+        colors = np.broadcast_to(mesh.color.detach().double().cpu().numpy(), (n, 3))
+    return points, colors, normals
+
+
+def _turn(axis: np.ndarray, angle: float) -> np.ndarray:
+    return _axis_angle_matrix(torch.from_numpy(np.asarray(axis, np.float64)), angle).numpy()
+
+
+def _candidate_axes(moments: np.ndarray, axes: np.ndarray) -> tuple[list[np.ndarray], list[bool]]:
+    """Candidate symmetry axes and, for each, whether it may carry more than a half turn.
+
+    The principal axes; where two principal moments are equal (within 5% of the larger), directions every 3
+    degrees in their plane (half turns only), and the third axis may carry any turn; where all three are,
+    directions about 8 degrees apart over the sphere, any turn.
+    """
+    equal = lambda i, j: abs(moments[i] - moments[j]) <= 0.05 * max(moments[i], moments[j], 1e-30)
+    if equal(0, 1) and equal(1, 2):
+        n = 300  # a Fibonacci hemisphere, about 8 degrees apart
+        k = np.arange(n) + 0.5
+        z = k / n
+        phi = math.pi * (1.0 + math.sqrt(5.0)) * k
+        r = np.sqrt(1.0 - z * z)
+        out = [axes[:, i] for i in range(3)] + list(np.stack([r * np.cos(phi), r * np.sin(phi), z], 1) @ axes.T)
+        out = _distinct_axes(out)
+        return out, [True] * len(out)
+    out, round_ = [], []
+    for k, (i, j) in enumerate(((1, 2), (0, 2), (0, 1))):  # axis k and the plane across it
+        out.append(axes[:, k])
+        round_.append(bool(equal(i, j)))
+    for k, (i, j) in enumerate(((1, 2), (0, 2), (0, 1))):
+        if round_[k]:
+            out += [math.cos(t) * axes[:, i] + math.sin(t) * axes[:, j] for t in np.radians(np.arange(3.0, 180.0, 3.0))]
+            round_ += [False] * (len(out) - len(round_))
+    keep = _distinct_axes(out)
+    return keep, [round_[next(i for i, a in enumerate(out) if a is b)] for b in keep]
+
+
+def _distinct_axes(axes: list[np.ndarray]) -> list[np.ndarray]:
+    """The axes without repeats (within 1 degree, either sign), in order; the given unit vectors themselves."""
+    keep: list[np.ndarray] = []
+    for a in axes:
+        if all(abs(float(a @ b)) < math.cos(math.radians(1.0)) for b in keep):
+            keep.append(a)
+    return keep
+
+
+def _closure(generators: list[np.ndarray], passes, max_transforms: int) -> np.ndarray | None:
+    """The group the generators make (breadth first, identity first), or None if one of its elements fails
+    ``passes`` or it has more than ``max_transforms`` elements."""
+    group = [np.eye(3)]
+    flat = np.eye(3).reshape(1, 9)
+    frontier = [np.eye(3)]
+    while frontier:
+        nxt = []
+        for g in frontier:
+            for h in generators:
+                p = h @ g
+                if np.abs(flat - p.reshape(1, 9)).max(axis=1).min() < 1e-6:
+                    continue
+                if len(group) >= max_transforms or not passes(p):
+                    return None
+                group.append(p)
+                flat = np.concatenate([flat, p.reshape(1, 9)])
+                nxt.append(p)
+        frontier = nxt
+    return np.stack(group)
 
 
 def _check_points(points: torch.Tensor, name: str) -> int:

@@ -266,6 +266,44 @@ def test_bad_arguments_name_themselves(tmp_path):
         load_assets(bad)
 
 
+def test_bundles_store_each_meshes_symmetries_and_old_ones_get_them_added(tmp_path, capsys):
+    import warnings
+
+    from deepim_warp.training.train import _objects
+
+    from deepim_warp.evaluate import synthetic_source
+    from deepim_warp.symmetry import find_symmetries
+
+    out = tmp_path / "sym.npz"
+    manifest = pack_assets(out, objects=("ycb",), ycb_names=["040_large_marker", "025_mug"], faces=1500,
+                           backgrounds=(), progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a bundle with symmetries loads without a warning
+        a = load_assets(out)
+    marker, mug = a.symmetries
+    assert mug is None and marker is not None and len(marker) >= 360  # the marker turns about its axis
+    assert [o["symmetries"] for o in manifest["objects"]] == [len(marker), 1]
+    torch.testing.assert_close(marker, find_symmetries(a.meshes[0]))  # the packer's finder, as documented
+    objs = _objects(a, torch.device("cpu"))  # padded with identities for the loss
+    assert objs.symmetries.shape == (2, len(marker), 4, 4)
+    torch.testing.assert_close(objs.symmetries[0], marker)
+    assert torch.equal(objs.symmetries[1], torch.eye(4).expand(len(marker), 4, 4))
+    assert synthetic_source(a, "seen", n=1).symmetries == a.symmetries  # the benchmark's ADD-S and errors
+
+    # A bundle packed before symmetries were stored loads with none, says so, and can be brought up to date.
+    with np.load(out) as z:
+        arrays = {k: z[k] for k in z.files if not k.startswith("mesh_symmetr")}
+    old = tmp_path / "old.npz"
+    np.savez_compressed(old, **arrays)
+    with pytest.warns(AssetSourceWarning, match="symmetries"):
+        assert load_assets(old).symmetries is None
+    assert main(["assets", "symmetries", "--out", str(old), "--quiet"]) == 0
+    assert "1 of 2 objects" in capsys.readouterr().out
+    again = load_assets(old)
+    torch.testing.assert_close(again.symmetries[0], marker)
+    assert again.symmetries[1] is None and again.manifest["objects"] == a.manifest["objects"]
+
+
 def test_cli_assets_pack(tmp_path, capsys):
     out = tmp_path / "cli.npz"
     assert main(["assets", "pack", "--out", str(out), "--objects", "ycb", "--faces", "300",

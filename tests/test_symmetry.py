@@ -192,3 +192,142 @@ def test_closest_symmetric_pose_bad_input(gen):
     bad[1, :3, :3] *= 0.5
     with pytest.raises(ValueError, match="^syms: expected rotation"):
         closest_symmetric_pose(T, T, bad, pts)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# symmetries found on the mesh: known groups of simple solids, each transform checked by rendering
+
+
+def _solid(tm, color=(0.7, 0.7, 0.7), vertex_colors=None, name="solid"):
+    from deepim_warp.mesh import mesh_from_trimesh
+
+    if vertex_colors is not None:
+        tm.visual.vertex_colors = vertex_colors
+    return mesh_from_trimesh(tm, "m", 500, torch.tensor(color), name, 0, 1.0)
+
+
+def _renders_equal(mesh, syms: torch.Tensor) -> None:
+    """T and T @ S render the same image (all but a few silhouette pixels), for a pose that shows 3 faces."""
+    from deepim_warp.geometry import euler_to_rotation_matrix
+    from deepim_warp.render import render
+
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3] = euler_to_rotation_matrix(torch.tensor([0.7, -0.5, 0.3], dtype=torch.float64))
+    T[2, 3] = 0.5
+    K = torch.tensor([[500.0, 0, 159.5], [0, 500.0, 119.5], [0, 0, 1]])
+    poses = (T[None] @ syms.double()).float()
+    out = render(mesh, poses, K, size=(240, 320))
+    masks = out.mask > 0.5
+    ref_mask, ref_rgb = masks[0], out.rgb[0]
+    for k in range(1, len(syms)):
+        assert (masks[k] != ref_mask).float().mean() < 0.003, k
+        both = (masks[k] & ref_mask)[0]
+        assert (out.rgb[k] - ref_rgb).abs().amax(0)[both].mean() < 0.01, k
+
+
+def _angles_about(syms: torch.Tensor, axis) -> list[float]:
+    """The turn angles (degrees) of rotations about ``axis``; an error if one turns about another axis."""
+    out = []
+    a = torch.tensor(axis, dtype=torch.float64)
+    for S in syms.double():
+        rv = torch.from_numpy(Rotation.from_matrix(S[:3, :3].numpy()).as_rotvec())
+        angle = float(rv.norm())
+        assert angle < 1e-4 or abs(abs(float(rv @ a)) - angle) < 1e-3, (rv, a)
+        out.append(math.degrees(angle))
+    return out
+
+
+def test_a_box_of_three_sizes_has_its_three_half_turns():
+    import trimesh
+
+    from deepim_warp.mesh import make_box
+    from deepim_warp.symmetry import find_symmetries
+
+    box = make_box((0.08, 0.06, 0.04))
+    syms = find_symmetries(box)
+    assert syms.shape == (4, 4, 4) and torch.equal(syms[0], torch.eye(4))
+    angles = sorted(round(float(torch.from_numpy(Rotation.from_matrix(S[:3, :3].double().numpy()).as_rotvec())
+                                .norm()) * 180 / math.pi) for S in syms)
+    assert angles == [0, 180, 180, 180]
+    torch.testing.assert_close(syms[:, :3, 3], torch.zeros(4, 3), rtol=0, atol=1e-4)  # about its centre
+    _renders_equal(box, syms)
+    # One red face (+z): only the half turn about z keeps it where it was.
+    tm = trimesh.creation.box(extents=[0.08, 0.06, 0.04])
+    tm = trimesh.Trimesh(tm.vertices[tm.faces].reshape(-1, 3), torch.arange(36).reshape(12, 3).numpy(), process=False)
+    top = (tm.vertices[:, 2] > 0.019).reshape(12, 3).all(1).repeat(3)
+    colors = torch.where(torch.from_numpy(top)[:, None], torch.tensor([230, 30, 30, 255]),
+                         torch.tensor([180, 180, 180, 255])).numpy()
+    marked = _solid(tm, vertex_colors=colors, name="marked box")
+    syms = find_symmetries(marked)
+    assert len(syms) == 2 and sorted(_angles_about(syms, [0, 0, 1])) == pytest.approx([0, 180], abs=1e-3)
+    _renders_equal(marked, syms)
+
+
+def test_a_square_prism_has_the_eight_turns_of_its_square():
+    from deepim_warp.mesh import make_box
+    from deepim_warp.symmetry import find_symmetries
+
+    prism = make_box((0.05, 0.05, 0.12))
+    syms = find_symmetries(prism)
+    assert len(syms) == 8  # 4 turns about z, 4 half turns across it
+    about_z = [S for S in syms if abs(float(S[2, 2]) - 1.0) < 1e-5]
+    assert sorted(round(a) for a in _angles_about(torch.stack(about_z), [0, 0, 1])) == [0, 90, 90, 180]
+    _renders_equal(prism, syms)
+
+
+def test_a_cylinder_turns_continuously_and_flips_and_a_cone_only_turns():
+    import trimesh
+
+    from deepim_warp.symmetry import find_symmetries
+
+    cyl = _solid(trimesh.creation.cylinder(radius=0.03, height=0.1, sections=64), name="cylinder")
+    syms = find_symmetries(cyl, continuous_steps=36)
+    assert len(syms) == 72  # every 10 degrees about z, each also flipped end over end
+    turns = [S for S in syms if float(S[2, 2]) > 0]
+    assert sorted(round(a) for a in _angles_about(torch.stack(turns), [0, 0, 1])) == sorted(
+        [0] + [min(10 * k, 360 - 10 * k) for k in range(1, 36)])
+    _renders_equal(cyl, syms[::9])
+    cone = _solid(trimesh.creation.cone(radius=0.03, height=0.08, sections=64), name="cone")
+    syms = find_symmetries(cone, continuous_steps=36)
+    assert len(syms) == 36 and all(float(S[2, 2]) > 0.999 for S in syms)  # no flip: its tip would move
+    tip = torch.tensor([0.0, 0.0, 0.08])
+    for S in syms:  # the turns are about the cone's own axis: they keep its tip in place
+        torch.testing.assert_close(S[:3, :3] @ tip + S[:3, 3], tip, rtol=0, atol=1e-4)
+    _renders_equal(cone, syms[::6])
+
+
+def test_a_mug_handle_or_a_colour_band_breaks_the_turns():
+    import trimesh
+
+    from deepim_warp.symmetry import find_symmetries
+
+    body = trimesh.creation.cylinder(radius=0.04, height=0.1, sections=64)
+    handle = trimesh.creation.box(extents=[0.02, 0.01, 0.06])
+    handle.apply_translation([0.05, 0.0, 0.0])
+    mug = _solid(trimesh.util.concatenate([body, handle]), name="mug")
+    syms = find_symmetries(mug, continuous_steps=36)
+    assert len(syms) <= 4  # what the handle allows: its mirror-like half turns, never a turn about the body
+    for S in syms[1:]:
+        assert abs(float(S[2, 2]) - 1.0) > 1e-3 or abs(float(S[0, 0]) - 1.0) < 1e-6
+    _renders_equal(mug, syms)
+    # The same cylinder with a coloured band around one end: it still turns, but no longer flips.
+    cyl = trimesh.creation.cylinder(radius=0.03, height=0.1, sections=64)
+    cyl = trimesh.Trimesh(cyl.vertices[cyl.faces].reshape(-1, 3),
+                          torch.arange(3 * len(cyl.faces)).reshape(-1, 3).numpy(), process=False)
+    band = torch.from_numpy(cyl.vertices[cyl.faces].mean(1)[:, 2] > 0.02).repeat_interleave(3)
+    colors = torch.where(band[:, None], torch.tensor([20, 60, 200, 255]), torch.tensor([200, 200, 200, 255])).numpy()
+    banded = _solid(cyl, vertex_colors=colors, name="banded")
+    syms = find_symmetries(banded, continuous_steps=36)
+    assert len(syms) == 36 and all(float(S[2, 2]) > 0.999 for S in syms)
+
+
+def test_find_symmetries_bad_input():
+    from deepim_warp.mesh import make_box
+    from deepim_warp.symmetry import find_symmetries
+
+    with pytest.raises(TypeError, match="mesh"):
+        find_symmetries("box.ply")
+    with pytest.raises(ValueError, match="color_tol"):
+        find_symmetries(make_box(), color_tol=0)
+    with pytest.raises(ValueError, match="continuous_steps"):
+        find_symmetries(make_box(), continuous_steps=0)

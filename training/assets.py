@@ -51,6 +51,7 @@ from PIL import Image
 
 from deepim_warp.files import atomic_write
 from deepim_warp.mesh import Mesh, MeshSet, corner_normals, mesh_from_trimesh
+from deepim_warp.symmetry import find_symmetries
 
 __all__ = [
     "BUNDLE_FORMAT",
@@ -64,6 +65,7 @@ __all__ = [
     "Assets",
     "BackgroundRecord",
     "ObjectRecord",
+    "add_symmetries",
     "decimate",
     "demo_assets_path",
     "load_assets",
@@ -712,7 +714,11 @@ def pack_assets(
       ``num_faces``, ``meta``), ``backgrounds`` (``name``, ``source``, ``size``) and ``notes`` (missing sources).
     - ``mesh_vertices`` (sum V, 3) float32 metres; ``mesh_colors`` (sum V, 3) uint8; ``mesh_faces``
       (sum F, 3) int32 (indices local to each mesh); ``mesh_vertex_offsets`` / ``mesh_face_offsets``
-      (M + 1,) int64; ``mesh_points`` (M, n_points, 3) float32 surface points; ``mesh_diameters`` (M,) float64.
+      (M + 1,) int64; ``mesh_points`` (M, n_points, 3) float32 surface points; ``mesh_diameters`` (M,) float64;
+      ``mesh_symmetries`` (sum S, 4, 4) float32 and ``mesh_symmetry_offsets`` (M + 1,) int64: each mesh's
+      symmetry set, identity first (:func:`~deepim_warp.symmetry.find_symmetries`: the turns under which its
+      shape and colours look the same; the loss takes the closest of the equivalent targets, the metrics
+      ADD-S for the meshes that have more than the identity).
     - ``background_jpeg`` (sum bytes,) uint8 and ``background_offsets`` (NB + 1,) int64.
 
     Args:
@@ -761,19 +767,21 @@ def pack_assets(
     if not bgs:
         _note(notes, "no background photos in the bundle: synthesis will use procedural backgrounds only")
 
-    objs, points, diam = [], [], []
-    for r in _progress(records, "mesh points", progress):
+    objs, points, diam, syms = [], [], [], []
+    for r in _progress(records, "mesh points and symmetries", progress):
         mesh = _record_mesh(r.vertices, r.faces, r.colors, r.name, n_points)
         points.append(mesh.points.numpy())
         diam.append(mesh.diameter)
+        syms.append(_find_symmetries(mesh))
         objs.append({"name": r.name, "split": r.split, "source": r.source, "diameter": mesh.diameter,
                      "extents": [float(x) for x in mesh.extents], "num_vertices": len(r.vertices),
-                     "num_faces": len(r.faces), "meta": r.meta})
+                     "num_faces": len(r.faces), "symmetries": len(syms[-1]), "meta": r.meta})
     manifest = {
         "format": BUNDLE_FORMAT,
         "version": BUNDLE_VERSION,
         "n_points": n_points,
         "faces_budget": faces,
+        "symmetry_finder": SYMMETRY_FINDER,
         "objects": objs,
         "backgrounds": [{"name": b.name, "source": b.source, "size": list(b.size)} for b in bgs],
         "notes": notes,
@@ -794,6 +802,7 @@ def pack_assets(
         "mesh_face_offsets": offsets([len(r.faces) for r in records]),
         "mesh_points": np.stack(points).astype(np.float32),
         "mesh_diameters": np.asarray(diam, np.float64),
+        **_symmetry_arrays(syms),
         "background_jpeg": np.frombuffer(b"".join(b.jpeg for b in bgs), dtype=np.uint8),
         "background_offsets": offsets([len(b.jpeg) for b in bgs]),
     }
@@ -803,6 +812,53 @@ def pack_assets(
             np.savez_compressed(fh, **arrays)
 
     atomic_write(out_path, write)
+    return manifest
+
+
+SYMMETRY_FINDER = {"function": "deepim_warp.symmetry.find_symmetries", "arguments": {}}
+"""How the packer finds each mesh's symmetries (recorded in the manifest): the defaults of
+:func:`~deepim_warp.symmetry.find_symmetries`."""
+
+
+def _find_symmetries(mesh: Mesh) -> torch.Tensor:
+    """The packed mesh's symmetry set (:func:`~deepim_warp.symmetry.find_symmetries`), warnings as notes."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a sphere's "only one axis kept" is what the bundle can hold anyway
+        return find_symmetries(mesh, **SYMMETRY_FINDER["arguments"])
+
+
+def _symmetry_arrays(syms: Sequence[torch.Tensor]) -> dict[str, np.ndarray]:
+    """``mesh_symmetries`` (sum S, 4, 4) float32 and ``mesh_symmetry_offsets`` (M + 1,) int64."""
+    return {
+        "mesh_symmetries": np.concatenate([s.numpy() for s in syms]).astype(np.float32),
+        "mesh_symmetry_offsets": np.concatenate([[0], np.cumsum([len(s) for s in syms])]).astype(np.int64),
+    }
+
+
+def add_symmetries(path: str | os.PathLike, progress: bool = True) -> dict:
+    """Find the symmetries of every mesh of a bundle packed without them and rewrite it with them (atomically).
+
+    Bundles written before the packer found symmetries load with none (a warning says so); this brings one
+    up to date without packing it again from the packages. Returns the new manifest.
+    """
+    path = Path(path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssetSourceWarning)  # "packed without symmetries": what this is for
+        assets = load_assets(path, progress=progress)
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    syms = [_find_symmetries(m) for m in _progress(assets.meshes, "symmetries", progress)]
+    manifest = dict(assets.manifest)
+    manifest["symmetry_finder"] = SYMMETRY_FINDER
+    manifest["objects"] = [{**o, "symmetries": len(s)} for o, s in zip(manifest["objects"], syms, strict=True)]
+    arrays.update(_symmetry_arrays(syms))
+    arrays["manifest"] = np.frombuffer(json.dumps(manifest, indent=1).encode(), dtype=np.uint8)
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+
+    atomic_write(path, write)
     return manifest
 
 
@@ -828,6 +884,8 @@ class Assets:
         background_names, background_sources: NB strings each.
         manifest: the bundle's manifest (see :func:`pack_assets`).
         path: the file it came from.
+        symmetries: M ``(S, 4, 4)`` float32 CPU symmetry sets (identity first), None for a mesh that has
+            only the identity; None for a bundle packed without them.
     """
 
     meshes: list[Mesh]
@@ -840,6 +898,7 @@ class Assets:
     background_sources: list[str]
     manifest: dict
     path: str = ""
+    symmetries: list[torch.Tensor | None] | None = None
     _mesh_set: MeshSet | None = field(default=None, repr=False)
 
     def __len__(self) -> int:
@@ -935,6 +994,15 @@ def load_assets(
     else:
         bg = torch.zeros(0, 3, 480, 640, dtype=torch.uint8)
     objs = manifest["objects"]
+    symmetries = None
+    if "mesh_symmetries" in a:
+        so, sa = a["mesh_symmetry_offsets"], a["mesh_symmetries"]
+        symmetries = [torch.from_numpy(sa[so[i]:so[i + 1]].copy()) if so[i + 1] - so[i] > 1 else None
+                      for i in range(len(meshes))]
+    else:
+        warnings.warn(f"{path}: a bundle packed before symmetries were stored: its meshes load with none (the "
+                      "loss and metrics treat every object as asymmetric); `deepim-warp assets symmetries` adds "
+                      "them", AssetSourceWarning, stacklevel=2)
     return Assets(
         meshes=meshes,
         names=[o["name"] for o in objs],
@@ -946,5 +1014,6 @@ def load_assets(
         background_sources=[b["source"] for b in manifest["backgrounds"]],
         manifest=manifest,
         path=str(path),
+        symmetries=symmetries,
     )
 

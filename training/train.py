@@ -257,7 +257,7 @@ def _objects(assets, device: torch.device) -> _Objects:
     meshes = assets.meshes
     n = min(int(m.points.shape[0]) for m in meshes)
     points = torch.stack([m.points[:n].to(torch.float32) for m in meshes]).to(device)
-    symmetries = getattr(assets, "symmetries", None)
+    symmetries = assets.symmetries
     syms = None
     if symmetries is not None and any(s is not None and s.shape[0] > 1 for s in symmetries):
         S = max(1 if s is None else int(s.shape[0]) for s in symmetries)
