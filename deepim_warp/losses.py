@@ -81,7 +81,6 @@ def point_matching_loss(
     points: torch.Tensor,
     symmetries: torch.Tensor | None = None,
     reduction: Literal["mean", "none"] = "mean",
-    max_elements: int = 1 << 24,
 ) -> torch.Tensor:
     """Point matching loss: mean over points of ``||(R x + t) - (R_hat x + t_hat)||_1`` (paper eq. 4).
 
@@ -95,11 +94,11 @@ def point_matching_loss(
             (the paper samples 3000). Converted to ``T_pred``'s dtype.
         symmetries: None, or (S, 4, 4) / (B, S, 4, 4) object-frame symmetry transforms; the set must hold
             the identity (pad per-sample sets with identities). Each sample's loss is the minimum over the
-            equivalent targets ``T_tgt @ S_k``: the closest target is picked without gradient (in chunks of
-            at most about ``max_elements`` coordinates: B * S * N point differences in all) and the loss
-            is taken against it, which is the minimum and its gradient (at an exact tie, the first target's).
+            equivalent targets ``T_tgt @ S_k``, the one whose points are closest to the prediction's in mean
+            squared distance (picked without gradient, from the points' first and second moments: B * S * 9
+            numbers, however many points and targets; the paper picks the closest equivalent pose too, 4.5).
+            That is the target of the smallest loss but where two nearly tie.
         reduction: ``"mean"`` (scalar) or ``"none"`` (B,).
-        max_elements: memory bound of the no-gradient search over the symmetric targets.
 
     Returns:
         Scalar loss, or (B,) with ``reduction="none"``; metres.
@@ -108,15 +107,7 @@ def point_matching_loss(
     P = _check_points(points, B, T_pred)
     X_pred = P @ T_pred[:, :3, :3].transpose(-1, -2) + T_pred[:, None, :3, 3]  # (B, N, 3)
     if R_c.shape[1] > 1:
-        with torch.no_grad():
-            per_k = torch.empty(B, R_c.shape[1], dtype=X_pred.dtype, device=X_pred.device)
-            step = max(1, max_elements // max(1, 3 * B * P.shape[-2]))
-            for k in range(0, R_c.shape[1], step):
-                X_k = P[:, None] @ R_c[:, k:k + step].transpose(-1, -2) + t_c[:, k:k + step, None, :]
-                per_k[:, k:k + step] = (X_pred.detach()[:, None] - X_k).abs().sum(-1).mean(-1)
-            best = per_k.argmin(dim=1)
-        rows = torch.arange(B, device=best.device)
-        R_c, t_c = R_c[rows, best][:, None], t_c[rows, best][:, None]
+        R_c, t_c = _closest_target(T_pred.detach(), P, R_c, t_c)
     X_tgt = P[:, None] @ R_c.transpose(-1, -2) + t_c[..., None, :]  # (B, 1, N, 3)
     per = (X_pred[:, None] - X_tgt).abs().sum(-1).mean(-1)  # (B, 1)
     return _reduce(per[:, 0], reduction)
@@ -304,6 +295,25 @@ def _candidates(
                 )
         cand = T_tgt[:, None] @ sym  # (B, S, 4, 4)
     return B, cand[..., :3, :3], cand[..., :3, 3]
+
+
+@torch.no_grad()
+def _closest_target(
+    T_pred: torch.Tensor, P: torch.Tensor, R_c: torch.Tensor, t_c: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The candidate (of ``R_c (B, S, 3, 3)``, ``t_c (B, S, 3)``) nearest each prediction, as (B, 1, ...).
+
+    ``mean_n |A x_n + d|^2 = tr(A M A^T) + 2 d . (A m) + |d|^2`` with ``A = R_pred - R_k``, ``d = t_pred - t_k``
+    and the points' mean ``m`` and second moment ``M``: no (B, S, N, 3) tensor.
+    """
+    m = P.mean(1)  # (B, 3)
+    M = P.transpose(1, 2) @ P / P.shape[1]  # (B, 3, 3)
+    A = T_pred[:, None, :3, :3] - R_c  # (B, S, 3, 3)
+    d = T_pred[:, None, :3, 3] - t_c  # (B, S, 3)
+    D = ((A @ M[:, None]) * A).sum((-1, -2)) + 2.0 * (d * (A @ m[:, None, :, None])[..., 0]).sum(-1) + (d * d).sum(-1)
+    best = D.argmin(dim=1)
+    rows = torch.arange(len(best), device=best.device)
+    return R_c[rows, best][:, None], t_c[rows, best][:, None]
 
 
 def _check_points(points: torch.Tensor, B: int, like: torch.Tensor) -> torch.Tensor:

@@ -130,9 +130,10 @@ def test_point_matching_per_sample_symmetries(gen):
         point_matching_loss(turned, T_tgt, pts, symmetries=S[:, :, :3])
 
 
-def test_point_matching_over_many_symmetries_is_the_brute_force_minimum(gen):
-    """360 turns about z (a continuous symmetry, 1 degree steps) with half turns about x: the chunked search
-    gives the minimum over all 720 targets and the gradient of that minimum, per sample."""
+def test_point_matching_over_many_symmetries_takes_the_closest_target(gen):
+    """360 turns about z (a continuous symmetry, 1 degree steps) with half turns about x: the loss is taken
+    against the target closest to the prediction in mean squared point distance (found from the points'
+    moments, checked here point by point), with that target's gradient, and it is nearly the smallest loss."""
     B = 5
     T_tgt = _random_pose(gen, B)
     turns = _T(_rot(torch.stack([torch.zeros(360), torch.zeros(360), torch.arange(360) * math.pi / 180], 1)),
@@ -147,18 +148,18 @@ def test_point_matching_over_many_symmetries_is_the_brute_force_minimum(gen):
     X_pred = lambda T: pts @ T[:, :3, :3].transpose(-1, -2) + T[:, None, :3, 3]  # (B, N, 3)
     T_all = T_tgt[:, None] @ S[None]  # (B, 720, 4, 4)
     X_all = torch.einsum("bkij,nj->bkni", T_all[..., :3, :3], pts) + T_all[..., None, :3, 3]
-    brute = (X_pred(T_pred)[:, None] - X_all).abs().sum(-1).mean(-1)  # (B, 720)
-    best = brute.argmin(1)
+    diff = X_pred(T_pred)[:, None] - X_all
+    best = (diff**2).sum(-1).mean(-1).argmin(1)  # closest in mean squared distance, point by point
+    l1 = diff.abs().sum(-1).mean(-1)  # (B, 720): the loss against every target
     assert (best >= 360).tolist() == (near >= 360).tolist()  # a flipped target where the pose is flipped
-    for max_elements in (1 << 24, 3 * B * len(pts) * 7):  # in one piece, and in chunks of 7 targets
-        T_req = T_pred.clone().requires_grad_(True)
-        per = point_matching_loss(T_req, T_tgt, pts, symmetries=S, reduction="none", max_elements=max_elements)
-        torch.testing.assert_close(per.detach(), brute.amin(1), rtol=0, atol=1e-14)
-        per.sum().backward()
-        T_ref = T_pred.clone().requires_grad_(True)
-        ref = (X_pred(T_ref) - X_all[torch.arange(B), best]).abs().sum(-1).mean(-1)
-        ref.sum().backward()
-        torch.testing.assert_close(T_req.grad, T_ref.grad, rtol=0, atol=1e-14)
+    T_req = T_pred.clone().requires_grad_(True)
+    per = point_matching_loss(T_req, T_tgt, pts, symmetries=S, reduction="none")
+    torch.testing.assert_close(per.detach(), l1[torch.arange(B), best], rtol=0, atol=1e-14)
+    assert (per.detach() <= 1.02 * l1.amin(1)).all()  # within 2% of the smallest loss (here 0.3 mm at most)
+    per.sum().backward()
+    T_ref = T_pred.clone().requires_grad_(True)
+    (X_pred(T_ref) - X_all[torch.arange(B), best]).abs().sum(-1).mean(-1).sum().backward()
+    torch.testing.assert_close(T_req.grad, T_ref.grad, rtol=0, atol=1e-14)
 
 
 def test_point_matching_bad_inputs(gen):
