@@ -85,6 +85,7 @@ import functools
 import json
 import math
 import os
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -308,6 +309,13 @@ class DeepIMNet(nn.Module):
         if not isinstance(config, NetworkConfig):
             raise TypeError(f"config: expected a NetworkConfig, got {type(config).__name__}")
         self.config = config
+        self.delta_mode = "disentangled"
+        """How the predicted update is applied (:func:`deepim_warp.geometry.delta_to_pose`'s ``mode``): the
+        training run's ``delta_mode``, recorded by :func:`save_model` and read back by :func:`load_model`;
+        :func:`deepim_warp.refine.refine` applies it."""
+        self.zoom_lambda = 1.4
+        """The zoom box's enlargement (paper eq. 1's lambda) the network was trained with, recorded and read
+        back likewise; :func:`deepim_warp.refine.refine` crops with it."""
 
         self.encoder = nn.ModuleDict()
         c_in = config.in_channels
@@ -573,7 +581,8 @@ def count_parameters(model: nn.Module, include_aux: bool = True, trainable_only:
 
 def save_model(model: DeepIMNet, path: str | os.PathLike, dtype: torch.dtype | None = None,
                train_iter: int | None = None) -> Path:
-    """Write a network's weights as safetensors, its config in the file's metadata and in a ``.json`` beside it.
+    """Write a network's weights as safetensors, its config (and its :attr:`~DeepIMNet.delta_mode` and
+    :attr:`~DeepIMNet.zoom_lambda`) in the file's metadata and in a ``.json`` beside it.
 
     The file is written atomically (temporary file, then rename). No pickle is involved.
 
@@ -605,7 +614,9 @@ def save_model(model: DeepIMNet, path: str | os.PathLike, dtype: torch.dtype | N
             v = v.to(dtype)
         tensors[k] = v.cpu().contiguous()
     config_json = json.dumps(model.config.to_dict(), sort_keys=True)
-    metadata = {"format": _FORMAT, "format_version": _FORMAT_VERSION, "config": config_json}
+    usage = _usage(model)
+    metadata = {"format": _FORMAT, "format_version": _FORMAT_VERSION, "config": config_json,
+                "delta_mode": usage["delta_mode"], "zoom_lambda": repr(usage["zoom_lambda"])}
     if train_iter is not None:
         metadata["train_iter"] = str(train_iter)
     atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=metadata))
@@ -616,10 +627,23 @@ def save_model(model: DeepIMNet, path: str | os.PathLike, dtype: torch.dtype | N
         "dtype": str(dtype or next(model.parameters()).dtype).removeprefix("torch."),
         "num_parameters": count_parameters(model),
         "config": model.config.to_dict(),
+        **usage,
         **({"train_iter": train_iter} if train_iter is not None else {}),
     }
     atomic_write(path.with_suffix(".json"), lambda tmp: tmp.write_text(json.dumps(beside, indent=2) + "\n"))
     return path
+
+
+def _usage(model: DeepIMNet) -> dict:
+    """The model's :attr:`~DeepIMNet.delta_mode` and :attr:`~DeepIMNet.zoom_lambda`, checked."""
+    from deepim_warp.geometry import DeltaMode
+
+    if model.delta_mode not in typing.get_args(DeltaMode):
+        raise ValueError(f"model.delta_mode: expected one of {typing.get_args(DeltaMode)}, got {model.delta_mode!r}")
+    lam = model.zoom_lambda
+    if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not 0 < lam < math.inf:
+        raise ValueError(f"model.zoom_lambda: expected a finite number > 0, got {lam!r}")
+    return {"delta_mode": model.delta_mode, "zoom_lambda": float(lam)}
 
 
 def trained_iterations(path: str | os.PathLike) -> int | None:
@@ -648,7 +672,8 @@ def _read_metadata(path: Path) -> dict:
 def load_model(path: str | os.PathLike, device: torch.device | str | None = None) -> DeepIMNet:
     """Rebuild a network from a file written by :func:`save_model` (float32, eval mode).
 
-    The config is read from the safetensors metadata (the ``.json`` beside it is for people and tools).
+    The config is read from the safetensors metadata (the ``.json`` beside it is for people and tools), and
+    with it :attr:`DeepIMNet.delta_mode` and :attr:`DeepIMNet.zoom_lambda`.
 
     Args:
         path: the ``.safetensors`` weights file.
@@ -668,6 +693,10 @@ def load_model(path: str | os.PathLike, device: torch.device | str | None = None
         model.load_state_dict(state, strict=True)
     except RuntimeError as e:
         raise ValueError(f"path: the tensors in {path} do not match its stored config: {e}") from None
+    # Files written before these were recorded hold the defaults they were trained with.
+    model.delta_mode = metadata.get("delta_mode", "disentangled")
+    model.zoom_lambda = float(metadata.get("zoom_lambda", 1.4))
+    _usage(model)
     if device is not None:
         model = model.to(device)
     return model.eval()

@@ -12,7 +12,7 @@ Each iteration, for every object that is still being refined:
    synthesised 480x640 training scenes the zoom boxes' widths differed by a median of -0.01%, at most +2.2%;
    benchmarks/RESULTS.md). The full-image visibility pass this replaces was one of the two rasterizations
    of each iteration. The box keeps the aspect ratio of the network input, is centred on the projection of
-   the object origin and enlarged by lambda = 1.4 (eq. 1). Its intrinsics ``K_crop``
+   the object origin and enlarged by lambda = 1.4 (eq. 1; the network's ``zoom_lambda``). Its intrinsics ``K_crop``
    (:func:`deepim_warp.zoom.crop_intrinsics`) map the box onto the network input.
 2. **Rendering into the crop** (phase ``"render"``). The mesh is rendered straight into the network input
    (``model.config.input_size``) with ``K_crop``: RGB, mask and (depth variant) depth, as sharp as the
@@ -44,6 +44,7 @@ Timing: pass a dict as ``profile=`` and refine adds the seconds spent in each ph
 
 from __future__ import annotations
 
+import math
 import os
 import time
 import warnings
@@ -132,7 +133,7 @@ def refine(
     layout: Literal["auto", "CHW", "HWC"] = "auto",
     K_per: Literal["auto", "image", "object"] = "auto",
     light: Light | None = None,
-    mode: DeltaMode = "disentangled",
+    mode: DeltaMode | None = None,
     amp: bool | None = None,
     cuda_graph: bool = False,
     profile: dict[str, float] | None = None,
@@ -173,7 +174,10 @@ def refine(
         layout: ``"auto"`` (tell CHW from HWC by the shape), ``"CHW"`` or ``"HWC"``.
         K_per: ``"auto"`` (tell per-image from per-object ``K`` by its length), ``"image"`` or ``"object"``.
         light: the light used to render (default: :class:`~deepim_warp.render.Light`'s headlight).
-        mode: the delta parameterisation the network was trained with (``"disentangled"``, paper 3.3).
+        mode: the delta parameterisation to apply; None: the one the network was trained with
+            (:attr:`~deepim_warp.network.DeepIMNet.delta_mode`, recorded in its weights file; by default
+            ``"disentangled"``, paper 3.3). The zoom box's lambda is likewise the network's
+            (:attr:`~deepim_warp.network.DeepIMNet.zoom_lambda`, 1.4 by default).
         amp: run the network under bfloat16 autocast. None: on CUDA yes, on CPU no.
         cuda_graph: run the whole loop (all ``iters`` iterations of a batch) as one CUDA graph: captured
             on the first call for a given model, meshes, batch size, image size, ``iters`` and options,
@@ -208,8 +212,8 @@ def refine(
         raise ValueError(f"layout: expected 'auto', 'CHW' or 'HWC', got {layout!r}")
     if K_per not in ("auto", "image", "object"):
         raise ValueError(f"K_per: expected 'auto', 'image' or 'object', got {K_per!r}")
-    if mode not in get_args(DeltaMode):
-        raise ValueError(f"mode: expected one of {get_args(DeltaMode)}, got {mode!r}")
+    if mode is not None and mode not in get_args(DeltaMode):
+        raise ValueError(f"mode: expected None or one of {get_args(DeltaMode)}, got {mode!r}")
     if light is not None and not isinstance(light, Light):
         raise TypeError(f"light: expected None or a deepim_warp.render.Light, got {type(light).__name__}")
     if not isinstance(cuda_graph, (bool, np.bool_)):
@@ -235,6 +239,13 @@ def refine(
     _check_model_device(net, dev)
     cfg = net.config
     amp = dev.type == "cuda" if amp is None else bool(amp)
+    if mode is None:
+        mode = net.delta_mode
+        if mode not in get_args(DeltaMode):
+            raise ValueError(f"model: its delta_mode is {mode!r}, expected one of {get_args(DeltaMode)}")
+    lam = net.zoom_lambda
+    if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not 0 < lam < math.inf:
+        raise ValueError(f"model: its zoom_lambda is {lam!r}, expected a finite number > 0")
 
     T0, pose_lead, pose_kind = _prepare_pose(pose0)
     B = T0.shape[0]
@@ -258,7 +269,7 @@ def refine(
     _add(profile, "prepare", time.perf_counter() - t_start)
 
     ctx = _Context(
-        net=net, images=imgs, depth=depth_obs, size=(H, W), light=light, mode=mode, amp=amp,
+        net=net, images=imgs, depth=depth_obs, size=(H, W), light=light, mode=mode, lam=float(lam), amp=amp,
         device=dev, profile=profile, mesh_set=mesh_set,
     )
     step = B if batch_size is None else batch_size
@@ -321,6 +332,7 @@ class _Context:
     size: tuple[int, int]
     light: Light | None
     mode: str
+    lam: float  # the zoom box's enlargement
     amp: bool
     device: torch.device
     profile: dict[str, float] | None
@@ -507,7 +519,7 @@ def _refine_graphed(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: t
         raise ValueError("cuda_graph: a mesh tensor requires grad, so its device copy is rebuilt on every call and "
                          "cannot be baked into a graph; pass meshes without requires_grad, or cuda_graph=False")
     params = tuple(t.data_ptr() for t in (*ctx.net.parameters(), *ctx.net.buffers()))
-    key = (str(ctx.device), id(ctx.mesh_set), iters, ctx.mode, ctx.amp, shininess, ctx.size,
+    key = (str(ctx.device), id(ctx.mesh_set), iters, ctx.mode, ctx.lam, ctx.amp, shininess, ctx.size,
            ctx.net.conv1_space_to_depth,  # a different conv1 computation is a different graph
            *((k, tuple(v.shape), v.dtype) for k, v in inputs.items()))
     cache = _graphs.setdefault(ctx.net, OrderedDict())
@@ -662,7 +674,7 @@ def _zoom_box(ctx: _Context, bounds: torch.Tensor, T: torch.Tensor, K: torch.Ten
     """Zoom boxes from the rendered objects' bounds only (test time; :func:`projected_bounds`), in the aspect
     ratio of the network input."""
     h, w = ctx.net.config.input_size
-    return zoom_box(None, T, K, aspect=w / h, rend_bounds=bounds)
+    return zoom_box(None, T, K, lam=ctx.lam, aspect=w / h, rend_bounds=bounds)
 
 
 def _observed_crops(ctx: _Context, box: torch.Tensor, ids_img: torch.Tensor) -> dict[str, torch.Tensor]:

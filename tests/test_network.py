@@ -269,6 +269,31 @@ def test_trained_iterations_are_recorded(tmp_path):
         trained_iterations(tmp_path / "missing.safetensors")
 
 
+def test_how_refine_uses_the_network_is_recorded(tmp_path):
+    from safetensors import safe_open
+
+    net = _net()
+    assert (net.delta_mode, net.zoom_lambda) == ("disentangled", 1.4)
+    net.delta_mode, net.zoom_lambda = "camera", 1.6
+    path = save_model(net, tmp_path / "camera.safetensors")
+    loaded = load_model(path)
+    assert (loaded.delta_mode, loaded.zoom_lambda) == ("camera", 1.6)
+    beside = json.loads(path.with_suffix(".json").read_text())
+    assert (beside["delta_mode"], beside["zoom_lambda"]) == ("camera", 1.6)
+    # A file written before they were recorded holds the defaults it was trained with.
+    with safe_open(str(path), framework="pt") as f:
+        meta = {k: v for k, v in f.metadata().items() if k not in ("delta_mode", "zoom_lambda")}
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    save_file(tensors, str(tmp_path / "old.safetensors"), metadata=meta)
+    old = load_model(tmp_path / "old.safetensors")
+    assert (old.delta_mode, old.zoom_lambda) == ("disentangled", 1.4)
+    for attr, bad in (("delta_mode", "euler"), ("zoom_lambda", 0.0)):
+        wrong = _net()
+        setattr(wrong, attr, bad)
+        with pytest.raises(ValueError, match=f"model.{attr}"):
+            save_model(wrong, tmp_path / "bad.safetensors")
+
+
 def test_bundled_weights_load_and_fit_the_size_budget():
     from deepim_warp.network import DEFAULT_WEIGHTS
 

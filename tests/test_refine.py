@@ -160,6 +160,30 @@ def test_handset_heads_apply_delta_to_pose_iteratively(device, gen, box, sphere)
     assert float(res.trans_update_cm.min()) > 0.5  # a real update, not a no-op
 
 
+@pytest.mark.parametrize("delta_mode", ["camera", "model"])
+def test_the_networks_own_delta_mode_and_zoom_lambda_are_applied(gen, box, delta_mode, monkeypatch):
+    import importlib
+
+    refine_mod = importlib.import_module("deepim_warp.refine")  # (the package's "refine" is the function)
+    net = _handset(_net())
+    net.delta_mode, net.zoom_lambda = delta_mode, 1.7
+    lams = []
+    zoom_box = refine_mod.zoom_box
+    monkeypatch.setattr(refine_mod, "zoom_box", lambda *a, **kw: lams.append(kw["lam"]) or zoom_box(*a, **kw))
+    T0 = _poses([(0.0, 0.0, 0.5)], dtype=torch.float64)
+    out = net(torch.zeros(1, 8, 64, 64))
+    q, t = out["quat"].double(), out["trans"].double()
+    want = T0
+    for _ in range(2):
+        want = delta_to_pose(want, q, t, mode=delta_mode)
+    T = refine(_image(gen), _K(), box, T0, iters=2, model=net, amp=False)
+    torch.testing.assert_close(T, want, rtol=0, atol=1e-12)
+    assert lams == [1.7, 1.7]
+    # mode= still overrides the network's own
+    T_dis = refine(_image(gen), _K(), box, T0, iters=2, model=net, amp=False, mode="disentangled")
+    torch.testing.assert_close(T_dis, delta_to_pose(delta_to_pose(T0, q, t), q, t), rtol=0, atol=1e-12)
+
+
 # --------------------------------------------------------------------------------------------------------------
 # objects that cannot be refined
 

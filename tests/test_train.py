@@ -84,6 +84,7 @@ def test_two_steps_end_to_end(tmp_path, bundle):
     # The export drops the auxiliary heads and keeps every other weight exactly (float32 fits the budget).
     exported = load_model(out / MODEL_NAME)
     assert not exported.config.aux_heads and res.export_path == out / MODEL_NAME
+    assert (exported.delta_mode, exported.zoom_lambda) == (cfg.delta_mode, cfg.zoom_lambda)  # refine() uses them
     trained = res.model.state_dict()
     for k, v in exported.state_dict().items():
         assert torch.equal(v, trained[k].cpu()), k

@@ -660,6 +660,7 @@ def export_weights(model: DeepIMNet, config: TrainConfig, path: str | os.PathLik
     export = DeepIMNet(net_cfg)
     state = {k: v for k, v in model.state_dict().items() if not k.startswith("aux.")}
     export.load_state_dict(state, strict=True)
+    export.delta_mode, export.zoom_lambda = config.delta_mode, config.zoom_lambda  # how refine() must use it
     n = count_parameters(export)
     budget = config.max_export_mb * 1e6
     if config.export_dtype == "float32":
