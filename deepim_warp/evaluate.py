@@ -237,7 +237,9 @@ def bop_source(
             "init": "results_csv" if results_csv is not None else "paper_noise", "seed": seed,
             "results_csv": None if results_csv is None else str(results_csv)}
     index = {o: i for i, o in enumerate(ids)}
-    symmetries = [symmetries_from_bop(ds.models_info[o]) for o in ids]
+    # 1-degree steps for a continuous symmetry, as the BOP toolkit's default (a step of 1% of the diameter
+    # along the rim) and the packer's sets: the closest symmetric ground truth is then within half a degree.
+    symmetries = [symmetries_from_bop(ds.models_info[o], n_continuous=360) for o in ids]
 
     def chunks() -> Iterator[EvalChunk]:
         gen = torch.Generator().manual_seed(seed)

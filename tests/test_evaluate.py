@@ -108,3 +108,11 @@ def test_bop_dataset_with_noise_and_with_a_results_csv(tmp_path, weights, cpu_wa
     exact = evaluate_source(model, bop_source(root, results_csv=csv_path), iters=2, progress=False)
     assert exact.n == len(ds) and exact.info["skipped_without_estimate"] == 0
     assert exact.summary["mean"][0]["mean_rot_deg"] < 0.05 and exact.summary["mean"][0]["mean_trans_cm"] < 0.01
+
+    # A continuous symmetry in models_info.json comes as turns of 1 degree (the BOP toolkit's resolution).
+    info_path = next(root.glob("models*/models_info.json"))
+    info = json.loads(info_path.read_text())
+    info["1"]["symmetries_continuous"] = [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]
+    info_path.write_text(json.dumps(info))
+    syms = bop_source(root, seed=1).symmetries
+    assert syms[0].shape == (360, 4, 4) and syms[1].shape == (1, 4, 4)
