@@ -35,6 +35,7 @@ from deepim_warp.checks import ShapeError, check_float, check_number, check_shap
 
 __all__ = [
     "LossConfig",
+    "closest_target",
     "deepim_loss",
     "dist_loss",
     "flow_loss",
@@ -111,6 +112,32 @@ def point_matching_loss(
     X_tgt = P[:, None] @ R_c.transpose(-1, -2) + t_c[..., None, :]  # (B, 1, N, 3)
     per = (X_pred[:, None] - X_tgt).abs().sum(-1).mean(-1)  # (B, 1)
     return _reduce(per[:, 0], reduction)
+
+
+@torch.no_grad()
+def closest_target(
+    T: torch.Tensor, T_tgt: torch.Tensor, points: torch.Tensor, symmetries: torch.Tensor | None
+) -> torch.Tensor:
+    """Per sample, the equivalent target ``T_tgt @ S_k`` closest to ``T`` in mean squared point distance.
+
+    The target :func:`point_matching_loss` takes for a prediction ``T``; the training step also aims the flow
+    target at the one closest to the rendered pose (paper 4.5 picks the closest equivalent pose so). No gradient.
+
+    Args:
+        T: (B, 4, 4) poses (predicted, or rendered).
+        T_tgt: (B, 4, 4) target poses.
+        points: (N, 3) or (B, N, 3) model points.
+        symmetries: None, or (S, 4, 4) / (B, S, 4, 4) symmetry transforms holding the identity.
+
+    Returns:
+        (B, 4, 4) in ``T``'s dtype; ``T_tgt`` itself where there are no symmetries.
+    """
+    B, R_c, t_c = _candidates(T, T_tgt, symmetries)
+    out = T_tgt.to(T.dtype).clone()
+    if R_c.shape[1] > 1:
+        R, t = _closest_target(T, _check_points(points, B, T), R_c, t_c)
+        out[:, :3, :3], out[:, :3, 3] = R[:, 0], t[:, 0]
+    return out
 
 
 def dist_loss(

@@ -12,6 +12,7 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from deepim_warp.checks import ShapeError
 from deepim_warp.losses import (
     LossConfig,
+    closest_target,
     deepim_loss,
     dist_loss,
     flow_loss,
@@ -152,6 +153,8 @@ def test_point_matching_over_many_symmetries_takes_the_closest_target(gen):
     best = (diff**2).sum(-1).mean(-1).argmin(1)  # closest in mean squared distance, point by point
     l1 = diff.abs().sum(-1).mean(-1)  # (B, 720): the loss against every target
     assert (best >= 360).tolist() == (near >= 360).tolist()  # a flipped target where the pose is flipped
+    torch.testing.assert_close(closest_target(T_pred, T_tgt, pts, S), T_all[torch.arange(B), best], rtol=0, atol=0)
+    assert torch.equal(closest_target(T_pred, T_tgt, pts, None), T_tgt)
     T_req = T_pred.clone().requires_grad_(True)
     per = point_matching_loss(T_req, T_tgt, pts, symmetries=S, reduction="none")
     torch.testing.assert_close(per.detach(), l1[torch.arange(B), best], rtol=0, atol=1e-14)

@@ -14,8 +14,8 @@ noise) and then runs ``train_iter`` **iterations** on it. Iteration ``i``:
 2. *render*: the mesh rendered straight into the crop at the network size with ``K_crop`` (RGB, mask, depth)
    under the default headlight, the light refine() renders with;
 3. targets: the flow from the rendered crop to the observed one (:func:`deepim_warp.flow.flow_target`, from
-   the rendered depth and the relative pose, occlusion-checked against the observed scene depth) and the
-   observed visible mask;
+   the rendered depth and the relative pose, occlusion-checked against the observed scene depth; for a
+   symmetric object, to the equivalent pose closest to the rendered one) and the observed visible mask;
 4. *forward*: the 8-channel stack (observed RGB, rendered RGB, observed-mask channel, rendered mask; the
    observed-mask channel is set by :attr:`TrainConfig.observed_mask_input`: by default the rendered mask, as
    refine() feeds at test time; the depth variant adds the rendered and the observed depth relative to the
@@ -107,7 +107,7 @@ from deepim_warp.checks import trusted
 from deepim_warp.files import atomic_write
 from deepim_warp.flow import flow_target
 from deepim_warp.geometry import delta_to_pose, sanitize_delta
-from deepim_warp.losses import deepim_loss, point_matching_loss
+from deepim_warp.losses import closest_target, deepim_loss, point_matching_loss
 from deepim_warp.mesh import MeshSet
 from deepim_warp.network import DeepIMNet, count_parameters, depth_parts, load_model, save_model
 from deepim_warp.refine import projected_bounds
@@ -430,7 +430,10 @@ def _step(state: _State, step: int, timer: _Timer) -> _StepLosses:
             rend = render(state.objects.mesh_set, T, K_crop, (h, w), mesh_ids=mesh_ids, near=_NEAR, far=_FAR,
                           outputs=("rgb", "mask", "depth"))
         with timer("zoom"), torch.no_grad():
-            flow_tgt, flow_valid = flow_target(rend.depth, K_crop, T, T_gt, depth_obs_crop=obs["depth"])
+            # For a symmetric object, the flow to the equivalent pose closest to the rendered one: the motion
+            # the image shows (the pose loss takes the closest target to the prediction likewise).
+            T_flow = T_gt if syms is None else closest_target(T, T_gt, points, syms)
+            flow_tgt, flow_valid = flow_target(rend.depth, K_crop, T, T_flow, depth_obs_crop=obs["depth"])
             mask_tgt = (obs["mask"] > 0.5).float()
             mask_in = rend.mask if cfg.observed_mask_input == "rendered" else obs["mask_dilated"]
             parts = [obs["rgb"], rend.rgb, mask_in, rend.mask]
