@@ -29,6 +29,7 @@ from deepim_warp.training.assets import (
     ycb_objects,
 )
 from PIL import Image
+from scipy.spatial.transform import Rotation
 
 from deepim_warp.cli import main
 from deepim_warp.mesh import _diameter, mesh_from_trimesh
@@ -266,28 +267,50 @@ def test_bad_arguments_name_themselves(tmp_path):
         load_assets(bad)
 
 
-def test_bundles_store_each_meshes_symmetries_and_old_ones_get_them_added(tmp_path, capsys):
-    import warnings
-
-    from deepim_warp.training.train import _objects
-
-    from deepim_warp.evaluate import synthetic_source
+def test_bundles_store_each_meshes_symmetries(tmp_path):
     from deepim_warp.symmetry import find_symmetries
 
     out = tmp_path / "sym.npz"
     manifest = pack_assets(out, objects=("ycb",), ycb_names=["040_large_marker", "025_mug"], faces=1500,
                            backgrounds=(), progress=False)
+    a = load_assets(out)
+    for mesh, sym, obj in zip(a.meshes, a.symmetries, manifest["objects"], strict=True):
+        found = find_symmetries(mesh)  # the packer's finder with its defaults, as the manifest says
+        assert obj["symmetries"] == len(found) and manifest["symmetry_finder"]["arguments"] == {}
+        if len(found) == 1:
+            assert sym is None
+        else:
+            torch.testing.assert_close(sym, found)
+    if importlib.util.find_spec("fast_simplification") is not None:  # the decimation the full bundle has
+        assert a.symmetries[0] is not None and len(a.symmetries[0]) >= 360  # the marker turns about its axis
+        assert a.symmetries[1] is None  # the mug's handle
+
+
+def test_bundle_symmetries_reach_the_loss_and_the_benchmark_and_old_bundles_get_them(tmp_path, capsys,
+                                                                                       monkeypatch):
+    import warnings
+
+    from deepim_warp.training import assets as assets_mod
+    from deepim_warp.training.train import _objects
+
+    from deepim_warp.evaluate import synthetic_source
+
+    turns = torch.eye(4).repeat(360, 1, 1)  # a stand-in set for the first object, whatever its mesh
+    turns[:, :3, :3] = torch.from_numpy(Rotation.from_euler("z", np.arange(360.0)[:, None], degrees=True).as_matrix())
+    monkeypatch.setattr(assets_mod, "_find_symmetries",
+                        lambda mesh: turns if mesh.name.endswith("040_large_marker") else torch.eye(4)[None])
+    out = tmp_path / "sym.npz"
+    manifest = pack_assets(out, objects=("ycb",), ycb_names=["040_large_marker", "025_mug"], faces=300,
+                           backgrounds=(), progress=False)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a bundle with symmetries loads without a warning
         a = load_assets(out)
     marker, mug = a.symmetries
-    assert mug is None and marker is not None and len(marker) >= 360  # the marker turns about its axis
-    assert [o["symmetries"] for o in manifest["objects"]] == [len(marker), 1]
-    torch.testing.assert_close(marker, find_symmetries(a.meshes[0]))  # the packer's finder, as documented
+    assert mug is None and torch.equal(marker, turns)
+    assert [o["symmetries"] for o in manifest["objects"]] == [360, 1]
     objs = _objects(a, torch.device("cpu"))  # padded with identities for the loss
-    assert objs.symmetries.shape == (2, len(marker), 4, 4)
-    torch.testing.assert_close(objs.symmetries[0], marker)
-    assert torch.equal(objs.symmetries[1], torch.eye(4).expand(len(marker), 4, 4))
+    assert objs.symmetries.shape == (2, 360, 4, 4)
+    assert torch.equal(objs.symmetries[0], turns) and torch.equal(objs.symmetries[1], torch.eye(4).expand(360, 4, 4))
     assert synthetic_source(a, "seen", n=1).symmetries == a.symmetries  # the benchmark's ADD-S and errors
 
     # A bundle packed before symmetries were stored loads with none, says so, and can be brought up to date.
@@ -300,7 +323,7 @@ def test_bundles_store_each_meshes_symmetries_and_old_ones_get_them_added(tmp_pa
     assert main(["assets", "symmetries", "--out", str(old), "--quiet"]) == 0
     assert "1 of 2 objects" in capsys.readouterr().out
     again = load_assets(old)
-    torch.testing.assert_close(again.symmetries[0], marker)
+    assert torch.equal(again.symmetries[0], turns)
     assert again.symmetries[1] is None and again.manifest["objects"] == a.manifest["objects"]
 
 
