@@ -390,11 +390,11 @@ def _candidate_axes(moments: np.ndarray, axes: np.ndarray) -> tuple[list[np.ndar
         out.append(axes[:, k])
         round_.append(bool(equal(i, j)))
     for k, (i, j) in enumerate(((1, 2), (0, 2), (0, 1))):
-        if round_[k]:
-            out += [math.cos(t) * axes[:, i] + math.sin(t) * axes[:, j] for t in np.radians(np.arange(3.0, 180.0, 3.0))]
-            round_ += [False] * (len(out) - len(round_))
-    keep = _distinct_axes(out)
-    return keep, [round_[next(i for i, a in enumerate(out) if a is b)] for b in keep]
+        if round_[k]:  # the plane across axis k, every 3 degrees from axis i (axes i and j are in already)
+            turns = [t for t in range(3, 180, 3) if t != 90]
+            out += [math.cos(math.radians(t)) * axes[:, i] + math.sin(math.radians(t)) * axes[:, j] for t in turns]
+            round_ += [False] * len(turns)
+    return out, round_
 
 
 def _distinct_axes(axes: list[np.ndarray]) -> list[np.ndarray]:
