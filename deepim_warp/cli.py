@@ -108,7 +108,7 @@ def cmd_bop_export(args: argparse.Namespace) -> int:
 
 def cmd_assets(args: argparse.Namespace) -> int:
     """Pack the training assets (objects and background photos from installed packages) into one bundle."""
-    from deepim_warp.training.assets import DEMO_OBJECTS, add_symmetries, pack_assets
+    from deepim_warp.training.assets import DEMO_OBJECTS, add_symmetries, draw_symmetries, load_assets, pack_assets
 
     if args.action == "symmetries":
         t0 = time.perf_counter()
@@ -118,6 +118,8 @@ def cmd_assets(args: argparse.Namespace) -> int:
               "objects look the same under more than the identity")
         for name, n in found:
             print(f"  {name}: {n} transforms")
+        if args.png and draw_symmetries(load_assets(args.out), args.png):
+            print(f"wrote {args.png} (per object: the identity, three of its symmetries, then a 10-degree turn)")
         return 0
     kw = dict(objects=args.objects, faces=args.faces, max_furniture=args.max_furniture,
               max_backgrounds=args.max_backgrounds, background_size=(args.bg_height, args.bg_width),
@@ -434,6 +436,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--bg-width", type=int, default=640, help="stored photo width")
     a.add_argument("--jpeg-quality", type=int, default=85, help="JPEG quality of the stored photos")
     a.add_argument("--demo", action="store_true", help="the small demo bundle (a few YCB objects and photos)")
+    a.add_argument("--png", default=None,
+                   help="symmetries: also draw each symmetric object at the identity and under its symmetries")
     a.add_argument("--quiet", action="store_true", help="no progress bars")
     a.set_defaults(func=cmd_assets)
     from deepim_warp.training.config import PRESETS, TrainConfig, add_config_arguments, preset

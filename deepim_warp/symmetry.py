@@ -176,10 +176,10 @@ def find_symmetries(
     ``S`` is a symmetry when, in excess of what the identity scores (the sampling's own spacing),
 
     - the mean distance is under ``shape_tol`` times the diameter,
-    - the 98th percentile of the distance is under ``outlier_tol`` times the diameter (a small part that moves,
-      such as a mug's handle, is caught here even when the mean hardly moves), and
+    - the 99.5th percentile of the distance is under ``outlier_tol`` times the diameter (a small part that
+      moves, such as a mug's handle or a plug's earth pin, is caught here even when the mean hardly moves), and
     - the mean absolute colour difference (RGB in [0, 1], averaged over the channels) is under ``color_tol``,
-      and its 99th percentile under ``color_outlier_tol`` (a small mark that moves, such as an LED), and
+      and its 99.5th percentile under ``color_outlier_tol`` (a small mark that moves, such as an LED), and
     - the mean of ``1 - cos`` of the angle between the turned and the matched surface normals, which set the
       shading, is under ``normal_tol`` (a thin object whose two sides differ: a ruler's bevelled edge is a
       small distance but a large change of normals).
@@ -195,9 +195,10 @@ def find_symmetries(
     nearly round object, do) or more than ``max_transforms`` elements is left out. An object that looks the
     same about two axes (a plain sphere) keeps the turns about one of them, with a warning.
 
-    The defaults were set on the packed YCB scans (see ``benchmarks/RESULTS.md``): on a surface of 10 to 30 cm a
-    mean shift of 0.3% of the diameter is about half a millimetre, under a pixel at a metre; the procedural
-    colours of the untextured scans break most of their shape's symmetries, as intended.
+    The defaults were set on the packed bundle, each object's turns rendered against the identity (see
+    ``benchmarks/RESULTS.md`` and ``docs/symmetries.png``): on a surface of 10 to 30 cm a mean shift of 0.3% of
+    the diameter is about half a millimetre, under a pixel at a metre. Features under about 0.5% of the surface
+    (a dimmer's screw holes) can go unnoticed.
 
     Args:
         mesh: a :class:`~deepim_warp.mesh.Mesh`.
@@ -254,8 +255,8 @@ def find_symmetries(
         dist, j = tree.query((P[:n] - c) @ R.T + c)
         dc = np.abs(C_ref[j] - C[:n]).mean(1)
         dn = 1.0 - ((N[:n] @ R.T) * N_ref[j]).sum(1)  # 1 - cos of the normals' angle: the shading
-        return (float(dist.mean()), float(np.quantile(dist, 0.98)), float(dc.mean()), float(np.quantile(dc, 0.99)),
-                float(dn.mean()))
+        return (float(dist.mean()), float(np.quantile(dist, 0.995)), float(dc.mean()),
+                float(np.quantile(dc, 0.995)), float(dn.mean()))
 
     floor = score(np.eye(3), samples)
     limits = (shape_tol * d, outlier_tol * d, color_tol, color_outlier_tol, normal_tol)

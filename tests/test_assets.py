@@ -320,8 +320,11 @@ def test_bundle_symmetries_reach_the_loss_and_the_benchmark_and_old_bundles_get_
     np.savez_compressed(old, **arrays)
     with pytest.warns(AssetSourceWarning, match="symmetries"):
         assert load_assets(old).symmetries is None
-    assert main(["assets", "symmetries", "--out", str(old), "--quiet"]) == 0
+    png = tmp_path / "sym.png"
+    assert main(["assets", "symmetries", "--out", str(old), "--quiet", "--png", str(png)]) == 0
     assert "1 of 2 objects" in capsys.readouterr().out
+    with Image.open(png) as img:  # one object: the identity, three of its 360 turns, a 10-degree turn
+        assert img.size == (3 + 5 * (112 + 3), 3 + 112 + 3)
     again = load_assets(old)
     assert torch.equal(again.symmetries[0], turns)
     assert again.symmetries[1] is None and again.manifest["objects"] == a.manifest["objects"]

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import re
 import tempfile
@@ -68,6 +69,7 @@ __all__ = [
     "add_symmetries",
     "decimate",
     "demo_assets_path",
+    "draw_symmetries",
     "load_assets",
     "pack_assets",
     "photo_backgrounds",
@@ -860,6 +862,51 @@ def add_symmetries(path: str | os.PathLike, progress: bool = True) -> dict:
 
     atomic_write(path, write)
     return manifest
+
+
+def draw_symmetries(assets: Assets, path: str | os.PathLike, tile: int = 112, per_row: int = 3) -> int:
+    """A PNG to check a bundle's symmetries by eye: per symmetric object, its render at a three-quarter view
+    ``T`` and at ``T @ S`` for three of its transforms ``S`` (evenly spread through its set), which should
+    look the same; then, last in the row, at ``T`` turned 10 degrees about the view's axis, which should not.
+
+    Args:
+        assets: a loaded bundle with symmetries.
+        path: the PNG to write (parent folders are created).
+        tile: each render's size in pixels.
+        per_row: objects per row.
+
+    Returns:
+        The number of objects drawn (0: nothing is written).
+    """
+    from deepim_warp.evaluate import overlay_grid
+    from deepim_warp.geometry import euler_to_rotation_matrix
+    from deepim_warp.render import render
+
+    chosen = [i for i, s in enumerate(assets.symmetries or []) if s is not None]
+    if not chosen:
+        return 0
+    K = torch.tensor([[float(tile), 0.0, (tile - 1) / 2], [0.0, float(tile), (tile - 1) / 2], [0.0, 0.0, 1.0]])
+    view = euler_to_rotation_matrix(torch.tensor([2.1, -0.5, 0.4], dtype=torch.float64))
+    nudge = euler_to_rotation_matrix(torch.tensor([0.0, 0.0, math.radians(10.0)], dtype=torch.float64))
+    tiles = []
+    for i in chosen:
+        mesh, S = assets.meshes[i], assets.symmetries[i].double()
+        centre = 0.5 * (mesh.vertices.double().amin(0) + mesh.vertices.double().amax(0))
+        T = torch.eye(4, dtype=torch.float64)
+        T[:3, :3] = view
+        T[:3, 3] = torch.tensor([0.0, 0.0, 1.5 * mesh.diameter], dtype=torch.float64) - view @ centre
+        picks = sorted({len(S) * k // 4 for k in (1, 2, 3)} - {0}) or [len(S) - 1]
+        turned = T.clone()
+        turned[:3, :3] = nudge @ view
+        turned[:3, 3] = T[:3, 3] + view @ centre - nudge @ view @ centre  # about the object's centre
+        poses = torch.stack([T, *(T @ S[k] for k in picks), turned]).float()
+        tiles.append(render(mesh, poses, K, size=(tile, tile)).rgb)
+    width = max(len(t) for t in tiles)
+    padded = [torch.cat([t, torch.ones(width - len(t), 3, tile, tile)]) for t in tiles]
+    grid = torch.cat(padded)  # objects one after another, each ``width`` tiles
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(overlay_grid(grid, ncols=width * per_row, pad=3)).save(path)
+    return len(chosen)
 
 
 def _record_mesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, name: str, n_points: int) -> Mesh:
