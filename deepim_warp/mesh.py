@@ -21,7 +21,10 @@ import numpy as np
 import torch
 import trimesh
 
-__all__ = ["MILLIMETRE_DIAMETER_M", "Mesh", "MeshSet", "corner_normals", "load_mesh", "make_box", "make_sphere"]
+__all__ = [
+    "MILLIMETRE_DIAMETER_M", "Mesh", "MeshSet", "corner_normals", "load_mesh", "make_box", "make_sphere",
+    "surface_barycentrics",
+]
 
 MILLIMETRE_DIAMETER_M = 5.0
 """A hand-held object's diameter is under this many metres; a larger one suggests millimetres."""
@@ -296,11 +299,17 @@ def _sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.ran
     area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
     if area.sum() <= 0:
         return vertices[rng.integers(0, len(vertices), n)]
-    idx = rng.choice(len(faces), size=n, p=area / area.sum())
+    idx, w = surface_barycentrics(area, n, rng)
+    return (v[idx] * w[:, :, None]).sum(1)
+
+
+def surface_barycentrics(area: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` places uniform over a surface of faces with these areas (sum > 0): ``(n,)`` face indices drawn by
+    area and ``(n, 3)`` barycentric weights uniform in each face."""
+    idx = rng.choice(len(area), size=n, p=area / area.sum())
     r1, r2 = rng.random(n), rng.random(n)
     s = np.sqrt(r1)
-    w = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
-    return (v[idx] * w[:, :, None]).sum(1)
+    return idx, np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
 
 
 def _material_image(material) -> torch.Tensor | None:

@@ -44,7 +44,6 @@ Timing: pass a dict as ``profile=`` and refine adds the seconds spent in each ph
 
 from __future__ import annotations
 
-import math
 import os
 import time
 import warnings
@@ -62,6 +61,7 @@ from deepim_warp.checks import ShapeError, check_finite, check_intrinsics, check
 from deepim_warp.geometry import DeltaMode, check_pose, delta_to_pose, sanitize_delta
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.network import WEIGHTS_ENV, DeepIMNet, default_weights_path, depth_parts, load_model
+from deepim_warp.network import _usage as network_usage
 from deepim_warp.render import Light, coverage, project_vertices, render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
@@ -239,13 +239,9 @@ def refine(
     _check_model_device(net, dev)
     cfg = net.config
     amp = dev.type == "cuda" if amp is None else bool(amp)
-    if mode is None:
-        mode = net.delta_mode
-        if mode not in get_args(DeltaMode):
-            raise ValueError(f"model: its delta_mode is {mode!r}, expected one of {get_args(DeltaMode)}")
-    lam = net.zoom_lambda
-    if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not 0 < lam < math.inf:
-        raise ValueError(f"model: its zoom_lambda is {lam!r}, expected a finite number > 0")
+    usage = network_usage(net)  # the network's own delta_mode and zoom_lambda, checked as save_model checks them
+    mode = usage["delta_mode"] if mode is None else mode
+    lam = usage["zoom_lambda"]
 
     T0, pose_lead, pose_kind = _prepare_pose(pose0)
     B = T0.shape[0]
@@ -269,7 +265,7 @@ def refine(
     _add(profile, "prepare", time.perf_counter() - t_start)
 
     ctx = _Context(
-        net=net, images=imgs, depth=depth_obs, size=(H, W), light=light, mode=mode, lam=float(lam), amp=amp,
+        net=net, images=imgs, depth=depth_obs, size=(H, W), light=light, mode=mode, lam=lam, amp=amp,
         device=dev, profile=profile, mesh_set=mesh_set,
     )
     step = B if batch_size is None else batch_size

@@ -4,8 +4,9 @@ A symmetry ``S (4, 4)`` maps the model onto itself, so a pose ``T_co`` and ``T_c
 Symmetry sets are ``(S, 4, 4)`` tensors whose first entry is the identity, in metres. They come from BOP
 ``models_info.json`` entries (:func:`symmetries_from_bop`) or from the mesh itself (:func:`find_symmetries`:
 the turns under which its shape *and* its colours map onto themselves, which is what makes two renders
-equal) and serve the metrics (errors against the closest symmetric ground truth) and the training loss (the
-closest of the equivalent targets, paper section 4.5), both through :func:`closest_symmetric_pose`.
+equal) and serve the metrics (errors against the closest symmetric ground truth, through
+:func:`closest_symmetric_pose`) and the training loss (the closest of the equivalent targets, paper section
+4.5, through :func:`deepim_warp.losses.closest_target`).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import torch
 
 from deepim_warp.checks import ShapeError, check_rotation, check_same_device, check_shape
 from deepim_warp.geometry import check_pose
+from deepim_warp.mesh import Mesh, surface_barycentrics
 
 __all__ = ["closest_symmetric_pose", "find_symmetries", "symmetric_pose_distances", "symmetries_from_bop"]
 
@@ -154,7 +156,7 @@ _CONTINUOUS_PROBES = (23.0, 47.0, 91.0, 137.0, 173.0)  # degrees: an axis passin
 
 
 def find_symmetries(
-    mesh,
+    mesh: Mesh,
     *,
     shape_tol: float = 0.003,
     outlier_tol: float = 0.015,
@@ -217,8 +219,6 @@ def find_symmetries(
         ValueError: a non-positive tolerance or count, or a mesh without area.
     """
     from scipy.spatial import cKDTree
-
-    from deepim_warp.mesh import Mesh
 
     if not isinstance(mesh, Mesh):
         raise TypeError(f"mesh: expected a deepim_warp.Mesh, got {type(mesh).__name__}")
@@ -339,15 +339,11 @@ def find_symmetries(
     return torch.from_numpy(out).float()
 
 
-def _surface_samples(mesh, V, F, area, n: int, rng) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _surface_samples(mesh: Mesh, V, F, area, n: int, rng) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``n`` points uniform over the surface (area-weighted faces, uniform barycentrics), their colours and
     their shading normals (the mesh's corner normals interpolated, as the renderer shades)."""
-    f = rng.choice(len(F), size=n, p=area / area.sum())
-    tri = V[F[f]]
-    r1, r2 = rng.random(n), rng.random(n)
-    s = np.sqrt(r1)
-    w = np.stack([1.0 - s, s * (1.0 - r2), s * r2], axis=1)  # (n, 3) barycentrics
-    points = np.einsum("nk,nkj->nj", w, tri)
+    f, w = surface_barycentrics(area, n, rng)
+    points = np.einsum("nk,nkj->nj", w, V[F[f]])
     normals = np.einsum("nk,nkj->nj", w, mesh.normals.detach().double().cpu().numpy()[f])
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
     if mesh.vertex_colors is not None:

@@ -823,9 +823,10 @@ SYMMETRY_FINDER = {"function": "deepim_warp.symmetry.find_symmetries", "argument
 
 
 def _find_symmetries(mesh: Mesh) -> torch.Tensor:
-    """The packed mesh's symmetry set (:func:`~deepim_warp.symmetry.find_symmetries`), warnings as notes."""
+    """The packed mesh's symmetry set (:func:`~deepim_warp.symmetry.find_symmetries`), its warnings silenced:
+    a sphere's "only one axis kept" and an axis left out are what a bundle can hold anyway."""
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # a sphere's "only one axis kept" is what the bundle can hold anyway
+        warnings.simplefilter("ignore")
         return find_symmetries(mesh, **SYMMETRY_FINDER["arguments"])
 
 
