@@ -31,6 +31,7 @@ from deepim_warp.training.train import (
     LOG_NAME,
     MODEL_NAME,
     PHASES,
+    SNAPSHOT_AUX_NAME,
     SNAPSHOT_NAME,
     NonFiniteLossError,
     export_weights,
@@ -39,6 +40,8 @@ from deepim_warp.training.train import (
     train,
 )
 from PIL import Image
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
 
 from deepim_warp.cli import main
 from deepim_warp.network import DeepIMNet, load_model, save_model
@@ -237,6 +240,36 @@ def test_init_weights_fine_tunes_from_an_exported_file(tmp_path, bundle):
     path.unlink()  # a resumed run continues from its checkpoint and never reads the file again
     rest = train(cfg, device="cpu", assets_path=bundle, progress=False, resume=True)
     assert rest.finished and rest.step == 2
+
+
+def test_init_weights_from_a_snapshot_continues_its_auxiliary_heads(tmp_path, bundle):
+    first = train(_cfg(tmp_path, "old", total_steps=2), device="cpu", assets_path=bundle, progress=False)
+    snap = tmp_path / "old" / SNAPSHOT_NAME
+    cfg = replace_path(_cfg(tmp_path, "ft", total_steps=2, seed=99), "init_weights", str(snap))
+    start = train(cfg, device="cpu", assets_path=bundle, progress=False, max_steps=0)
+    got, old = start.model.state_dict(), first.model.state_dict()
+    assert any(k.startswith("aux.") for k in got)
+    for k, v in got.items():  # every tensor, the aux heads included, is the snapshot's (bfloat16-rounded)
+        assert torch.equal(v, old[k].to(torch.bfloat16).float()), k
+
+    alone = tmp_path / "alone"  # a snapshot copied without its aux file: the aux heads start afresh
+    alone.mkdir()
+    (alone / SNAPSHOT_NAME).write_bytes(snap.read_bytes())
+    cfg = replace_path(_cfg(tmp_path, "ft2", total_steps=2, seed=99), "init_weights", str(alone / SNAPSHOT_NAME))
+    fresh = train(cfg, device="cpu", assets_path=bundle, progress=False, max_steps=0).model.state_dict()
+    aux = [k for k in fresh if k.startswith("aux.") and k.endswith("weight")]
+    assert aux and not any(torch.equal(fresh[k], old[k].to(torch.bfloat16).float()) for k in aux)
+
+    aux_file = snap.parent / SNAPSHOT_AUX_NAME  # aux heads of another shape beside a fitting main file
+    with safe_open(str(aux_file), framework="pt") as f:
+        meta = f.metadata()
+    tensors = load_file(str(aux_file))
+    name = sorted(tensors)[0]
+    tensors[name] = torch.zeros(3, *tensors[name].shape, dtype=tensors[name].dtype)
+    save_file(tensors, str(alone / SNAPSHOT_AUX_NAME), metadata=meta)
+    cfg = replace_path(cfg, "out_dir", str(tmp_path / "ft3"))
+    with pytest.raises(ValueError, match=r"init_weights: the auxiliary heads .* do not fit"):
+        train(cfg, device="cpu", assets_path=bundle, progress=False, max_steps=0)
 
 
 def test_init_weights_of_another_network_or_no_file_is_named(tmp_path, bundle):

@@ -132,7 +132,9 @@ class TrainConfig:
     of the bundled ``deepim_warp/weights/deepim_warp.safetensors`` on your own objects (with its
     ``deepim_warp.train.json`` as --config). A file written by export or ``save_model``; its network must be
     config.network apart from aux_heads: the auxiliary heads, which exported files leave out, start from
-    their random initialisation. Read only when a run starts: a resumed run continues from its checkpoint."""
+    their random initialisation, except from a run's ``snapshot.safetensors`` with its
+    ``snapshot_aux.safetensors`` beside it, which holds them too. Read only when a run starts: a resumed run
+    continues from its checkpoint."""
 
     log_interval: int = 10
     """Write a CSV row (and update the progress bar's losses) every this many steps."""

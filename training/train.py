@@ -521,7 +521,11 @@ def _set_rng_state(state: _State, rng: dict) -> None:
 
 
 def _init_from_weights(model: DeepIMNet, config: TrainConfig) -> None:
-    """Load ``config.init_weights`` into a new run's network (fine-tuning); aux heads the file lacks stay."""
+    """Load ``config.init_weights`` into a new run's network (fine-tuning); aux heads the file lacks stay.
+
+    Where the file is a run's portable snapshot (``snapshot.safetensors`` with ``snapshot_aux.safetensors``
+    beside it), the auxiliary heads come from the snapshot too, so a fine-tune continues them instead of
+    starting them afresh (whose first flow and mask gradients would reach the trained encoder)."""
     path = Path(config.init_weights)
     if not path.is_file():
         raise FileNotFoundError(f"init_weights: no weights file at {path}")
@@ -534,7 +538,18 @@ def _init_from_weights(model: DeepIMNet, config: TrainConfig) -> None:
         raise ValueError(f"init_weights: the network in {path} differs from config.network ({shown}); train with "
                          f"the config it came with (e.g. --config {path.with_suffix('.json')} or its .train.json)"
                          " or override those network fields")
-    missing, unexpected = model.load_state_dict(source.state_dict(), strict=False)
+    state = source.state_dict()
+    aux_path = path.parent / SNAPSHOT_AUX_NAME
+    if path.name == SNAPSHOT_NAME and aux_path.is_file() and want.aux_heads:
+        own = model.state_dict()
+        aux = {k: v.float() for k, v in load_file(str(aux_path)).items()}
+        wrong = sorted(k for k in set(aux) | {k for k in own if k.startswith("aux.")}
+                       if k not in own or k not in aux or own[k].shape != aux[k].shape)
+        if wrong:
+            raise ValueError(f"init_weights: the auxiliary heads in {aux_path} do not fit config.network "
+                             f"(e.g. {wrong[:3]}); remove that file to start them afresh")
+        state.update(aux)
+    missing, unexpected = model.load_state_dict(state, strict=False)
     stray = [k for k in missing if not k.startswith("aux.")] + list(unexpected)
     if stray:  # equal configs give equal tensors: this would be a bug, never a user error
         raise RuntimeError(f"init_weights: {path} does not match the network's tensors: {stray[:5]}")
