@@ -32,7 +32,6 @@ from deepim_warp.geometry import (
     _transform_points,
     check_pose,
 )
-from deepim_warp.symmetry import _symmetric_pose_distances
 
 __all__ = [
     "ADD_FRACTIONS",
@@ -444,9 +443,11 @@ def pose_errors(
     """Every per-sample error of the paper's protocol, symmetric objects handled as the paper does.
 
     For a symmetric object (``syms`` with more than one transform) the rotation, translation and 2D
-    projection errors are measured against the closest symmetric ground truth ``T_gt @ S*``
-    (:func:`deepim_warp.symmetry.closest_symmetric_pose`: closest by mean model-point distance), and
-    ``"add(-s)"`` is ADD-S; otherwise they use ``T_gt`` and ``"add(-s)"`` is ADD. ``"add"`` and ``"add-s"``
+    projection errors are measured against all symmetric ground truths ``T_gt @ S``, and an estimate counts
+    when it matches one of them (the paper's appendix): the 2D projection error is the smallest over ``S``,
+    the rotation and translation errors are those of the ``S`` with the smallest ``max(rot_deg, trans_cm)``
+    (so that the (n deg, n cm) criterion passes exactly when one ``S`` is within both), and ``"add(-s)"`` is
+    ADD-S; otherwise they use ``T_gt`` and ``"add(-s)"`` is ADD. ``"add"`` and ``"add-s"``
     are always both given (YCB-Video reports the AUC of each), measured against ``T_gt``.
 
     Args:
@@ -476,21 +477,56 @@ def pose_errors(
         check_same_device({"T_est": T_est, "syms": syms})
         symmetric = syms.shape[0] > 1
     with torch.no_grad():
-        if symmetric:
-            D = _symmetric_pose_distances(T_est, T_gt, syms, X, max_elements)
-            T_ref = T_gt @ syms.to(T_gt.dtype)[D.argmin(dim=1)]
-        else:
-            T_ref = T_gt
         err_add = _add(T_est, T_gt, X)
         err_adds = _adds(T_est, T_gt, X, max_elements)
+        if symmetric:
+            rot, trans, proj = _symmetric_errors(T_est, T_gt, syms.to(T_gt.dtype), X, K, max_elements)
+        else:
+            rot = torch.rad2deg(_angular_distance(T_est[:, :3, :3], T_gt[:, :3, :3]))
+            trans = (T_est[:, :3, 3] - T_gt[:, :3, 3]).norm(dim=-1) * 100.0
+            proj = _proj2d(T_est, T_gt, X, K)
         return {
-            "rot_deg": torch.rad2deg(_angular_distance(T_est[:, :3, :3], T_ref[:, :3, :3])),
-            "trans_cm": (T_est[:, :3, 3] - T_ref[:, :3, 3]).norm(dim=-1) * 100.0,
-            "proj2d_px": _proj2d(T_est, T_ref, X, K),
+            "rot_deg": rot,
+            "trans_cm": trans,
+            "proj2d_px": proj,
             "add": err_add,
             "add-s": err_adds,
             "add(-s)": err_adds if symmetric else err_add,
         }
+
+
+def _symmetric_errors(
+    T_est: torch.Tensor, T_gt: torch.Tensor, syms: torch.Tensor, X: torch.Tensor, K: torch.Tensor, max_elements: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rotation, translation and 2D projection errors against every symmetric ground truth ``T_gt @ S``.
+
+    The (n deg, n cm) criterion accepts an estimate when one equivalent pose is within both thresholds, i.e.
+    when ``min_S max(rot_S, trans_S) < n``; the returned rotation and translation errors are those of that
+    minimising ``S`` (ties, as under a turn about an axis through the origin where the translation error is
+    the same for all ``S``, go to the smallest ``rot_S + trans_S``), so every threshold reads them right. The
+    2D projection error is the smallest over ``S``. Chunked over (sample, symmetry) pairs for the projection."""
+    B, S, N = T_est.shape[0], syms.shape[0], X.shape[0]
+    T_est, X, K = T_est.to(T_gt.dtype), X.to(T_gt.dtype), K.to(T_gt.dtype)
+    T_sym = T_gt[:, None] @ syms[None]  # (B, S, 4, 4)
+    R_est = T_est[:, None, :3, :3].expand(B, S, 3, 3)
+    rot = torch.rad2deg(_angular_distance(R_est.reshape(-1, 3, 3), T_sym[..., :3, :3].reshape(-1, 3, 3))).view(B, S)
+    trans = (T_est[:, None, :3, 3] - T_sym[..., :3, 3]).norm(dim=-1) * 100.0
+    worst = torch.maximum(rot, trans)
+    tied = worst <= worst.min(dim=1, keepdim=True).values * (1 + 1e-9)
+    pick = torch.where(tied, rot + trans, torch.full_like(rot, math.inf)).argmin(dim=1, keepdim=True)
+    uv_est = _project_points(_transform_points(T_est, X), K)  # (B, N, 2)
+    proj = torch.empty(B, S, dtype=T_gt.dtype, device=T_gt.device)
+    rows = max(1, max_elements // (3 * N * S))  # samples per chunk, all S at once
+    for i in range(0, B, rows):
+        Ts = T_sym[i:i + rows]
+        uv = _project_points(_transform_points(Ts.reshape(-1, 4, 4), X), _expand_K(K[i:i + rows], S))
+        proj[i:i + rows] = (uv.view(Ts.shape[0], S, N, 2) - uv_est[i:i + rows, None]).norm(dim=-1).mean(dim=-1)
+    return rot.gather(1, pick)[:, 0], trans.gather(1, pick)[:, 0], proj.min(dim=1).values
+
+
+def _expand_K(K: torch.Tensor, S: int) -> torch.Tensor:
+    """``(b, 3, 3)`` intrinsics repeated for each of ``S`` symmetries: ``(b * S, 3, 3)``."""
+    return K[:, None].expand(K.shape[0], S, 3, 3).reshape(-1, 3, 3)
 
 
 # --------------------------------------------------------------------------------------------------------------

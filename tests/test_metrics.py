@@ -113,6 +113,45 @@ def test_symmetric_object_turned_by_its_symmetry(device):
     assert plain["add(-s)"].item() == pytest.approx(plain["add"].item())
 
 
+def test_symmetric_errors_are_against_every_equivalent_pose_as_brute_force(device):
+    """The paper's appendix: an estimate matches when it is within the thresholds of one symmetric ground truth.
+    A ring of points slightly out of round (so no turn is exact and the closest by point distance is nearly
+    arbitrary), 36 turns about an axis through (1, 2, 0) cm (so translations differ by turn), estimates a few
+    degrees and centimetres off: every error against a loop over the turns, in float64."""
+    gen = torch.Generator().manual_seed(5)
+    a = torch.linspace(0, 2 * math.pi, 201, dtype=torch.float64)[:-1]
+    r = 0.04 * (1 + 0.004 * torch.cos(3 * a))
+    off = torch.tensor([0.01, 0.02, 0.0], dtype=torch.float64)
+    pts = torch.stack([r * torch.cos(a), r * torch.sin(a), 0.02 * torch.sin(5 * a) ** 2], -1) + off
+    syms = []
+    for k in range(36):
+        S = pose(rz(10 * k), (0, 0, 0))
+        S[:3, 3] = off - S[:3, :3] @ off  # the turn about the axis through off
+        syms.append(S)
+    syms = torch.stack(syms)
+    B = 40
+    T_gt = random_poses(B, gen)
+    axis = torch.randn(B, 3, generator=gen, dtype=torch.float64)
+    angle = torch.rand(B, 1, generator=gen, dtype=torch.float64) * math.radians(8)
+    delta = torch.from_numpy(Rotation.from_rotvec((axis / axis.norm(dim=1, keepdim=True) * angle).numpy())
+                             .as_matrix())
+    T_est = T_gt.clone()
+    T_est[:, :3, :3] = T_gt[:, :3, :3] @ delta @ syms[torch.randint(0, 36, (B,), generator=gen), :3, :3]
+    T_est[:, :3, 3] += torch.randn(B, 3, generator=gen, dtype=torch.float64) * 0.03
+    got = pose_errors(T_est.to(device), T_gt.to(device), pts.to(device), K.to(device), syms.to(device))
+
+    rot = torch.stack([rotation_error(T_est, T_gt @ S) for S in syms], 1)
+    trans = torch.stack([translation_error(T_est, T_gt @ S) for S in syms], 1)
+    prj = torch.stack([proj2d(T_est, T_gt @ S, pts, K) for S in syms], 1)
+    torch.testing.assert_close(got["proj2d_px"].cpu(), prj.min(1).values)
+    for n in (2.0, 5.0, 10.0):  # (n deg, n cm) passes exactly when one turn is within both thresholds
+        want = ((rot < n) & (trans < n)).any(1)
+        assert torch.equal((got["rot_deg"] < n) & (got["trans_cm"] < n), want.to(device)), n
+    assert 0 < ((rot < 5) & (trans < 5)).any(1).sum() < B  # the case is not trivial
+    worst = torch.maximum(rot, trans)  # the reported pair is the one of the best turn
+    torch.testing.assert_close(torch.maximum(got["rot_deg"], got["trans_cm"]).cpu(), worst.min(1).values)
+
+
 def brute_adds(T_est: torch.Tensor, T_gt: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
     out = []
     for b in range(T_est.shape[0]):
