@@ -28,9 +28,9 @@ import torch
 import torch.nn.functional as F
 
 from deepim_warp.evaluate import GREEN, RED, contours, rigid_float64
-from deepim_warp.geometry import angular_distance
+from deepim_warp.files import atomic_write
 from deepim_warp.mesh import as_mesh_set
-from deepim_warp.metrics import Evaluator
+from deepim_warp.metrics import Evaluator, pose_errors
 from deepim_warp.network import (
     DEFAULT_WEIGHTS,
     WEIGHTS_ENV,
@@ -68,6 +68,8 @@ class DemoScene:
         names: their display names.
         T_gt: (n, 4, 4) ground-truth poses, metres.
         T_init: (n, 4, 4) initial poses (ground truth + the paper's noise).
+        symmetries: per object, its ``(S, 4, 4)`` symmetry set from the bundle (identity first), or None
+            (asymmetric, or a bundle packed without symmetries).
     """
 
     image: torch.Tensor
@@ -76,6 +78,7 @@ class DemoScene:
     names: list[str]
     T_gt: torch.Tensor
     T_init: torch.Tensor
+    symmetries: list[torch.Tensor | None]
 
 
 def _random_rotations(n: int, gen: torch.Generator) -> torch.Tensor:
@@ -141,7 +144,10 @@ def demo_scene(
     light = random_lights(1, gen, dev)
     out = render(meshes, T[None].to(dev), K.to(dev), size, light=light, background=bg)
     T_init = sample_pose_noise(T, SynthConfig(), gen)
-    return DemoScene(image=out.rgb.clamp(0, 1), K=K, meshes=meshes, names=names, T_gt=T, T_init=T_init)
+    syms = [None if assets.symmetries is None or assets.symmetries[i] is None else assets.symmetries[i].cpu()
+            for i in idx]
+    return DemoScene(image=out.rgb.clamp(0, 1), K=K, meshes=meshes, names=names, T_gt=T, T_init=T_init,
+                     symmetries=syms)
 
 
 @dataclass
@@ -235,16 +241,17 @@ def run_demo(
     ev = Evaluator()
     K = scene.K.double()
     T_gt = rigid_float64(scene.T_gt)
+    syms = [None if S is None else S.double() for S in scene.symmetries]
     for i, (mesh, name) in enumerate(zip(scene.meshes, scene.names, strict=True)):
-        ev.register_object(i, mesh.points.double(), float(mesh.diameter), name=name)
+        ev.register_object(i, mesh.points.double(), float(mesh.diameter), symmetries=syms[i], name=name)
         for it in range(poses.shape[0]):
             ev.add(i, it, poses[it, i:i + 1], T_gt[i:i + 1], K)
     summary = ev.summary()
 
-    def errors(T):
-        rot = torch.rad2deg(angular_distance(T[:, :3, :3], T_gt[:, :3, :3]))
-        tra = (T[:, :3, 3] - T_gt[:, :3, 3]).norm(dim=-1) * 100
-        return rot, tra
+    def errors(T):  # per object; a symmetric one against its closest equivalent pose, as the evaluator does
+        e = [pose_errors(T[i:i + 1], T_gt[i:i + 1], m.points.double(), K, syms[i])
+             for i, m in enumerate(scene.meshes)]
+        return torch.cat([x["rot_deg"] for x in e]), torch.cat([x["trans_cm"] for x in e])
 
     r0, t0 = errors(poses[0])
     r1, t1 = errors(poses[-1])
@@ -255,9 +262,8 @@ def run_demo(
     green = torch.where(_scene_contours(scene, poses[-1].float(), dev),
                         torch.tensor(GREEN, device=dev).view(1, 3, 1, 1), img)
     strip = torch.cat([img, red, green], dim=3)[0]
-    png = Path(out)
-    png.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray((strip.clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255 + 0.5).astype(np.uint8)).save(png)
+    pixels = Image.fromarray((strip.clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255 + 0.5).astype(np.uint8))
+    png = atomic_write(out, lambda tmp: pixels.save(tmp, format="PNG"))
 
     if print_fn is not None:
         print_fn(f"deepim-warp demo: {n} objects in one {scene.image.shape[-1]}x{scene.image.shape[-2]} image, "
@@ -277,9 +283,8 @@ def run_demo(
                "rot_err_deg": {"init": r0.tolist(), "refined": r1.tolist()},
                "trans_err_cm": {"init": t0.tolist(), "refined": t1.tolist()},
                "summary": summary}
-        jp = Path(json_path)
-        jp.parent.mkdir(parents=True, exist_ok=True)
-        jp.write_text(json.dumps(_finite(doc), indent=1) + "\n")
+        text = json.dumps(_finite(doc), indent=1) + "\n"
+        atomic_write(json_path, lambda tmp: tmp.write_text(text))
     return DemoResult(scene=scene, T_refined=poses[-1].float(), summary=summary, png=png, seconds=seconds,
                       weights=path)
 

@@ -51,6 +51,33 @@ def bundle(cpu_warp) -> str:
 
 
 @pytest.fixture(scope="session")
+def sym_bundle(bundle, tmp_path_factory) -> tuple[str, int, torch.Tensor]:
+    """The demo bundle with 36 turns about z (through its vertex centroid) given to object 1, a training object
+    (005_tomato_soup_can, near enough to round): ``(path, object index, (36, 4, 4) float32 turns)``."""
+    import math
+
+    import numpy as np
+    from deepim_warp.training.assets import load_assets
+
+    from deepim_warp.geometry import euler_to_rotation_matrix
+
+    with np.load(bundle) as z:
+        arrays = {k: z[k] for k in z.files}
+    meshes = load_assets(bundle).meshes
+    c = meshes[1].vertices.double().mean(0)
+    turns = np.tile(np.eye(4), (36, 1, 1))
+    for k in range(36):
+        R = euler_to_rotation_matrix(torch.tensor([0.0, 0.0, 2 * math.pi * k / 36], dtype=torch.float64))
+        turns[k, :3, :3], turns[k, :3, 3] = R.numpy(), (c - R @ c).numpy()
+    sets = [np.eye(4)[None] if i != 1 else turns for i in range(len(meshes))]
+    arrays["mesh_symmetries"] = np.concatenate(sets).astype(np.float32)
+    arrays["mesh_symmetry_offsets"] = np.concatenate([[0], np.cumsum([len(x) for x in sets])]).astype(np.int64)
+    path = tmp_path_factory.mktemp("sym_bundle") / "sym.npz"
+    np.savez_compressed(path, **arrays)
+    return str(path), 1, torch.from_numpy(turns).float()
+
+
+@pytest.fixture(scope="session")
 def weights(tmp_path_factory) -> str:
     """A tiny randomly initialised network file whose pose heads are perturbed, so refinement moves the
     poses (untrained: the tests that use it check plumbing, never accuracy)."""

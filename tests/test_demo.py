@@ -66,3 +66,26 @@ def test_demo_out_must_be_a_png(tmp_path, bundle, weights):
     with pytest.raises(ValueError, match="out: expected a path ending in .png"):
         run_demo(weights, tmp_path / "demo_dir", assets_path=bundle)
     assert not (tmp_path / "demo_dir").exists()
+
+
+def test_demo_scores_a_symmetric_object_against_its_closest_equivalent_pose(tmp_path, sym_bundle, weights):
+    """A bundle whose second object has 36 turns: the demo's evaluator scores it with ADD-S, and its printed
+    and written errors are those against the closest turn of the ground truth."""
+    from deepim_warp.evaluate import rigid_float64
+    from deepim_warp.metrics import pose_errors
+
+    path, obj, turns = sym_bundle
+    js = tmp_path / "demo.json"
+    res = run_demo(weights, tmp_path / "demo.png", assets_path=path, json_path=js, device="cpu", print_fn=None)
+    assert res.scene.symmetries[obj] is not None and torch.equal(res.scene.symmetries[obj], turns)
+    assert all(s is None for i, s in enumerate(res.scene.symmetries) if i != obj)
+    objects = res.summary["objects"]
+    assert [objects[i]["symmetric"] for i in sorted(objects)] == [i == obj for i in range(len(objects))]
+    doc = json.loads(js.read_text())
+    mesh = res.scene.meshes[obj]
+    T_gt = rigid_float64(res.scene.T_gt[obj:obj + 1])
+    for key, T in (("init", res.scene.T_init), ("refined", res.T_refined)):
+        T = rigid_float64(T[obj:obj + 1])
+        e = pose_errors(T, T_gt, mesh.points.double(), res.scene.K.double(), turns.double())
+        assert doc["rot_err_deg"][key][obj] == pytest.approx(float(e["rot_deg"]), abs=1e-3)
+        assert doc["trans_err_cm"][key][obj] == pytest.approx(float(e["trans_cm"]), abs=1e-4)

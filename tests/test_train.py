@@ -120,28 +120,10 @@ def test_depth_variant_trains_on_the_scene_depth_relative_to_the_pose(tmp_path, 
     assert exported.config.use_depth and exported.config.in_channels == 10
 
 
-def test_symmetric_objects_train_against_the_closest_targets(tmp_path, bundle, monkeypatch):
+def test_symmetric_objects_train_against_the_closest_targets(tmp_path, sym_bundle, monkeypatch):
     """The demo bundle with 36 turns about z given to one object: the step's pose loss and flow target take
     the equivalent target closest to the prediction and to the rendered pose."""
-    import numpy as np
-    from deepim_warp.training.assets import load_assets
-
-    from deepim_warp.geometry import euler_to_rotation_matrix
-
-    with np.load(bundle) as z:
-        arrays = {k: z[k] for k in z.files}
-    meshes = load_assets(bundle).meshes
-    c = meshes[1].vertices.double().mean(0)
-    turns = np.tile(np.eye(4), (36, 1, 1))
-    for k in range(36):
-        R = euler_to_rotation_matrix(torch.tensor([0.0, 0.0, 2 * math.pi * k / 36], dtype=torch.float64))
-        turns[k, :3, :3], turns[k, :3, 3] = R.numpy(), (c - R @ c).numpy()
-    sets = [np.eye(4)[None] if i != 1 else turns for i in range(len(meshes))]
-    arrays["mesh_symmetries"] = np.concatenate(sets).astype(np.float32)
-    arrays["mesh_symmetry_offsets"] = np.concatenate([[0], np.cumsum([len(x) for x in sets])]).astype(np.int64)
-    sym_bundle = tmp_path / "sym.npz"
-    np.savez_compressed(sym_bundle, **arrays)
-
+    sym_path, _, turned = sym_bundle
     calls = []
     closest = train_mod.closest_target
     monkeypatch.setattr(train_mod, "closest_target", lambda *a: calls.append(a[3].shape) or closest(*a))
@@ -149,10 +131,10 @@ def test_symmetric_objects_train_against_the_closest_targets(tmp_path, bundle, m
     loss = train_mod.deepim_loss
     monkeypatch.setattr(train_mod, "deepim_loss", lambda *a, **kw: losses.append(kw["symmetries"]) or loss(*a, **kw))
     cfg = _cfg(tmp_path, "sym", total_steps=1)
-    res = train(cfg, device="cpu", assets_path=str(sym_bundle), progress=False)
+    res = train(cfg, device="cpu", assets_path=sym_path, progress=False)
     assert res.finished and len(calls) == len(losses) == cfg.train_iter
     assert all(shape == (cfg.batch_size, 36, 4, 4) for shape in calls)
-    eye, turned = torch.eye(4).expand(36, 4, 4), torch.from_numpy(turns).float()
+    eye = torch.eye(4).expand(36, 4, 4)
     for sets in losses:  # each sample's own set: its mesh's turns, or identities for the others
         assert sets.shape == (cfg.batch_size, 36, 4, 4)
         assert all(torch.equal(x, eye) or torch.equal(x, turned) for x in sets)
