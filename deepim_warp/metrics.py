@@ -24,7 +24,15 @@ from os import PathLike
 
 import torch
 
-from deepim_warp.checks import ShapeError, check_finite, check_intrinsics, check_same_device, check_shape
+from deepim_warp.checks import (
+    ShapeError,
+    check_finite,
+    check_intrinsics,
+    check_number,
+    check_same_device,
+    check_shape,
+)
+from deepim_warp.files import atomic_write
 from deepim_warp.geometry import (
     _angular_distance,
     _invert_pose,
@@ -244,7 +252,8 @@ def proj2d(T_est: torch.Tensor, T_gt: torch.Tensor, points: torch.Tensor, K: tor
         K: ``(B, 3, 3)`` or ``(3, 3)`` intrinsics in pixels.
 
     Returns:
-        ``(B,)`` mean projection distances in pixels.
+        ``(B,)`` mean projection distances in pixels; inf for an estimate that puts a model point at or
+        behind the camera (depth <= 0), which has no projection.
 
     Raises:
         ShapeError / TypeError / ValueError naming ``T_est``, ``T_gt``, ``points`` or ``K``.
@@ -256,9 +265,19 @@ def proj2d(T_est: torch.Tensor, T_gt: torch.Tensor, points: torch.Tensor, K: tor
 
 
 def _proj2d(T_est: torch.Tensor, T_gt: torch.Tensor, X: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-    uv_est = _project_points(_transform_points(T_est, X), K)
+    uv_est = _projected(T_est, X, K)
     uv_gt = _project_points(_transform_points(T_gt, X), K)
     return (uv_est - uv_gt).norm(dim=-1).mean(dim=-1)
+
+
+def _projected(T_est: torch.Tensor, X: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """The model points projected with the estimates; an estimate that puts a point at or behind the camera
+    (depth <= 0) has no projection: its pixels are inf, so its Proj.2D error is inf (it fails every
+    threshold) rather than NaN or a meaningless mirrored figure."""
+    X_cam = _transform_points(T_est, X)
+    uv = _project_points(X_cam, K)
+    behind = (X_cam[..., 2] <= 0).any(dim=-1)
+    return torch.where(behind[:, None, None], torch.full_like(uv, math.inf), uv)
 
 
 def model_diameter(points: torch.Tensor, max_elements: int = _DEFAULT_MAX_ELEMENTS) -> float:
@@ -514,7 +533,7 @@ def _symmetric_errors(
     worst = torch.maximum(rot, trans)
     tied = worst <= worst.min(dim=1, keepdim=True).values * (1 + 1e-9)
     pick = torch.where(tied, rot + trans, torch.full_like(rot, math.inf)).argmin(dim=1, keepdim=True)
-    uv_est = _project_points(_transform_points(T_est, X), K)  # (B, N, 2)
+    uv_est = _projected(T_est, X, K)  # (B, N, 2)
     proj = torch.empty(B, S, dtype=T_gt.dtype, device=T_gt.device)
     rows = max(1, max_elements // (3 * N * S))  # samples per chunk, all S at once
     for i in range(0, B, rows):
@@ -570,8 +589,7 @@ class Evaluator:
 
     def __init__(self, auc_max_threshold: float = 0.1, max_elements: int = _DEFAULT_MAX_ELEMENTS,
                  auc_method: str = "exact"):
-        if not isinstance(auc_max_threshold, (int, float)) or not auc_max_threshold > 0:
-            raise ValueError(f"auc_max_threshold: expected a positive number of metres, got {auc_max_threshold!r}")
+        check_number(auc_max_threshold, "auc_max_threshold")  # metres
         _check_auc_method(auc_method, "auc_method")
         self.auc_method = auc_method
         self.auc_max_threshold = float(auc_max_threshold)
@@ -699,8 +717,8 @@ class Evaluator:
         Args:
             path: output file path.
         """
-        with open(path, "w") as f:
-            json.dump(_stringify_keys(self.summary()), f, indent=2)
+        text = json.dumps(_stringify_keys(self.summary()), indent=2)  # before the file is touched
+        atomic_write(path, lambda tmp: tmp.write_text(text + "\n"))
 
     def format_tables(self, iteration: int | None = None) -> str:
         """Plain-text tables of the results, aligned columns, values in percent with one decimal.

@@ -340,6 +340,37 @@ def test_evaluator_bad_input():
         ev.add(1, 0, T[0], T, K)
     with pytest.raises(ShapeError, match="^K:"):
         ev.add(1, 0, T, T, K.expand(2, 3, 3))
+    for bad in (math.inf, math.nan, True, 0.0, "0.1"):
+        with pytest.raises(ValueError, match="^auc_max_threshold:"):
+            Evaluator(auc_max_threshold=bad)
+
+
+def test_an_estimate_at_or_behind_the_camera_fails_proj2d_and_the_summary_still_runs():
+    pts = plate_points()
+    T_gt = pose(None, (0.0, 0.0, 1.0))[None].repeat(3, 1, 1)
+    T_est = T_gt.clone()
+    T_est[0, 2, 3] = 0.0  # the plate's centre on the camera centre: 0 / 0 before
+    T_est[1, 2, 3] = -1.0  # behind the camera: a mirrored, finite figure before
+    T_est[2, 0, 3] += 0.01
+    err = proj2d(T_est, T_gt, pts, K)
+    assert math.isinf(err[0]) and math.isinf(err[1]) and err[2].item() == pytest.approx(5.0)
+    ev = Evaluator()
+    ev.register_object(1, pts, diameter=0.1414)
+    ev.add(1, 0, T_est, T_gt, K)
+    assert ev.summary()["mean"][0]["proj2d_10px"] == pytest.approx(100 / 3)
+
+
+def test_to_json_keeps_the_old_file_when_the_summary_fails(tmp_path, monkeypatch):
+    ev = Evaluator()
+    ev.register_object(1, plate_points(), diameter=0.1414)
+    ev.add(1, 0, pose()[None], pose()[None], K)
+    path = tmp_path / "results.json"
+    ev.to_json(path)
+    before = path.read_bytes()
+    monkeypatch.setattr(Evaluator, "summary", lambda self: {"bad": object()})  # not serialisable
+    with pytest.raises(TypeError):
+        ev.to_json(path)
+    assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["results.json"]
 
 
 def test_metrics_bad_input(gen):
