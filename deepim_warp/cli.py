@@ -94,12 +94,21 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_bop_export(args: argparse.Namespace) -> int:
-    """Write a synthetic BOP dataset rendered with render()."""
+    """Write a synthetic BOP dataset rendered with render(): deepim-warp bop-export OUT [--mesh A.ply B.obj]
+    (or --out OUT anywhere: after --mesh, a positional OUT would be read as one more mesh)."""
     from deepim_warp.bop import export_synthetic_bop
 
+    out = args.out if args.out is not None else args.out_dir
+    if out is None or (args.out is not None and args.out_dir is not None and args.out != args.out_dir):
+        hint = ""
+        if out is None and args.mesh and not Path(args.mesh[-1]).suffix:
+            hint = (f" (--mesh took {args.mesh[-1]!r} as a mesh file: its list ends at the next option, so give "
+                    "the dataset root first or as --out)")
+        raise SystemExit("out: expected the dataset root to write, once (positional or --out), got "
+                         f"{[x for x in (args.out, args.out_dir) if x is not None]}{hint}")
     meshes = _load_meshes(args.mesh, args.units)
     root = export_synthetic_bop(
-        args.out, list(enumerate(meshes, start=1)), n_scenes=args.scenes, n_images_per_scene=args.images,
+        out, list(enumerate(meshes, start=1)), n_scenes=args.scenes, n_images_per_scene=args.images,
         size=(args.height, args.width), seed=args.seed, device=str(_device(args.device)),
     )
     print(f"wrote a BOP dataset with {args.scenes} scene(s) x {args.images} image(s) to {root}")
@@ -307,6 +316,9 @@ def _pose(text: str) -> torch.Tensor:
     if len(v) not in (12, 16):
         raise SystemExit(f"--pose: expected 16 (4x4) or 12 (3x4) numbers, row-major, metres, got {len(v)} in "
                          f"{text!r}")
+    if len(v) == 16 and any(abs(float(a) - b) > 1e-6 for a, b in zip(v[12:], (0, 0, 0, 1), strict=True)):
+        raise SystemExit(f"--pose: the last row of a 4x4 T_co must be 0 0 0 1 (row-major; a column-major matrix "
+                         f"holds the translation there), got {v[12:]} in {text!r}")
     T = torch.eye(4, dtype=torch.float64)
     T[:3] = torch.tensor(v[:12], dtype=torch.float64).view(3, 4)
     return T
@@ -417,7 +429,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("bop-export", help="write a synthetic BOP dataset", description=cmd_bop_export.__doc__)
     common(e)
-    e.add_argument("out", help="dataset root to write")
+    e.add_argument("out", nargs="?", default=None, help="dataset root to write (or --out)")
+    e.add_argument("--out", dest="out_dir", default=None, help="dataset root to write (instead of the positional)")
     e.add_argument("--scenes", type=int, default=1, help="number of scene folders")
     e.add_argument("--images", type=int, default=10, help="images per scene")
     e.set_defaults(func=cmd_bop_export)

@@ -45,6 +45,21 @@ def test_bop_export(tmp_path):
     assert (tmp_path / "bop" / "models" / "models_info.json").exists()
 
 
+def test_bop_export_root_after_mesh_files(tmp_path):
+    import trimesh
+
+    trimesh.creation.box(extents=(0.08, 0.06, 0.05)).export(tmp_path / "box.ply")
+    small = ["--device", "cpu", "--height", "48", "--width", "64", "--images", "1"]
+    with pytest.raises(SystemExit, match=r"out: .*--mesh took '.*bop1' as a mesh file"):
+        main(["bop-export", *small, "--mesh", str(tmp_path / "box.ply"), str(tmp_path / "bop1")])
+    assert not (tmp_path / "bop1").exists()
+    with pytest.raises(SystemExit, match="out: expected the dataset root to write, once"):
+        main(["bop-export", str(tmp_path / "a"), "--out", str(tmp_path / "b"), *small])
+    assert main(["bop-export", *small, "--mesh", str(tmp_path / "box.ply"), "--out", str(tmp_path / "bop2")]) == 0
+    info = json.loads((tmp_path / "bop2" / "models" / "models_info.json").read_text())
+    assert list(info) == ["1"]  # the one mesh given
+
+
 def _refine_inputs(tmp_path):
     """A box and a cylinder rendered into a 120x160 image, their files, K and initial poses in two formats."""
     import torch
@@ -120,11 +135,14 @@ def test_refine_command_names_bad_inputs(tmp_path, weights):
         return main(argv)
 
     (tmp_path / "bad.json").write_text(json.dumps({"rotation": [1, 0, 0]}))
+    T = [float(x) for x in (tmp_path / "box_pose.txt").read_text().split()]
+    (tmp_path / "colmajor.txt").write_text(" ".join(map(str, [T[4 * c + r] for r in range(4) for c in range(4)])))
     cases = [({"--K": "150,150,79.5,59.5,3"}, "--K: expected 4 numbers"),
              ({"--pose": [str(tmp_path / "box_pose.txt")] * 2}, "--pose: expected one pose per --mesh"),
              ({"--image": str(tmp_path / "none.png")}, "--image: no image file"),
              ({"--pose": [str(tmp_path / "bad.json")]}, "--pose: the JSON"),
              ({"--pose": [str(tmp_path / "missing.txt")]}, "--pose: no file"),
+             ({"--pose": [str(tmp_path / "colmajor.txt")]}, "--pose: the last row of a 4x4 T_co must be 0 0 0 1"),
              ({"--weights": str(tmp_path / "none.safetensors")}, "--weights: no weights file"),
              ({"--K": "150,-150,79.5,59.5"}, "deepim-warp refine: K"),
              ({"--iters": "0"}, "deepim-warp refine: iters")]
