@@ -199,6 +199,7 @@ def bop_source(
     min_visib_fract: float = 0.0,
     chunk: int = 8,
     noise=None,
+    load_depth: bool = False,
 ) -> EvalSource:
     """A BOP-format dataset as a test set.
 
@@ -218,6 +219,8 @@ def bop_source(
         chunk: instances refined per call.
         noise: the :class:`~deepim_warp.training.synth.SynthConfig` whose ``rotation_noise_deg``,
             ``max_rotation_deg`` and ``translation_noise`` draw the initial poses; None: the paper's values.
+        load_depth: read the observed depth maps into :attr:`EvalChunk.depth` (for a depth-variant network;
+            the dataset's ``depth/`` folders must exist).
     """
     from deepim_warp.bop import BopDataset, read_bop_results
     from deepim_warp.symmetry import symmetries_from_bop
@@ -226,7 +229,7 @@ def bop_source(
     noise = noise if noise is not None else SynthConfig()
 
     ds = BopDataset(root, split, obj_ids=obj_ids, targets=targets, min_visib_fract=min_visib_fract,
-                    load_depth=False, load_mask=False)
+                    load_depth=load_depth, load_mask=False)
     ids = sorted(int(o) for o in obj_ids) if obj_ids is not None else sorted(ds.models_info)
     count = len(ds) if max_items is None else min(len(ds), int(max_items))
     estimates: dict[tuple[int, int, int], list[torch.Tensor]] = {}
@@ -259,6 +262,7 @@ def bop_source(
                 yield EvalChunk(
                     images=torch.stack([it["image"] for it in items]), K=torch.stack([it["K"] for it in items]),
                     obj=torch.tensor([index[it["obj_id"]] for it in items]), T_gt=T_gt, T_init=T_init,
+                    depth=torch.stack([it["depth"] for it in items]) if load_depth else None,
                 )
             buf.clear()
 

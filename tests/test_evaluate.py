@@ -116,3 +116,27 @@ def test_bop_dataset_with_noise_and_with_a_results_csv(tmp_path, weights, cpu_wa
     info_path.write_text(json.dumps(info))
     syms = bop_source(root, seed=1).symmetries
     assert syms[0].shape == (360, 4, 4) and syms[1].shape == (1, 4, 4)
+
+
+def test_a_depth_variant_is_evaluated_on_a_bop_dataset_with_its_depth_maps(tmp_path, cpu_warp):
+    """`deepim-warp eval --bop` with depth weights reads the dataset's depth/ (in metres) into the chunks."""
+    from deepim_warp.bop import BopDataset
+    from deepim_warp.network import DeepIMNet, NetworkConfig, save_model
+
+    meshes = builtin_meshes()[:1]
+    root = export_synthetic_bop(tmp_path / "bop", [(1, meshes[0])], n_scenes=1, n_images_per_scene=2,
+                                size=(48, 64), seed=3, progress=False)
+    chunk = next(iter(bop_source(root, load_depth=True).chunks()))
+    ds = BopDataset(root, load_mask=False)
+    want = torch.stack([ds[i]["depth"] for i in range(chunk.images.shape[0])])
+    assert chunk.depth is not None and torch.equal(chunk.depth, want) and float(want.max()) > 0.1
+    assert next(iter(bop_source(root).chunks())).depth is None
+
+    torch.manual_seed(0)
+    net = DeepIMNet(NetworkConfig(use_depth=True, width_mult=0.125, input_size=(64, 64), aux_heads=False))
+    path = save_model(net, tmp_path / "depth.safetensors")
+    out = tmp_path / "eval"
+    assert main(["eval", "--weights", str(path), "--bop", str(root), "--device", "cpu", "--iters", "1",
+                 "--out-dir", str(out), "--no-progress"]) == 0
+    doc = json.loads((out / "eval.json").read_text())
+    assert doc["network"]["use_depth"] and next(iter(doc["sets"].values()))["n"] == len(BopDataset(root))
