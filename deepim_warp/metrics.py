@@ -667,13 +667,13 @@ class Evaluator:
         for key, value in errors.items():
             store.setdefault(key, []).append(value.detach().to("cpu", torch.float64))
 
-    def _metrics(self, obj: _Object, errs: dict[str, list[torch.Tensor]]) -> dict[str, float]:
-        e = {k: torch.cat(v) for k, v in errs.items()}
+    def _metrics(self, e: dict[str, torch.Tensor], diameter: torch.Tensor) -> dict[str, float]:
+        """The metrics of samples with errors ``e`` whose objects have diameters ``diameter`` ((B,) metres)."""
         out: dict[str, float] = {"n": int(e["add"].shape[0])}
         for n, v in deg_cm_accuracy(e["rot_deg"], e["trans_cm"]).items():
             out[f"deg_cm_{n:g}"] = v
-        for f, v in add_accuracy(e["add(-s)"], obj.diameter).items():
-            out[f"add(-s)_{f:g}d"] = v
+        for f in ADD_FRACTIONS:
+            out[f"add(-s)_{f:g}d"] = _percent(e["add(-s)"] < f * diameter)
         for p, v in proj2d_accuracy(e["proj2d_px"]).items():
             out[f"proj2d_{p:g}px"] = v
         out["add(-s)_2cm"] = _percent(e["add(-s)"] < 0.02)
@@ -690,26 +690,35 @@ class Evaluator:
 
         Returns:
             ``{"objects": {obj_id: {"name", "symmetric", "diameter", "iterations": {it: metrics}}},
-            "mean": {it: metrics}}``. ``metrics`` maps the keys listed in the class docstring to floats
-            (percentages in ``[0, 100]``); ``"mean"`` averages each metric over the objects that have that
-            iteration (the paper's MEAN rows, every object weighted alike), with ``n`` their total count.
+            "mean": {it: metrics}, "all": {it: metrics}}``. ``metrics`` maps the keys listed in the class
+            docstring to floats (percentages in ``[0, 100]``); ``"mean"`` averages each metric over the objects
+            that have that iteration (the paper's MEAN rows, every object weighted alike), with ``n`` their
+            total count; ``"all"`` pools the samples of every object into one set (YCB-Video's "ALL" row, as
+            its toolbox computes it: every sample weighted alike, each against its own object's diameter).
         """
         objects: dict = {}
         per_iter: dict[int, list[dict[str, float]]] = {}
+        pooled: dict[int, list[tuple[dict[str, torch.Tensor], torch.Tensor]]] = {}
         for obj_id, obj in self._objects.items():
             iters = {}
             for it in sorted(obj.errors):
-                iters[it] = self._metrics(obj, obj.errors[it])
+                e = {k: torch.cat(v) for k, v in obj.errors[it].items()}
+                diameter = torch.full_like(e["add"], obj.diameter)
+                iters[it] = self._metrics(e, diameter)
                 per_iter.setdefault(it, []).append(iters[it])
+                pooled.setdefault(it, []).append((e, diameter))
             objects[obj_id] = {
                 "name": obj.name, "symmetric": obj.symmetric, "diameter": obj.diameter, "iterations": iters,
             }
-        mean = {}
+        mean, pooled_all = {}, {}
         for it in sorted(per_iter):
             rows = per_iter[it]
             mean[it] = {k: (sum(r[k] for r in rows) if k == "n" else sum(r[k] for r in rows) / len(rows))
                         for k in rows[0]}
-        return {"objects": objects, "mean": mean}
+            parts = pooled[it]
+            pooled_all[it] = self._metrics({k: torch.cat([e[k] for e, _ in parts]) for k in parts[0][0]},
+                                           torch.cat([d for _, d in parts]))
+        return {"objects": objects, "mean": mean, "all": pooled_all}
 
     def to_json(self, path: str | PathLike) -> None:
         """Write :meth:`summary` as JSON (object ids and iterations become string keys; NaN as ``NaN``).
@@ -726,7 +735,8 @@ class Evaluator:
         The first table follows the paper's Table 1: one row per metric ((n deg, n cm), ADD(-S) at 0.02d,
         0.05d, 0.1d, Proj.2D at 2, 5, 10 px, ADD(-S) < 2 cm, AUC of ADD, ADD-S, ADD(-S)), one column per
         iteration ("init" for 0), values averaged over objects. The second follows Table 5: one row per
-        object plus MEAN, columns ADD(-S) 0.1d, (5 deg, 5 cm), Proj.2D 5 px and AUC ADD(-S), at ``iteration``.
+        object plus MEAN (over objects) and ALL (over samples, YCB-Video's row), columns ADD(-S) 0.1d,
+        (5 deg, 5 cm), Proj.2D 5 px and AUC ADD(-S), at ``iteration``.
 
         Args:
             iteration: the iteration shown in the per-object table; default the last one added.
@@ -763,10 +773,12 @@ class Evaluator:
             else:
                 body2.append([label] + [(str(m[k]) if k == "n" else _fmt(m[k])) for _, k in cols])
         if iteration in summ["mean"]:
-            m = summ["mean"][iteration]
-            body2.append(["MEAN"] + [(str(int(m[k])) if k == "n" else _fmt(m[k])) for _, k in cols])
+            for label, part in (("MEAN", "mean"), ("ALL", "all")):
+                m = summ[part][iteration]
+                body2.append([label] + [(str(int(m[k])) if k == "n" else _fmt(m[k])) for _, k in cols])
         name = "init" if iteration == 0 else f"iteration {iteration}"
-        title2 = f"Per-object accuracy (%) at {name} (* symmetric: ADD-S)"
+        title2 = (f"Per-object accuracy (%) at {name} (* symmetric: ADD-S; MEAN: over objects, ALL: over samples, "
+                  "as YCB-Video's ALL)")
         table2 = title2 + "\n" + _table(header2, body2)
         return table1 + "\n\n" + table2
 

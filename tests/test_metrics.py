@@ -404,3 +404,36 @@ def test_metrics_bad_input(gen):
         deg_cm_accuracy(torch.zeros(3), torch.zeros(2))
     with pytest.raises(ShapeError, match="^syms:"):
         pose_errors(T, T, pts, K, torch.eye(4))
+
+
+@pytest.mark.parametrize("method", ["exact", "vocap"])
+def test_all_pools_the_samples_of_every_object(method):
+    """YCB-Video's ALL row pools every sample into one curve; MEAN weights every object alike. 90 samples of
+    one object 0.6 cm off, 10 of another 8 cm off (pure shifts: ADD = the shift), diameters 5 and 20 cm."""
+    pts = torch.tensor([[0.0, 0, 0], [0.03, 0, 0], [0, 0.03, 0]], dtype=torch.float64)
+
+    def shifted(cm):
+        T = pose(None, (0.0, 0.0, 0.6))[None].repeat(len(cm), 1, 1)
+        E = T.clone()
+        E[:, 0, 3] += torch.tensor(cm, dtype=torch.float64) / 100
+        return E, T
+
+    ev = Evaluator(auc_method=method)
+    ev.register_object(1, pts, 0.05, name="small")
+    ev.register_object(2, pts, 0.20, name="large")
+    ev.add(1, 0, *shifted([0.6] * 90), K)
+    ev.add(2, 0, *shifted([8.0] * 10), K)
+    s = ev.summary()
+    pooled = torch.cat([add(*shifted([0.6] * 90), pts), add(*shifted([8.0] * 10), pts)])
+    assert s["all"][0]["auc_add(-s)"] == pytest.approx(float(auc(pooled, 0.1, method)))
+    assert s["mean"][0]["auc_add(-s)"] == pytest.approx(
+        (float(auc(pooled[:90], 0.1, method)) + float(auc(pooled[90:], 0.1, method))) / 2)
+    # 0.1d: 0.6 cm < 0.5 cm fails for the small object, 8 cm < 2 cm fails for the large one; 0.05d neither
+    assert s["all"][0]["add(-s)_0.1d"] == 0.0 and s["all"][0]["n"] == s["mean"][0]["n"] == 100
+    ev.add(1, 0, *shifted([0.4] * 10), K)  # now 10 of 100 small-object samples pass 0.1d
+    s = ev.summary()
+    assert s["all"][0]["add(-s)_0.1d"] == pytest.approx(100 * 10 / 110)
+    assert s["mean"][0]["add(-s)_0.1d"] == pytest.approx((10.0 + 0.0) / 2)
+    assert s["all"][0]["mean_trans_cm"] == pytest.approx((90 * 0.6 + 10 * 0.4 + 10 * 8.0) / 110)
+    row = next(line for line in ev.format_tables().splitlines() if line.startswith("ALL"))
+    assert row.split("|")[-1].strip() == "110"
