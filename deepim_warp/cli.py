@@ -22,6 +22,8 @@ from pathlib import Path
 
 import torch
 
+from deepim_warp.files import atomic_write
+
 __all__ = ["build_parser", "main"]
 
 
@@ -328,6 +330,32 @@ def _pose(text: str) -> torch.Tensor:
     return T
 
 
+def _depth_file(path: str, scale: float, size: tuple[int, int]) -> torch.Tensor:
+    """``--depth``: a depth image (16-bit PNG and the like, times ``scale`` metres per unit) or a ``.npy``
+    array already in metres, as an (H, W) float tensor; 0 where unknown."""
+    import numpy as np
+    from PIL import Image
+
+    if not Path(path).is_file():
+        raise SystemExit(f"--depth: no depth file at {path}")
+    if not scale > 0:
+        raise SystemExit(f"--depth-scale: expected metres per depth unit > 0 (0.001 for millimetres), got {scale}")
+    if path.endswith(".npy"):
+        d = np.load(path, allow_pickle=False).astype(np.float32)
+    else:
+        with Image.open(path) as im:
+            if im.mode not in ("I", "I;16", "I;16B", "F", "L"):
+                raise SystemExit(f"--depth: expected a one-channel depth image (16-bit PNG), got mode {im.mode} "
+                                 f"in {path}")
+            d = np.asarray(im).astype(np.float32) * scale
+    if d.shape != tuple(size):
+        raise SystemExit(f"--depth: expected the size of --image, {size[0]}x{size[1]} (HxW), got "
+                         f"{'x'.join(map(str, d.shape))} in {path}")
+    if not np.isfinite(d).all() or (d < 0).any():
+        raise SystemExit(f"--depth: expected finite depths >= 0 (0 where unknown) in {path}")
+    return torch.from_numpy(d)
+
+
 def cmd_refine(args: argparse.Namespace) -> int:
     """Refine initial poses of objects in one image of yours: prints the update per object, writes the refined
     poses as JSON and the image with the initial (red) and refined (green) contours.
@@ -352,6 +380,7 @@ def cmd_refine(args: argparse.Namespace) -> int:
     if not weights.is_file():
         raise SystemExit(f"--weights: no weights file at {weights}")
     image = np.array(Image.open(args.image).convert("RGB"))
+    depth = _depth_file(args.depth, args.depth_scale, image.shape[:2]) if args.depth else None
     K = _intrinsics(" ".join(args.K))
     T0 = torch.stack([_pose(p) for p in args.pose])
     meshes = []
@@ -364,7 +393,12 @@ def cmd_refine(args: argparse.Namespace) -> int:
     iters = args.iters if args.iters is not None else (trained_iterations(weights) or 4)
     try:
         model = load_model(weights, device)
-        T, res = refine(image, K, meshes, T0, iters=iters, model=model, device=device, return_history=True)
+        if depth is None and model.config.use_depth:
+            raise SystemExit(f"--depth: {weights.name} is a depth variant and needs the observed depth image")
+        if depth is not None and not model.config.use_depth:
+            raise SystemExit(f"--depth: given, but {weights.name} uses no depth; leave --depth out")
+        T, res = refine(image, K, meshes, T0, iters=iters, model=model, device=device, return_history=True,
+                        depth=depth)
     except (ValueError, TypeError) as e:  # refine names the argument (K, pose0, iters, ...) in its message
         raise SystemExit(f"deepim-warp refine: {e}") from None
     T, res_poses = T.cpu(), res.poses.cpu()
@@ -382,10 +416,9 @@ def cmd_refine(args: argparse.Namespace) -> int:
                      "poses": res_poses[:, i].tolist(), "refined": not bool(res.outside[i]),
                      "iterations": int(res.iterations[i]), "rot_update_deg": res.rot_update_deg[:, i].tolist(),
                      "trans_update_cm": res.trans_update_cm[:, i].tolist()})
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"image": str(args.image), "K": K.tolist(), "iters": iters,
-                               "weights": str(weights), "objects": rows}, indent=1) + "\n")
+    text = json.dumps({"image": str(args.image), "K": K.tolist(), "iters": iters, "weights": str(weights),
+                       "depth": args.depth, "objects": rows}, indent=1) + "\n"
+    out = atomic_write(args.out, lambda tmp: tmp.write_text(text))
     print(f"wrote {out} (T_co in metres, row-major)")
     if args.overlay:
         n, size = len(meshes), image.shape[:2]
@@ -393,9 +426,8 @@ def cmd_refine(args: argparse.Namespace) -> int:
         for poses, colour in ((T0, RED), (T, GREEN)):  # every object's initial contour, then the refined on top
             edge = pose_contours(meshes, poses, K.float().expand(n, 3, 3), torch.arange(n), size).any(dim=0)[0]
             pic[:, edge] = torch.tensor(colour)[:, None]
-        ov = Path(args.overlay)
-        ov.parent.mkdir(parents=True, exist_ok=True)
-        Image.fromarray((pic.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)).save(ov)
+        pixels = Image.fromarray((pic.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8))
+        ov = atomic_write(args.overlay, lambda tmp: pixels.save(tmp, format="PNG"))
         print(f"wrote {ov} (initial contours red, refined green)")
     return 0
 
@@ -510,6 +542,12 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--mesh", nargs="+", required=True, help="mesh files (trimesh-readable), one per object")
     f.add_argument("--units", default="auto", choices=["auto", "m", "mm", "cm"], help="units of the mesh files")
     f.add_argument("--pose", nargs="+", required=True, help="initial pose files, one per --mesh (see above)")
+    f.add_argument("--depth", default=None,
+                   help="observed depth for a depth-variant network: a 16-bit PNG (times --depth-scale) or a .npy "
+                        "in metres, the size of --image, 0 where unknown")
+    f.add_argument("--depth-scale", type=float, default=0.001,
+                   help="metres per unit of a --depth image (default 0.001: millimetres, as BOP's with "
+                        "depth_scale 1)")
     f.add_argument("--iters", type=int, default=None,
                    help="iterations (default: as many as the weights were trained to unroll, else 4)")
     f.add_argument("--weights", default=None, help="a .safetensors file (default: $DEEPIM_WARP_WEIGHTS or bundled)")

@@ -76,8 +76,10 @@ def _refine_inputs(tmp_path):
     T_gt = torch.eye(4).repeat(2, 1, 1)
     T_gt[0, :3, 3] = torch.tensor([-0.05, 0.0, 0.5])
     T_gt[1, :3, 3] = torch.tensor([0.06, 0.02, 0.55])
-    rgb = render(meshes, T_gt[None], K, (120, 160), mesh_ids=torch.tensor([[0, 1]])).rgb[0]
-    Image.fromarray((rgb.permute(1, 2, 0).numpy() * 255).astype(np.uint8)).save(tmp_path / "image.png")
+    out = render(meshes, T_gt[None], K, (120, 160), mesh_ids=torch.tensor([[0, 1]]))
+    Image.fromarray((out.rgb[0].permute(1, 2, 0).numpy() * 255).astype(np.uint8)).save(tmp_path / "image.png")
+    depth_mm = (out.depth[0, 0] * 1000).round().numpy().astype(np.uint16)  # 0 off the objects
+    Image.fromarray(depth_mm).save(tmp_path / "depth.png")
     T0 = T_gt.clone()
     T0[:, 0, 3] += 0.01
     (tmp_path / "box_pose.txt").write_text("\n".join(" ".join(f"{v:.9g}" for v in row) for row in T0[0].tolist()))
@@ -120,6 +122,42 @@ def test_refine_command_matches_the_library_call(tmp_path, weights, capsys):
         assert again["objects"][0]["pose_refined"] == got["objects"][0]["pose_refined"]
 
 
+def test_refine_command_with_a_depth_variant_reads_the_depth_image(tmp_path):
+    import torch
+
+    from deepim_warp.network import DeepIMNet, NetworkConfig, load_model, save_model
+    from deepim_warp.refine import refine
+
+    meshes, K, T0, _ = _refine_inputs(tmp_path)
+    torch.manual_seed(0)
+    net = DeepIMNet(NetworkConfig(use_depth=True, width_mult=0.125, input_size=(64, 64), aux_heads=False))
+    with torch.no_grad():
+        net.trans_head.weight.normal_(0, 1e-3)  # so the pose moves, and the depth reaches it
+    weights = str(save_model(net, tmp_path / "depth.safetensors"))
+    args = ["refine", "--image", str(tmp_path / "image.png"), "--K", str(tmp_path / "K.json"),
+            "--mesh", str(tmp_path / "box.ply"), "--pose", str(tmp_path / "box_pose.txt"), "--iters", "1",
+            "--weights", weights, "--out", str(tmp_path / "r.json"), "--overlay", "", "--device", "cpu"]
+    with pytest.raises(SystemExit, match="--depth: depth.safetensors is a depth variant"):
+        main(args)
+    assert main([*args, "--depth", str(tmp_path / "depth.png")]) == 0
+    got = json.loads((tmp_path / "r.json").read_text())["objects"][0]["pose_refined"]
+    depth = torch.from_numpy(np.asarray(Image.open(tmp_path / "depth.png")).astype(np.float32) / 1000)
+    image = np.asarray(Image.open(tmp_path / "image.png").convert("RGB"))
+    want = refine(image, K, meshes[:1], T0[:1], iters=1, model=load_model(weights), depth=depth)
+    torch.testing.assert_close(torch.tensor(got, dtype=torch.float64)[None], want.double(), atol=1e-5, rtol=0)
+    np.save(tmp_path / "depth.npy", depth.numpy())  # metres already: the same
+    assert main([*args, "--depth", str(tmp_path / "depth.npy")]) == 0
+    assert json.loads((tmp_path / "r.json").read_text())["objects"][0]["pose_refined"] == got
+
+    Image.fromarray(np.zeros((60, 80), np.uint16)).save(tmp_path / "small.png")
+    for extra, message in ((["--depth", str(tmp_path / "small.png")], "--depth: expected the size of --image"),
+                           (["--depth", str(tmp_path / "image.png")], "--depth: expected a one-channel"),
+                           (["--depth", str(tmp_path / "none.png")], "--depth: no depth file"),
+                           (["--depth", str(tmp_path / "depth.png"), "--depth-scale", "0"], "--depth-scale")):
+        with pytest.raises(SystemExit, match=message):
+            main([*args, *extra])
+
+
 def test_refine_command_names_bad_inputs(tmp_path, weights):
     import pytest
 
@@ -145,7 +183,8 @@ def test_refine_command_names_bad_inputs(tmp_path, weights):
              ({"--pose": [str(tmp_path / "colmajor.txt")]}, "--pose: the last row of a 4x4 T_co must be 0 0 0 1"),
              ({"--weights": str(tmp_path / "none.safetensors")}, "--weights: no weights file"),
              ({"--K": "150,-150,79.5,59.5"}, "deepim-warp refine: K"),
-             ({"--iters": "0"}, "deepim-warp refine: iters")]
+             ({"--iters": "0"}, "deepim-warp refine: iters"),
+             ({"--depth": str(tmp_path / "depth.png")}, "--depth: given, but .* uses no depth")]
     for change, message in cases:
         with pytest.raises(SystemExit, match=message):
             run(change)
