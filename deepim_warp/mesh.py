@@ -94,16 +94,29 @@ class Mesh:
         return "uniform"
 
     def to(self, device: torch.device | str) -> dict[str, torch.Tensor | None]:
-        """This mesh's tensors on ``device``: uploaded once per device, re-uploaded only if replaced."""
+        """This mesh's tensors on ``device``: uploaded once per device, uploaded again when a tensor is replaced
+        or changed in place (its version counter moved, as ``optimizer.step()`` moves it), and when a copy made
+        without gradient tracking is asked for where the source requires grad and grad mode is on."""
         key = str(torch.device(device))
         cache = self._device_cache.setdefault(key, {})
         out = {}
         for n in ("vertices", "faces", "normals", "vertex_colors", "uvs", "texture", "color", "points"):
             src = getattr(self, n)
-            if n not in cache or cache[n][0] is not src:
-                cache[n] = (src, src.to(device) if src is not None else None)
-            out[n] = cache[n][1]
+            version = _version(src)
+            hit = cache.get(n)
+            if (hit is None or hit[0] is not src or hit[1] != version
+                    or (src is not None and src.requires_grad and not hit[2].requires_grad
+                        and torch.is_grad_enabled())):
+                hit = cache[n] = (src, version, src.to(device) if src is not None else None)
+            out[n] = hit[2]
         return out
+
+
+def _version(t: torch.Tensor | None) -> int:
+    """``t``'s in-place version counter (-1 for None and for inference tensors, which keep none)."""
+    if t is None or t.is_inference():
+        return -1
+    return t._version
 
 
 def load_mesh(
@@ -330,10 +343,13 @@ def _material_color(material) -> torch.Tensor | None:
         c = getattr(material, "baseColorFactor", None)
     if c is None:
         return None
-    c = np.asarray(c, dtype=np.float32)[:3]
-    if c.max() > 1.0:
-        c = c / 255.0
-    return torch.as_tensor(c)
+    raw = np.asarray(c)
+    rgb = raw[:3].astype(np.float32)
+    # The scale follows the type, never the values: trimesh keeps material colours as integers in 0-255 (an
+    # MTL's Kd of 0.004 becomes 1, a near-black that must stay near-black), floats are in [0, 1] already.
+    if np.issubdtype(raw.dtype, np.integer):
+        rgb = rgb / np.float32(255.0)
+    return torch.as_tensor(np.clip(rgb, 0.0, 1.0))
 
 
 class MeshSet:
@@ -345,6 +361,10 @@ class MeshSet:
     meshes' tensors it came from stay the same objects and none of them requires grad; when one does, it is
     re-padded on every call so that gradients reach the mesh's own ``vertices``, ``vertex_colors``,
     ``color`` or ``texture`` tensor.
+
+    A mesh's geometry may be replaced after the set was made (``mesh.faces = ...``, ``mesh.vertices = ...``):
+    ``max_vertices``, ``max_faces`` and every buffer follow it (each buffer is rebuilt when the vertex or face
+    count of any mesh changes, as well as when one of its own source tensors is replaced).
     """
 
     def __init__(self, meshes: Sequence[Mesh]):
@@ -354,11 +374,32 @@ class MeshSet:
             if not isinstance(m, Mesh):
                 raise TypeError(f"meshes[{i}]: expected a deepim_warp.Mesh (see load_mesh), got {type(m).__name__}")
         self.meshes = list(meshes)
-        self.max_vertices = max(m.num_vertices for m in meshes)
-        self.max_faces = max(m.num_faces for m in meshes)
-        self._faces: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
-        self._buffers: dict[tuple, tuple[tuple, object]] = {}
+        self._counts: tuple[int, tuple] = (-1, ())
+        self._buffers: dict[tuple, tuple[tuple, tuple, object]] = {}
         self._source_lists: dict[tuple, tuple[int, tuple, tuple]] = {}
+
+    def _layout(self) -> tuple[tuple[int, ...], tuple[int, ...], int, int]:
+        """``(vertex counts, face counts, max_vertices, max_faces)`` of the meshes, counted again only after a
+        Mesh attribute was assigned somewhere; the same tuple object while the counts stay the same (the
+        buffer caches compare it by identity)."""
+        edits, layout = self._counts
+        if edits != _edits[0]:
+            nv = tuple(m.num_vertices for m in self.meshes)
+            nf = tuple(m.num_faces for m in self.meshes)
+            if layout[:2] != (nv, nf):
+                layout = (nv, nf, max(nv), max(nf))
+            self._counts = (_edits[0], layout)
+        return layout
+
+    @property
+    def max_vertices(self) -> int:
+        """Vmax: the largest vertex count of the meshes (the padded size of per-vertex buffers)."""
+        return self._layout()[2]
+
+    @property
+    def max_faces(self) -> int:
+        """Fmax: the largest face count of the meshes (the padded size of per-face buffers)."""
+        return self._layout()[3]
 
     def _sources(self, fields: tuple[str, ...]) -> tuple[tuple, tuple]:
         """Every mesh's ``fields`` (None included) and the tensors among them, collected again only after a
@@ -371,30 +412,35 @@ class MeshSet:
         return hit[1], hit[2]
 
     def _cached(self, key: tuple, fields: Sequence[str], build, detached: bool = False):
-        """``build()``, reused while every mesh's ``fields`` are the same tensors and none requires grad
+        """``build()``, reused while every mesh's ``fields`` are the same tensors, no mesh's vertex or face
+        count changed (padding and uniform colours follow them) and none of the fields requires grad
         (``detached``: the result carries no gradient anyway, so reuse it regardless)."""
         sources, tensors = self._sources(tuple(fields))
         if not detached and any(map(_requires_grad, tensors)):
             return build()  # gradients must reach the meshes' own tensors: no stale, detached copy
+        layout = self._layout()
         hit = self._buffers.get(key)
-        if hit is None or (hit[0] is not sources and not all(map(operator.is_, hit[0], sources))):
-            hit = (sources, build())  # keeping the sources also keeps their ids from being reused
+        if (hit is None or hit[1] is not layout
+                or (hit[0] is not sources and not all(map(operator.is_, hit[0], sources)))):
+            hit = (sources, layout, build())  # keeping the sources also keeps their ids from being reused
             self._buffers[key] = hit
-        return hit[1]
+        return hit[2]
 
     def __len__(self) -> int:
         return len(self.meshes)
 
     def face_buffers(self, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-        """``faces (M, Fmax, 3) int32`` and ``face_count (M,) int32`` on ``device`` (built once per device)."""
-        key = str(torch.device(device))
-        if key not in self._faces:
+        """``faces (M, Fmax, 3) int32`` and ``face_count (M,) int32`` on ``device`` (built once per device, and
+        again when a mesh's ``faces`` are replaced or a vertex or face count changes)."""
+
+        def build():
             faces = torch.zeros(len(self.meshes), self.max_faces, 3, dtype=torch.int32)
             for i, m in enumerate(self.meshes):
                 faces[i, : m.num_faces] = m.faces.to(torch.int32)
             count = torch.tensor([m.num_faces for m in self.meshes], dtype=torch.int32)
-            self._faces[key] = (faces.to(device), count.to(device))
-        return self._faces[key]
+            return faces.to(device), count.to(device)
+
+        return self._cached(("faces", str(torch.device(device))), ("faces",), build, detached=True)
 
     def vertex_counts(self, device) -> torch.Tensor:
         """``(M,)`` int64 number of vertices of each mesh on ``device`` (the rest of :meth:`padded` is padding;

@@ -177,3 +177,69 @@ def test_corner_normals_match_a_loop_over_the_corners(crease):
     if crease < 90:  # the box's corners keep their own face's normal
         got = corner_normals(box.vertices.double().numpy(), box.faces.long().numpy(), crease)
         assert np.allclose(got, got[:, :1])
+
+
+def test_mesh_set_follows_replaced_faces_and_vertices(device):
+    # A set (cached by mesh uid in as_mesh_set) whose mesh's geometry is assigned afresh: the counts, the face
+    # buffers and every padded buffer follow.
+    from deepim_warp.mesh import as_mesh_set
+
+    box, other = make_box(), make_box((0.05, 0.05, 0.05))
+    ms = as_mesh_set([box, other])
+    faces, count = ms.face_buffers(device)
+    assert ms.max_faces == 12 and count.tolist() == [12, 12] and ms.face_buffers(device)[0] is faces
+    box.faces, box.normals = box.faces[:6].clone(), box.normals[:6].clone()
+    assert as_mesh_set([box, other]) is ms and ms.max_faces == 12  # the other box still has 12
+    faces, count = ms.face_buffers(device)
+    assert count.tolist() == [6, 12] and torch.equal(faces[0, :6].cpu(), box.faces.int())
+    assert (faces[0, 6:] == 0).all()  # padding
+    albedo = ms.padded("albedo", device, torch.float32)
+    assert ms.padded("albedo", device, torch.float32) is albedo  # cached again after the change
+    sphere = make_sphere(0.05, 1)
+    box.vertices, box.faces, box.normals = sphere.vertices, sphere.faces, sphere.normals
+    assert (ms.max_vertices, ms.max_faces) == (sphere.num_vertices, sphere.num_faces)
+    faces, count = ms.face_buffers(device)
+    assert faces.shape == (2, sphere.num_faces, 3) and count.tolist() == [sphere.num_faces, 12]
+    assert torch.equal(faces[0].cpu(), sphere.faces.int())
+    V = sphere.num_vertices
+    assert ms.padded("vertices", device, torch.float32).shape == (2, V, 3)
+    assert ms.padded_normals(device, torch.float32).shape == (2, sphere.num_faces, 3, 3)
+    fresh = ms.padded("albedo", device, torch.float32)  # the uniform colour, repeated over the new vertices
+    assert fresh.shape == (2, V, 3) and torch.allclose(fresh[0].cpu(), box.color.expand(V, 3))
+    assert ms.vertex_counts(device).tolist() == [V, 8]
+
+
+def test_device_copies_follow_in_place_updates():
+    # A CPU leaf optimised in place (optimizer.step: same tensor, new version) is copied again to another device
+    # ("meta" stands for CUDA here: the cache is the same for any device but the tensor's own).
+    box = make_box()
+    vc = torch.full((box.num_vertices, 3), 0.5, requires_grad=True)
+    box.vertex_colors = vc
+    with torch.no_grad():
+        c1 = box.to("meta")["vertex_colors"]  # made without gradient tracking...
+    c2 = box.to("meta")["vertex_colors"]
+    assert c2 is not c1 and c2.requires_grad  # ...so made again where a gradient is wanted
+    assert box.to("meta")["vertex_colors"] is c2
+    with torch.no_grad():
+        vc.sub_(0.1)
+    c3 = box.to("meta")["vertex_colors"]
+    assert c3 is not c2 and box.to("meta")["vertex_colors"] is c3
+    assert box.to("meta")["vertices"] is box.to("meta")["vertices"]  # nothing else is copied again
+
+
+def test_material_colour_scale_follows_the_dtype(tmp_path):
+    # An MTL's Kd is in [0, 1]; trimesh keeps it as uint8 (0.004 -> 1): a near-black stays near-black.
+    from types import SimpleNamespace
+
+    from deepim_warp.mesh import _material_color
+
+    (tmp_path / "m.mtl").write_text("newmtl dark\nKd 0.004 0.0 0.004\n")
+    (tmp_path / "m.obj").write_text("mtllib m.mtl\nv 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nvt 0 0\nvt 1 0\nvt 0 1\n"
+                                    "usemtl dark\nf 1/1 2/2 3/3\n")
+    mesh = load_mesh(tmp_path / "m.obj")
+    assert mesh.appearance == "uniform"
+    assert torch.allclose(mesh.color, torch.tensor([0.004, 0.0, 0.004]), atol=1 / 255)
+    assert torch.equal(_material_color(SimpleNamespace(diffuse=np.array([255, 128, 0, 255], np.uint8))),
+                       torch.tensor([1.0, 128 / 255, 0.0]))
+    floats = _material_color(SimpleNamespace(diffuse=np.array([0.2, 0.4, 1.0, 1.0])))
+    assert torch.allclose(floats, torch.tensor([0.2, 0.4, 1.0]))
