@@ -29,6 +29,7 @@ from deepim_warp.checks import (
     check_finite,
     check_float,
     check_intrinsics,
+    check_rotation,
     check_same_device,
     check_shape,
     checking_values,
@@ -168,10 +169,20 @@ OUTPUTS = ("rgb", "depth", "mask", "instance", "tri_id", "bary", "mesh_id")
 """The fields of :class:`RenderOutput`, what :func:`render`'s ``outputs`` chooses from."""
 
 
+ROTATION_ATOL = 1e-4
+"""Accepted deviation of ``T_co``'s rotation blocks from orthonormal (``max |R R^T - I|``; ten times that for
+``det R - 1``), float32 and float64 alike: poses from float32 sources and rounded text files pass, a scaled or
+sheared block does not (it would be shaded differently by the two paths, its normals no longer unit)."""
+_ROTATION_ATOL_16BIT = 1e-2  # float16 / bfloat16 poses: their rounding alone moves R R^T by about 1e-3
+
+
 def _broadcast_inputs(
     mesh_set: MeshSet, T_co: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor | None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Check and broadcast to T (B, N, 4, 4), K (B, 3, 3), mesh_ids (B, N) int64."""
+    """Check and broadcast to T (B, N, 4, 4), K (B, 3, 3), mesh_ids (B, N) int64.
+
+    Outside :func:`~deepim_warp.checks.trusted`, the rotation blocks of the slots that draw a mesh must be
+    rotations (to :data:`ROTATION_ATOL`) and ``mesh_ids`` must lie in [-1, M)."""
     check_float(T_co, "T_co")
     if T_co.dim() == 3:
         T_co = T_co[:, None]
@@ -185,7 +196,8 @@ def _broadcast_inputs(
         K = K.expand(B, 3, 3)
     check_shape(K, (B, 3, 3), "K")
     check_same_device({"T_co": T_co, "K": K})
-    if mesh_ids is None:
+    given = mesh_ids is not None
+    if not given:
         if N != len(mesh_set):
             raise ShapeError(
                 f"T_co: expected one pose per mesh (N = {len(mesh_set)}) when mesh_ids is not given, "
@@ -200,12 +212,32 @@ def _broadcast_inputs(
         if mesh_ids.dim() == 1:
             mesh_ids = mesh_ids[:, None]
         check_shape(mesh_ids, (B, N), "mesh_ids")
-        if checking_values() and bool(((mesh_ids < -1) | (mesh_ids >= len(mesh_set))).any()):
-            raise ValueError(
-                f"mesh_ids: expected values in [-1, {len(mesh_set) - 1}] (-1 = empty slot), "
-                f"got min {int(mesh_ids.min())}, max {int(mesh_ids.max())}"
-            )
+        _check_mesh_id_range(mesh_set, mesh_ids)
+    if checking_values():
+        _check_rigid(T_co, mesh_ids if given else None)
     return T_co, K, mesh_ids
+
+
+def _check_mesh_id_range(mesh_set: MeshSet, mesh_ids: torch.Tensor) -> None:
+    """Outside :func:`~deepim_warp.checks.trusted`: every id in [-1, M) (the kernels index with them)."""
+    if (checking_values() and mesh_ids.numel()
+            and bool(((mesh_ids < -1) | (mesh_ids >= len(mesh_set))).any())):
+        raise ValueError(
+            f"mesh_ids: expected values in [-1, {len(mesh_set) - 1}] (-1 = empty slot), "
+            f"got min {int(mesh_ids.min())}, max {int(mesh_ids.max())}"
+        )
+
+
+def _check_rigid(T_co: torch.Tensor, mesh_ids: torch.Tensor | None) -> None:
+    """The rotation blocks of ``T_co (B, N, 4, 4)`` at the slots that draw a mesh are rotations (the poses of
+    empty slots, -1 in ``mesh_ids``, are never read; None: every slot draws one)."""
+    R = T_co[..., :3, :3]
+    if mesh_ids is not None and not bool((mesh_ids >= 0).all()):
+        R = R[mesh_ids >= 0]
+    atol = ROTATION_ATOL
+    if R.dtype not in (torch.float32, torch.float64):  # det and matmul in float32 for the 16-bit types
+        R, atol = R.float(), _ROTATION_ATOL_16BIT
+    check_rotation(R, "T_co", atol=atol)
 
 
 def _check_size(size) -> tuple[int, int]:
@@ -282,14 +314,16 @@ def _zbuffer(
         raise ValueError(f"near, far: expected 0 < near < far, got near={near}, far={far}")
     if far >= 2.0 ** (63 - 32 - _raster.DEPTH_BITS):
         raise ValueError(f"far: expected less than {2.0 ** (63 - 32 - _raster.DEPTH_BITS):g} m, got {far}")
-    B, N = mesh_ids.shape
+    B, N = _check_raster_inputs(mesh_set, verts_pix, mesh_ids)
     device = verts_pix.device
+    zbuf = torch.full((B, H, W), _raster.EMPTY_KEY, dtype=torch.int64, device=device)
+    if B == 0 or N == 0:  # nothing to draw (and nothing warp can wrap: an empty array has no inner strides)
+        return zbuf
     common = dict(device=warp_device(device), stream=warp_stream(device))  # initialises warp
     faces, face_count = mesh_set.face_buffers(device)
     verts32 = verts_pix.detach().to(torch.float32).contiguous()
     slot_mesh = mesh_ids.to(torch.int32).contiguous()
     fmax = mesh_set.max_faces
-    zbuf = torch.full((B, H, W), _raster.EMPTY_KEY, dtype=torch.int64, device=device)
     # Large-triangle queue: room for every triangle of every slot up to QUEUE_MAX entries; only past that is
     # a large triangle rasterized by its own thread (slower, still correct). Its kernel's grid is fixed.
     if queue_cap is None:
@@ -325,6 +359,26 @@ def _zbuffer(
     return zbuf
 
 
+def _check_raster_inputs(mesh_set: MeshSet, verts_pix: torch.Tensor, mesh_ids: torch.Tensor) -> tuple[int, int]:
+    """Check what the rasterization kernels read, which index without bounds checks: ``verts_pix`` float
+    ``(B, N, max_vertices, 3)``, ``mesh_ids`` integer ``(B, N)`` on the same device and (outside
+    :func:`~deepim_warp.checks.trusted`) in [-1, M). Returns ``(B, N)``."""
+    vmax = mesh_set.max_vertices
+    if not isinstance(verts_pix, torch.Tensor) or verts_pix.dim() != 4 or verts_pix.shape[2:] != (vmax, 3):
+        got = tuple(verts_pix.shape) if isinstance(verts_pix, torch.Tensor) else type(verts_pix).__name__
+        raise ShapeError(f"verts_pix: expected shape (B, N, {vmax}, 3) (max_vertices = {vmax} for these meshes; "
+                         f"see project_vertices), got {got}")
+    check_float(verts_pix, "verts_pix")
+    if not isinstance(mesh_ids, torch.Tensor) or mesh_ids.dtype not in (torch.int32, torch.int64):
+        got = getattr(mesh_ids, "dtype", type(mesh_ids).__name__)
+        raise TypeError(f"mesh_ids: expected an int32 or int64 tensor (B, N), got {got}")
+    B, N = verts_pix.shape[:2]
+    check_shape(mesh_ids, (B, N), "mesh_ids")
+    check_same_device({"verts_pix": verts_pix, "mesh_ids": mesh_ids})
+    _check_mesh_id_range(mesh_set, mesh_ids)
+    return B, N
+
+
 def rasterize(
     meshes: Mesh | Sequence[Mesh] | MeshSet,
     verts_pix: torch.Tensor,
@@ -338,15 +392,21 @@ def rasterize(
 
     Args:
         meshes: the meshes (faces are read from them).
-        verts_pix: (B, N, Vmax, 3) projected vertices of each slot: x, y in pixels (OpenCV, pixel centres
-            at integers) and camera z in metres. Any float dtype; the kernels use float32.
-        mesh_ids: (B, N) int64 mesh drawn in each slot, -1 for an empty slot.
+        verts_pix: (B, N, Vmax, 3) projected vertices of each slot (Vmax: the mesh set's ``max_vertices``):
+            x, y in pixels (OpenCV, pixel centres at integers) and camera z in metres. Any float dtype; the
+            kernels use float32.
+        mesh_ids: (B, N) int64 (or int32) mesh drawn in each slot, -1 for an empty slot, on ``verts_pix``'s
+            device.
         size: (H, W) of the output.
         near, far: depth range in metres; triangles with a vertex outside it are culled (never clipped).
         cull_backfaces: drop triangles whose outward normal points away from the camera.
 
     Returns:
         A :class:`Rasterization`. Launches on the current torch stream of the tensors' device.
+
+    Raises:
+        ShapeError / TypeError / ValueError naming ``verts_pix`` or ``mesh_ids`` (shape, dtype, device, and
+        outside :func:`~deepim_warp.checks.trusted` ids outside [-1, M)), ``size``, ``near`` or ``far``.
     """
     mesh_set = as_mesh_set(meshes)
     H, W = _check_size(size)
@@ -355,15 +415,19 @@ def rasterize(
     device = verts_pix.device
     slot = torch.empty(B, H, W, dtype=torch.int32, device=device)
     face = torch.empty(B, H, W, dtype=torch.int32, device=device)
-    wp.launch(
-        _raster.resolve_kernel,
-        dim=(B, H, W),
-        inputs=[wp.from_torch(zbuf), mesh_set.max_faces, wp.from_torch(slot), wp.from_torch(face)],
-        device=warp_device(device),
-        stream=warp_stream(device),
-    )
+    if B:  # (an empty batch: nothing to resolve, and warp cannot wrap the empty images)
+        wp.launch(
+            _raster.resolve_kernel,
+            dim=(B, H, W),
+            inputs=[wp.from_torch(zbuf), mesh_set.max_faces, wp.from_torch(slot), wp.from_torch(face)],
+            device=warp_device(device),
+            stream=warp_stream(device),
+        )
     slot, face = slot.long(), face.long()
-    mesh = torch.where(slot >= 0, mesh_ids.gather(1, slot.clamp(min=0).view(B, -1)).view(B, H, W), -1)
+    if mesh_ids.shape[1] == 0:  # no slots: nothing drawn (and nothing to gather from)
+        mesh = torch.full_like(slot, -1)
+    else:
+        mesh = torch.where(slot >= 0, mesh_ids.long().gather(1, slot.clamp(min=0).view(B, H * W)).view(B, H, W), -1)
     return Rasterization(slot=slot, face=face, mesh=mesh)
 
 
@@ -459,7 +523,9 @@ def render(
 
     Args:
         meshes: a :class:`~deepim_warp.mesh.Mesh`, a list of M meshes, or a :class:`MeshSet`.
-        T_co: (B, 4, 4) or (B, N, 4, 4) float, object-to-camera poses in metres, per view and slot.
+        T_co: (B, 4, 4) or (B, N, 4, 4) float, object-to-camera poses in metres, per view and slot: rigid
+            (``T_co[..., :3, :3]`` a rotation to :data:`ROTATION_ATOL`, checked outside
+            :func:`~deepim_warp.checks.trusted` for the slots that draw a mesh). B = 0 gives empty images.
         K: (3, 3) or (B, 3, 3) float intrinsics in pixels (OpenCV; pixel centres at integer coordinates).
             Rendering straight into a crop only needs the crop's intrinsics and size.
         size: (H, W) of the output images.
@@ -467,7 +533,7 @@ def render(
             mesh i in every view (then N must equal the number of meshes).
         light: a :class:`Light` (default: headlight, ambient 0.5, diffuse 0.6); see :func:`random_lights`.
         shading: False returns the unlit albedo as ``rgb``.
-        background: (B, 3, H, W) or (3, H, W) image put behind the objects (default black).
+        background: (B, 3, H, W), (1, 3, H, W) or (3, H, W) image put behind the objects (default black).
         near, far: depth range in metres; triangles crossing it are culled whole, never clipped.
         cull_backfaces: drop faces whose outward normal points away from the camera (speed; closed
             meshes only).
@@ -504,9 +570,11 @@ def render(
         check_shape(zbuffer, (B, H, W), "zbuffer")
         if zbuffer.dtype != torch.int64 or zbuffer.device != device:
             raise TypeError(f"zbuffer: expected int64 on {device}, got {zbuffer.dtype} on {zbuffer.device}")
+    if not differentiable and dtype != torch.float32:
+        raise TypeError(f"T_co: the fused (differentiable=False) path renders float32, got {dtype}")
+    if B == 0:  # an empty batch: empty images, the same shapes and dtypes on both paths
+        return _select(_with_background(_empty_output(H, W, device, dtype), background, H, W), wanted)
     if not differentiable:
-        if dtype != torch.float32:
-            raise TypeError(f"T_co: the fused (differentiable=False) path renders float32, got {dtype}")
         out = _render_fused(mesh_set, X_cam, verts_pix, T, ids, (H, W), lt,
                             float((light or Light()).shininess), shading, near, far, cull_backfaces, wanted,
                             zbuffer)
@@ -577,6 +645,17 @@ def render(
     return _select(_with_background(out, background, H, W), wanted)
 
 
+def _empty_output(H: int, W: int, device: torch.device, dtype: torch.dtype) -> RenderOutput:
+    """The :class:`RenderOutput` of zero views."""
+
+    def image(c: int, dt: torch.dtype) -> torch.Tensor:
+        return torch.zeros(0, c, H, W, dtype=dt, device=device)
+
+    return RenderOutput(rgb=image(3, dtype), depth=image(1, dtype), mask=image(1, dtype),
+                        instance=image(1, torch.int64), tri_id=image(1, torch.int64), bary=image(3, dtype),
+                        mesh_id=image(1, torch.int64))
+
+
 def _check_outputs(outputs) -> frozenset[str]:
     if outputs is None:
         return frozenset(OUTPUTS)
@@ -597,12 +676,16 @@ def _select(out: RenderOutput, wanted: frozenset[str]) -> RenderOutput:
 
 
 def _with_background(out: RenderOutput, background: torch.Tensor | None, H: int, W: int) -> RenderOutput:
-    """Put ``background`` (B, 3, H, W) or (3, H, W) behind the objects."""
+    """Put ``background`` (B, 3, H, W), (1, 3, H, W) or (3, H, W) behind the objects."""
     if background is None:
         return out
     check_float(background, "background")
     bg = background if background.dim() == 4 else background[None]
     check_shape(bg, ("*", 3, H, W), "background")
+    B = out.mask.shape[0]
+    if bg.shape[0] not in (1, B):
+        raise ShapeError(f"background: expected shape (3, {H}, {W}), (1, 3, {H}, {W}) or (B, 3, {H}, {W}) with "
+                         f"B = {B} views, got {tuple(background.shape)}")
     # One pass (the mask is 0 or 1, and the objects' RGB is 0 where it is 0); gradients reach both images.
     out.rgb = torch.where(out.mask > 0, out.rgb, bg.to(device=out.rgb.device, dtype=out.rgb.dtype))
     return out
@@ -670,9 +753,9 @@ def _render_fused(
                 wp.from_torch(normals.reshape(M, Fmax * 3, 3).contiguous(), dtype=wp.vec3),
                 wp.from_torch(tex_info, dtype=wp.vec3i),
                 wp.from_torch(atlas, dtype=wp.vec3),
-                wp.from_torch(lt["direction"].to(f32).contiguous(), dtype=wp.vec3),
+                wp.from_torch(lt["direction"].detach().to(f32).contiguous(), dtype=wp.vec3),
                 wp.from_torch(coef, dtype=wp.vec3),
-                wp.from_torch(lt["color"].to(f32).contiguous(), dtype=wp.vec3),
+                wp.from_torch(lt["color"].detach().to(f32).contiguous(), dtype=wp.vec3),
                 shininess,
                 int(bool(shading)),
                 int(want_bary),

@@ -610,3 +610,113 @@ def test_warp_setup_drops_only_the_no_driver_line(capfd):
     run = subprocess.run([sys.executable, "-c", "from deepim_warp.warp_runtime import init; init(); init()"],
                          capture_output=True, text=True, timeout=120)
     assert run.returncode == 0 and "NVIDIA CUDA driver" not in run.stderr, run.stderr
+
+
+@pytest.mark.parametrize("differentiable", [False, True])
+def test_replaced_mesh_geometry_is_what_renders(device, differentiable):
+    # Assigning a mesh's faces (or its whole geometry) after it was rendered: the next render draws the new
+    # geometry, as a fresh mesh with the same geometry does (the mesh set cached for it follows the edit).
+    box = make_box((0.1, 0.1, 0.1))
+    T = random_poses(1, seed=2).to(device)
+    K = K0.to(device)
+    full = render(box, T, K, (H, W), differentiable=differentiable)
+    box.faces, box.normals = box.faces[:6].clone(), box.normals[:6].clone()
+    half = render(box, T, K, (H, W), differentiable=differentiable)
+    fresh = mesh_from_trimesh(trimesh.Trimesh(box.vertices.numpy(), box.faces.numpy(), process=False), "m", 10,
+                              box.color, "half", 0, 1.0)
+    ref = render(fresh, T, K, (H, W), differentiable=differentiable)
+    assert float(half.mask.sum()) < float(full.mask.sum())
+    assert torch.equal(half.mask, ref.mask) and torch.equal(half.tri_id, ref.tri_id)
+    assert int(half.tri_id.max()) < 6
+    sphere = make_sphere(0.05, 2)
+    box.vertices, box.faces, box.normals = sphere.vertices, sphere.faces, sphere.normals
+    out = render(box, T, K, (H, W), differentiable=differentiable)
+    ref = render(sphere, T, K, (H, W), differentiable=differentiable)
+    assert torch.equal(out.mask, ref.mask) and torch.equal(out.tri_id, ref.tri_id)
+    assert torch.allclose(out.rgb, ref.rgb, atol=1e-6)
+
+
+def test_rasterize_zbuffer_and_coverage_check_their_inputs(device):
+    # Bad verts_pix / mesh_ids are named before any kernel reads out of bounds (an id past the mesh list
+    # crashed the process).
+    box = make_box((0.1, 0.1, 0.1))
+    T = random_poses(1, seed=2).to(device)
+    _, vp, ids = project_vertices(box, T, K0.to(device))
+    cases = [
+        (dict(verts_pix=vp[:, :, :4]), ShapeError, r"verts_pix.*\(B, N, 8, 3\).*\(1, 1, 4, 3\)"),
+        (dict(verts_pix=vp[:, 0]), ShapeError, "verts_pix"),
+        (dict(verts_pix=vp.long()), TypeError, "verts_pix.*floating"),
+        (dict(mesh_ids=ids[:, 0]), ShapeError, r"mesh_ids.*\(1, 1\).*\(1,\)"),
+        (dict(mesh_ids=torch.zeros(2, 1, dtype=torch.long, device=device)), ShapeError, "mesh_ids"),
+        (dict(mesh_ids=ids.float()), TypeError, "mesh_ids.*int"),
+        (dict(mesh_ids=torch.tensor([[5]], device=device)), ValueError, r"mesh_ids.*\[-1, 0\].*max 5"),
+        (dict(mesh_ids=torch.tensor([[-2]], device=device)), ValueError, "mesh_ids.*min -2"),
+    ]
+    if device.type == "cuda":
+        cases.append((dict(mesh_ids=ids.cpu()), ValueError, "mesh_ids"))
+    for op in (rasterize, zbuffer, coverage):
+        for kw, exc, match in cases:
+            args = dict(verts_pix=vp, mesh_ids=ids) | kw
+            with pytest.raises(exc, match=match):
+                op(box, args["verts_pix"], args["mesh_ids"], (H, W))
+    # int32 ids are fine, and give the same visibility.
+    assert torch.equal(rasterize(box, vp, ids.int(), (H, W)).mesh, rasterize(box, vp, ids, (H, W)).mesh)
+
+
+@pytest.mark.parametrize("differentiable", [False, True])
+def test_background_batch_is_one_or_the_views(differentiable):
+    box = make_box((0.08, 0.1, 0.06))
+    T = random_poses(2, seed=3)
+    for bg in (torch.rand(4, 3, H, W), torch.rand(3, 3, H, W)):
+        with pytest.raises(ShapeError, match=r"background.*B = 2.*\((4|3), 3, 120, 160\)"):
+            render(box, T, K0, (H, W), background=bg, differentiable=differentiable)
+    one = torch.rand(1, 3, H, W)
+    out = render(box, T, K0, (H, W), background=one, differentiable=differentiable)
+    assert out.rgb.shape == (2, 3, H, W)
+    assert torch.equal(out.rgb, render(box, T, K0, (H, W), background=one[0], differentiable=differentiable).rgb)
+
+
+@pytest.mark.parametrize("differentiable", [False, True])
+def test_non_rigid_pose_is_named(differentiable):
+    # A scaled rotation block would be shaded differently by the two paths (its normals are not unit): refused.
+    from deepim_warp.checks import trusted
+
+    sphere = make_sphere(0.05, 1)
+    T = random_poses(2, seed=4)
+    scaled = T.clone()
+    scaled[1, :3, :3] *= 1.5
+    with pytest.raises(ValueError, match=r"T_co.*rotation"):
+        render(sphere, scaled, K0, (H, W), differentiable=differentiable)
+    with pytest.raises(ValueError, match=r"T_co.*rotation"):
+        project_vertices(sphere, scaled.double(), K0)
+    with trusted():  # the internal loops' own poses: not checked again
+        render(sphere, scaled, K0, (H, W), differentiable=differentiable)
+    # The pose of an empty slot is never read, so it need not be one; float32 rounding passes.
+    pad = torch.zeros(2, 2, 4, 4)
+    pad[:, 0] = T
+    ids = torch.tensor([[0, -1], [0, -1]])
+    out = render(sphere, pad, K0, (H, W), mesh_ids=ids, differentiable=differentiable)
+    assert torch.equal(out.mask, render(sphere, T, K0, (H, W), differentiable=differentiable).mask)
+    noisy = T.clone()
+    noisy[:, :3, :3] += 2e-5 * torch.randn(2, 3, 3, generator=torch.Generator().manual_seed(0))
+    render(sphere, noisy, K0, (H, W), differentiable=differentiable)
+    render(sphere, T.half(), K0.half(), (H, W), differentiable=True)  # float16 rounding passes too
+
+
+@pytest.mark.parametrize("differentiable", [False, True])
+def test_empty_batch_gives_empty_outputs(device, differentiable):
+    box = make_box()
+    T = torch.zeros(0, 4, 4, device=device)
+    out = render(box, T, K0.to(device), (H, W), differentiable=differentiable, background=torch.rand(3, H, W))
+    for name, c, dtype in [("rgb", 3, torch.float32), ("depth", 1, torch.float32), ("mask", 1, torch.float32),
+                           ("instance", 1, torch.int64), ("tri_id", 1, torch.int64), ("bary", 3, torch.float32),
+                           ("mesh_id", 1, torch.int64)]:
+        got = getattr(out, name)
+        assert got.shape == (0, c, H, W) and got.dtype == dtype and got.device.type == device.type, name
+    part = render(box, T, K0.to(device), (H, W), differentiable=differentiable, outputs=("mask",))
+    assert part.rgb is None and part.mask.shape == (0, 1, H, W)
+    _, vp, ids = project_vertices(box, T, K0.to(device))
+    assert vp.shape == (0, 1, 8, 3) and ids.shape == (0, 1)
+    assert zbuffer(box, vp, ids, (H, W)).shape == (0, H, W)
+    assert coverage(box, vp, ids, (H, W)).shape == (0, H, W)
+    assert rasterize(box, vp, ids, (H, W)).mesh.shape == (0, H, W)
