@@ -77,7 +77,8 @@ def stack_channels_last(parts: list[torch.Tensor], dtype: torch.dtype, shifts: l
     chans = [p.shape[1] for p in parts]
     c = sum(chans)
     pad = STACK_MAX_PARTS - len(parts)
-    arrays = [wp.from_torch(p.view(-1), return_ctype=True) for p in parts]
+    device = warp_device(dev)  # initialises warp, before any from_torch
+    arrays = [wp.from_torch(p.detach().view(-1), requires_grad=False, return_ctype=True) for p in parts]
     arrays += [arrays[0]] * pad  # unused (0 channels)
     if space_to_depth:  # 2x2 blocks of the padded stack
         block, (before, hh, wh) = 2, space_to_depth_layout(h, w, space_to_depth)
@@ -91,7 +92,7 @@ def stack_channels_last(parts: list[torch.Tensor], dtype: torch.dtype, shifts: l
         dim=b * hh * wh,
         inputs=[*arrays, vec6i(*(chans + [0] * pad)), vec6f(*([float(v) for v in shifts] + [0.0] * pad)),
                 h, w, block, before, hh, wh, wp.from_torch(y.permute(0, 2, 3, 1).reshape(-1), return_ctype=True)],
-        device=warp_device(dev),
+        device=device,
         stream=warp_stream(dev),
     )
     return y
@@ -152,6 +153,10 @@ def work_layout(numel: int, inner: int, channels: int) -> tuple[int, int, int, i
 
 
 def _launch(x: torch.Tensor, bias: torch.Tensor, slope: float) -> torch.Tensor:
+    # Detached: inside the autograd Function's forward ``x`` still says requires_grad, and ``wp.from_torch`` of
+    # such a tensor allocates a warp gradient buffer the size of ``x`` (and needs warp initialised first).
+    # The kernel has no warp-side backward; the Function's backward is torch's.
+    x = x.detach()
     fx = _flat(x)
     if fx is None:  # an odd layout: make it NCHW first
         x = x.contiguous()
@@ -161,13 +166,14 @@ def _launch(x: torch.Tensor, bias: torch.Tensor, slope: float) -> torch.Tensor:
     yf, _ = _flat(y)
     b = bias.detach().to(_bias_dtype(x.dtype)).contiguous()
     if xf.numel():
+        device = warp_device(x.device)  # initialises warp, before any from_torch
         n, thread_step, elem_step, channel_step = work_layout(xf.numel(), inner, x.shape[1])
         wp.launch(
             _OVERLOADS[x.dtype],
             dim=xf.numel() // n,
             inputs=[
-                wp.from_torch(xf, return_ctype=True),
-                wp.from_torch(b, return_ctype=True),
+                wp.from_torch(xf, requires_grad=False, return_ctype=True),
+                wp.from_torch(b, requires_grad=False, return_ctype=True),
                 inner,
                 x.shape[1],
                 float(slope),
@@ -175,9 +181,9 @@ def _launch(x: torch.Tensor, bias: torch.Tensor, slope: float) -> torch.Tensor:
                 thread_step,
                 elem_step,
                 channel_step,
-                wp.from_torch(yf, return_ctype=True),
+                wp.from_torch(yf, requires_grad=False, return_ctype=True),
             ],
-            device=warp_device(x.device),
+            device=device,
             stream=warp_stream(x.device),
         )
     return y

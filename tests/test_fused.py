@@ -247,3 +247,32 @@ def test_stack_channels_last_declines_what_it_cannot_write(device, gen):
     assert stack_channels_last([grad, *parts[1:]], torch.float32, zero) is None  # the kernel has no backward
     with torch.no_grad():
         assert stack_channels_last([grad, *parts[1:]], torch.float32, zero) is not None
+
+
+def test_grad_requiring_input_allocates_no_warp_gradient(device, gen, monkeypatch):
+    # Inside the autograd Function x still requires grad; wrapping it as it is made warp allocate (and zero) a
+    # gradient buffer the size of x in every forward, and needs warp initialised before the first wrap (a
+    # fresh process failed). The kernel is given detached arrays, after warp is set up.
+    import warp as wp
+
+    import deepim_warp.fused as fused
+
+    events = []
+    zeros, from_torch, warp_device = wp.zeros, fused.wp.from_torch, fused.warp_device
+    monkeypatch.setattr(wp, "zeros", lambda *a, **k: events.append("zeros") or zeros(*a, **k))
+    monkeypatch.setattr(fused.wp, "from_torch", lambda *a, **k: events.append("wrap") or from_torch(*a, **k))
+    monkeypatch.setattr(fused, "warp_device", lambda *a: events.append("init") or warp_device(*a))
+    x = torch.randn(2, 4, 3, 5, generator=gen).to(device).requires_grad_()
+    b = torch.randn(4, generator=gen).to(device).requires_grad_()
+    g = torch.randn(2, 4, 3, 5, generator=gen).to(device)
+    for inp in (x, x * 1.0):  # a leaf, and an activation (a conv's output in the network)
+        y = bias_leaky_relu(inp, b, 0.1)
+        assert "zeros" not in events and events[0] == "init" and "wrap" in events, events
+        events.clear()
+        ref = F.leaky_relu(x + b[:, None, None], 0.1)
+        torch.testing.assert_close(y, ref, rtol=0, atol=0)
+        got = torch.autograd.grad(y, (x, b), g)
+        want = torch.autograd.grad(ref, (x, b), g)
+        for a_, r_ in zip(got, want):
+            torch.testing.assert_close(a_, r_)
+    assert x.grad is None
