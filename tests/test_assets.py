@@ -267,6 +267,7 @@ def test_bad_arguments_name_themselves(tmp_path):
         load_assets(bad)
 
 
+@pytest.mark.filterwarnings("ignore:no background photos in the bundle")  # YCB objects only, by design
 def test_bundles_store_each_meshes_symmetries(tmp_path):
     from deepim_warp.symmetry import find_symmetries
 
@@ -286,6 +287,7 @@ def test_bundles_store_each_meshes_symmetries(tmp_path):
         assert a.symmetries[1] is None  # the mug's handle
 
 
+@pytest.mark.filterwarnings("ignore:no background photos in the bundle")  # YCB objects only, by design
 def test_bundle_symmetries_reach_the_loss_and_the_benchmark_and_old_bundles_get_them(tmp_path, capsys,
                                                                                        monkeypatch):
     import warnings
