@@ -163,16 +163,18 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from deepim_warp.network import DeepIMNet
     from deepim_warp.training import train as training
-    from deepim_warp.training.config import TrainConfig, overrides_from_args, preset, replace_path
+    from deepim_warp.training.config import TrainConfig, overrides_from_args, preset, replace_paths
 
-    overrides = overrides_from_args(args, TrainConfig)
-    cfg = TrainConfig.from_json(args.config) if args.config else preset(args.preset)
-    run_dir = Path(overrides.get("out_dir", cfg.out_dir))
-    saved = training.saved_config(run_dir) if args.resume or args.export_only else None
-    if saved is not None:
-        cfg = saved
-    for path, value in overrides.items():
-        cfg = replace_path(cfg, path, value)
+    try:  # a bad flag, file or combination is named in the message: no traceback
+        overrides = overrides_from_args(args, TrainConfig)
+        cfg = TrainConfig.from_json(args.config) if args.config else preset(args.preset)
+        run_dir = Path(overrides.get("out_dir", cfg.out_dir))
+        saved = training.saved_config(run_dir) if args.resume or args.export_only else None
+        if saved is not None:
+            cfg = saved
+        cfg = replace_paths(cfg, overrides)  # all at once: the flags' order never matters
+    except (ValueError, TypeError, FileNotFoundError) as e:
+        raise SystemExit(f"deepim-warp train: {e}") from None
     if args.print_config:
         print(cfg.to_json(), end="")
         return 0
@@ -214,7 +216,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     """
     from deepim_warp.demo import default_weights_path
     from deepim_warp.evaluate import SPLITS, bop_source, run_evaluation, synthetic_source
-    from deepim_warp.training.config import TrainConfig, config_to_dict, overrides_from_args, replace_path
+    from deepim_warp.training.config import TrainConfig, config_to_dict, overrides_from_args, replace_paths
     from deepim_warp.training.synth import SynthConfig
 
     weights = Path(args.weights) if args.weights else default_weights_path()
@@ -222,8 +224,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         raise SystemExit(f"--weights: no weights file at {weights} (train some with `deepim-warp train`)")
     device = _device(args.device)
     synth = TrainConfig.from_json(args.train_config).synth if args.train_config else SynthConfig()
-    for path, value in overrides_from_args(args, SynthConfig, prefix="synth.").items():
-        synth = replace_path(synth, path, value)
+    synth = replace_paths(synth, overrides_from_args(args, SynthConfig, prefix="synth."))
     splits = args.splits if args.splits is not None else ([] if args.bop else list(SPLITS))
     sources = []
     if splits:

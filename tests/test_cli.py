@@ -200,3 +200,15 @@ def test_benchmark_size_argument_parses_hxw_and_names_bad_text():
     for bad in ("480", "480x640x3", "-1x5", "axb", ""):
         with pytest.raises(argparse.ArgumentTypeError, match="expected HxW such as 480x640"):
             size_arg(bad)
+
+
+def test_train_flags_apply_together_whatever_their_order(capsys):
+    """Turning the auxiliary heads off is valid only with the flow and mask losses off too: the flags are
+    applied at once, so no order of them is refused."""
+    flags = [["--loss.beta", "0"], ["--loss.gamma", "0"], ["--network.aux-heads", "false"]]
+    for order in (flags, flags[::-1], [flags[2], flags[0], flags[1]]):
+        assert main(["train", "--preset", "tiny", *sum(order, []), "--print-config"]) == 0
+        cfg = json.loads(capsys.readouterr().out)
+        assert cfg["network"]["aux_heads"] is False and cfg["loss"]["beta"] == 0 and cfg["loss"]["gamma"] == 0
+    with pytest.raises(SystemExit, match="deepim-warp train: network.aux_heads: the flow loss"):  # at the end
+        main(["train", "--preset", "tiny", "--network.aux-heads", "false", "--print-config"])

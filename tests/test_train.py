@@ -597,7 +597,7 @@ def test_cli_flags_override_the_preset(capsys):
                  "--synth.image-size", "64,96", "--grad-clip", "none", "--print-config"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert d["batch_size"] == 3 and d["network"]["width_mult"] == 0.25 and d["synth"]["image_size"] == [64, 96]
-    with pytest.raises(ValueError, match="batch_size"):
+    with pytest.raises(SystemExit, match="deepim-warp train: batch_size"):
         main(["train", "--preset", "tiny", "--batch-size", "x", "--print-config"])
 
 

@@ -50,6 +50,7 @@ __all__ = [
     "parse_value",
     "preset",
     "replace_path",
+    "replace_paths",
     "tiny",
 ]
 
@@ -464,16 +465,34 @@ def replace_path(cfg, path: str, value):
     Raises:
         ValueError: ``path`` names no field.
     """
-    head, _, rest = path.partition(".")
+    return replace_paths(cfg, {path: value})
+
+
+def replace_paths(cfg, changes: dict):
+    """A copy of the (nested) config ``cfg`` with every dotted path of ``changes`` set to its value, all at
+    once: each rebuilt level is validated once, with all its changes in place, so the order of the changes
+    never matters (setting ``network.aux_heads=False`` before ``loss.beta=0`` is as valid as after).
+
+    Raises:
+        ValueError: a path names no field, or the changed config is invalid (by name).
+    """
     names = {f.name for f in dataclasses.fields(cfg)}
-    if head not in names:
-        raise ValueError(f"path: {type(cfg).__name__} has no field {head!r} (fields: {sorted(names)})")
-    if rest:
-        inner = getattr(cfg, head)
-        if not dataclasses.is_dataclass(inner):
-            raise ValueError(f"path: {type(cfg).__name__}.{head} is not a nested config, cannot set {path!r}")
-        value = replace_path(inner, rest, value)
-    return dataclasses.replace(cfg, **{head: value})
+    direct: dict = {}
+    nested: dict[str, dict] = {}
+    for path, value in changes.items():
+        head, _, rest = path.partition(".")
+        if head not in names:
+            raise ValueError(f"path: {type(cfg).__name__} has no field {head!r} (fields: {sorted(names)})")
+        if rest:
+            if not dataclasses.is_dataclass(getattr(cfg, head)):
+                raise ValueError(f"path: {type(cfg).__name__}.{head} is not a nested config, cannot set {path!r}")
+            nested.setdefault(head, {})[rest] = value
+        else:
+            direct[head] = value
+    for head, sub in nested.items():
+        inner = direct.get(head, getattr(cfg, head))  # a whole nested config given, then some of its fields
+        direct[head] = replace_paths(inner, sub)
+    return dataclasses.replace(cfg, **direct) if direct else cfg
 
 
 def parse_value(text: str, hint, name: str):
