@@ -136,8 +136,8 @@ def cmd_assets(args: argparse.Namespace) -> int:
               max_backgrounds=args.max_backgrounds, background_size=(args.bg_height, args.bg_width),
               jpeg_quality=args.jpeg_quality, progress=not args.quiet)
     if args.demo:  # the small bundle that ships in deepim_warp/assets/
-        kw.update(objects=("ycb",), ycb_names=DEMO_OBJECTS, max_backgrounds=args.max_backgrounds or 8,
-                  jpeg_quality=80)
+        photos = 8 if args.max_backgrounds is None else args.max_backgrounds  # 0: none, as asked
+        kw.update(objects=("ycb",), ycb_names=DEMO_OBJECTS, max_backgrounds=photos, jpeg_quality=80)
     t0 = time.perf_counter()
     manifest = pack_assets(args.out, **kw)
     c = manifest["counts"]

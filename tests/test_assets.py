@@ -169,6 +169,23 @@ def test_sweet_home_models_sized_by_the_catalogue_and_split_by_creator(tmp_path)
     assert (a.colors == [255, 0, 0]).all()  # the material colour, baked onto the vertices
 
 
+def test_a_broken_catalogue_is_skipped_with_a_note_and_the_others_load(tmp_path):
+    box = trimesh.creation.box(extents=[2.0, 1.0, 4.0])
+    obj = "".join(f"v {x} {y} {z}\n" for x, y, z in box.vertices)
+    obj += "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in box.faces)
+    entry = {"doorOrWindow": "false", "id": "Test#a", "name": "Box A", "model": "/test/boxa/box.obj",
+             "width": "10", "height": "5", "depth": "20", "creator": "Alice"}
+    _fake_catalogue(tmp_path / "sh3d", [entry], obj, "")
+    (tmp_path / "sh3d" / "Broken.sh3f").write_bytes(b"not a zip")
+    with zipfile.ZipFile(tmp_path / "sh3d" / "NoProps.sh3f", "w") as zf:
+        zf.writestr("readme.txt", "no catalogue here")
+    notes: list[str] = []
+    with pytest.warns(AssetSourceWarning, match="skipped Sweet Home 3D catalogue"):
+        recs = sh3d_objects(tmp_path / "sh3d", faces=500, notes=notes)
+    assert [r.meta["catalog_id"] for r in recs] == ["Test#a"]
+    assert sum("Broken.sh3f" in n for n in notes) == 1 and sum("NoProps.sh3f" in n for n in notes) == 1
+
+
 def test_real_sweet_home_catalogue_when_installed():
     if not list(Path(SH3D_DIR).glob("*.sh3f")):
         pytest.skip("sweethome3d-furniture is not installed")

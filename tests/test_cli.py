@@ -207,8 +207,24 @@ def test_train_flags_apply_together_whatever_their_order(capsys):
     applied at once, so no order of them is refused."""
     flags = [["--loss.beta", "0"], ["--loss.gamma", "0"], ["--network.aux-heads", "false"]]
     for order in (flags, flags[::-1], [flags[2], flags[0], flags[1]]):
-        assert main(["train", "--preset", "tiny", *sum(order, []), "--print-config"]) == 0
+        assert main(["train", "--preset", "tiny", *[a for f in order for a in f], "--print-config"]) == 0
         cfg = json.loads(capsys.readouterr().out)
         assert cfg["network"]["aux_heads"] is False and cfg["loss"]["beta"] == 0 and cfg["loss"]["gamma"] == 0
     with pytest.raises(SystemExit, match="deepim-warp train: network.aux_heads: the flow loss"):  # at the end
         main(["train", "--preset", "tiny", "--network.aux-heads", "false", "--print-config"])
+
+
+def test_assets_pack_demo_keeps_an_explicit_zero_backgrounds(tmp_path, monkeypatch, capsys):
+    import deepim_warp.training.assets as assets_mod
+
+    seen = []
+
+    def fake_pack(out, **kw):
+        seen.append(kw["max_backgrounds"])
+        raise SystemExit(0)  # stop before anything is written or printed
+
+    monkeypatch.setattr(assets_mod, "pack_assets", fake_pack)
+    for extra in ([], ["--max-backgrounds", "0"], ["--max-backgrounds", "3"]):
+        with pytest.raises(SystemExit):
+            main(["assets", "pack", "--demo", "--out", str(tmp_path / "b.npz"), *extra])
+    assert seen == [8, 0, 3]

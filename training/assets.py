@@ -519,8 +519,13 @@ def sh3d_objects(
         return []
     todo = []
     for pack in packs:
-        with zipfile.ZipFile(pack) as zf:
-            text = zf.read("PluginFurnitureCatalog.properties").decode("latin-1")
+        try:
+            with zipfile.ZipFile(pack) as zf:
+                text = zf.read("PluginFurnitureCatalog.properties").decode("latin-1")
+        except (zipfile.BadZipFile, KeyError, OSError) as exc:  # one broken catalogue: skip it, keep the rest
+            _note(notes, f"skipped Sweet Home 3D catalogue {pack.name}: not a readable furniture catalogue "
+                         f"({type(exc).__name__}: {exc})")
+            continue
         for e in _read_catalog(text):
             try:
                 dims = [float(e["width"]), float(e["depth"]), float(e["height"])]
