@@ -7,6 +7,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import signal
 import socket
 import time
@@ -44,7 +45,7 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from deepim_warp.cli import main
-from deepim_warp.network import DeepIMNet, load_model, save_model
+from deepim_warp.network import DeepIMNet, load_model, save_model, trained_iterations
 
 LOSS_KEYS = ("loss", "pose", "flow", "mask", "pose_init", "pose_it0", "pose_it1")
 
@@ -202,6 +203,129 @@ def test_warm_restart_from_the_portable_snapshot(tmp_path, bundle):
         rest = train(cfg, device="cpu", assets_path=bundle, progress=False, resume=True)
     assert rest.finished and [r["step"] for r in rest.rows] == [3]
     assert load_checkpoint(run / CHECKPOINT_NAME)["step"] == 3
+
+
+def _warm_restarted(tmp_path, bundle, name: str, **kw):
+    """A run stopped at step 2 whose checkpoint is gone (only the snapshot travelled), copied to ``name``."""
+    cfg = _cfg(tmp_path, "base", **kw)
+    train(cfg, device="cpu", assets_path=bundle, progress=False, max_steps=2)
+    (tmp_path / "base" / CHECKPOINT_NAME).unlink()
+    shutil.copytree(tmp_path / "base", tmp_path / name)
+    return cfg, replace_path(cfg, "out_dir", str(tmp_path / name))
+
+
+@pytest.mark.filterwarnings(r"ignore:config. resuming .* changed fields \['out_dir'\]:UserWarning")
+def test_resume_inside_the_re_warm_window_of_a_warm_restart_keeps_re_warming(tmp_path, bundle):
+    # Warm restart at step 2 (lr re-warmed over 4 steps), a checkpoint at 4, an exact resume from it: step 5's lr
+    # (and every loss) is the uninterrupted warm-restarted run's, the re-warm factor 3/4 included.
+    cfg, chunked = _warm_restarted(tmp_path, bundle, "chunked", total_steps=8, warmup_steps=4, checkpoint_interval=2)
+    with pytest.warns(UserWarning, match="warm restart"):
+        full = train(cfg, device="cpu", assets_path=bundle, progress=False, resume=True, max_steps=5)
+    with pytest.warns(UserWarning, match="warm restart"):
+        a = train(chunked, device="cpu", assets_path=bundle, progress=False, resume=True, max_steps=4)
+    assert load_checkpoint(tmp_path / "chunked" / CHECKPOINT_NAME)["restart_step"] == 2
+    b = train(chunked, device="cpu", assets_path=bundle, progress=False, resume=True, max_steps=5)
+    rows = a.rows + b.rows
+    assert [r["step"] for r in rows] == [r["step"] for r in full.rows] == [3, 4, 5]
+    for ra, rb in zip(full.rows, rows, strict=True):
+        assert ra["lr"] == rb["lr"] and all(ra[k] == rb[k] for k in LOSS_KEYS), ra["step"]
+    assert rows[-1]["lr"] == pytest.approx(cfg.lr_at(4) * 3 / 4)
+
+    # A checkpoint written before restart_step was recorded reads as a run without a warm restart.
+    path = tmp_path / "chunked" / CHECKPOINT_NAME
+    old = torch.load(path, weights_only=True)
+    del old["restart_step"], old["interval"]
+    torch.save(old, path)
+    ckpt = load_checkpoint(path)
+    assert ckpt["restart_step"] is None and ckpt["interval"]["steps"] == 0
+    assert train(chunked, device="cpu", assets_path=bundle, progress=False, resume=True, max_steps=5).step == 5
+
+
+def test_snapshot_refines_with_the_runs_update_zoom_and_iterations(tmp_path, bundle):
+    cfg = _cfg(tmp_path, "run", total_steps=1, delta_mode="camera", zoom_lambda=1.2, train_iter=3)
+    train(cfg, device="cpu", assets_path=bundle, progress=False)
+    run = tmp_path / "run"
+    for name in (MODEL_NAME, SNAPSHOT_NAME):  # the snapshot is a weights file as the export is
+        net = load_model(run / name)
+        assert (net.delta_mode, net.zoom_lambda, trained_iterations(run / name)) == ("camera", 1.2, 3), name
+
+
+def test_snapshot_files_of_two_steps_are_refused(tmp_path, bundle, monkeypatch):
+    # A kill between the snapshot's two writes at step 2 (save_file writes the aux file, the second): step 2's
+    # weights beside step 1's aux file and step.
+    real, calls = train_mod.save_file, []
+
+    def killed_on_the_second(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt("killed")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(train_mod, "save_file", killed_on_the_second)
+    cfg = _cfg(tmp_path, "run", total_steps=2, checkpoint_interval=1)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, device="cpu", assets_path=bundle, progress=False)
+    monkeypatch.undo()
+    run = tmp_path / "run"
+    assert load_checkpoint(run / CHECKPOINT_NAME)["step"] == 2
+    with pytest.raises(ValueError, match=r"records step 1.*of step 2.*resume from checkpoint\.pt"):
+        load_snapshot(run)
+    (run / CHECKPOINT_NAME).unlink()  # a fresh machine with only the snapshot: no warm restart from a mixed pair
+    with pytest.raises(ValueError, match=r"records step 1.*of a later step"):
+        train(cfg, device="cpu", assets_path=bundle, progress=False, resume=True)
+
+    # A snapshot written before the aux file recorded its main file's digest loads unchecked.
+    aux = run / SNAPSHOT_AUX_NAME
+    with safe_open(str(aux), framework="pt") as f:
+        meta = f.metadata()
+    del meta["main_sha256"]
+    save_file(load_file(str(aux)), str(aux), metadata=meta)
+    assert load_snapshot(run)["step"] == 1
+
+
+def test_a_stop_inside_a_log_interval_logs_the_whole_interval_after_resume(tmp_path, bundle):
+    # One row per 4 steps; the first chunk stops at step 3 (a checkpoint at 2, the stop's at 3): the row at
+    # step 4 averages steps 1 to 4, as the uninterrupted run's.
+    full = train(_cfg(tmp_path, "full", total_steps=4, log_interval=4), device="cpu", assets_path=bundle,
+                 progress=False)
+    cfg = _cfg(tmp_path, "chunk", total_steps=4, log_interval=4)
+    first = train(cfg, device="cpu", assets_path=bundle, progress=False, max_steps=3)
+    assert first.rows == [] and load_checkpoint(tmp_path / "chunk" / CHECKPOINT_NAME)["interval"]["steps"] == 3
+    rest = train(cfg, device="cpu", assets_path=bundle, progress=False, resume=True)
+    assert [r["step"] for r in full.rows] == [r["step"] for r in rest.rows] == [4]
+    assert all(rest.rows[0][k] == full.rows[0][k] for k in LOSS_KEYS)
+    assert rest.rows[0]["samples_per_s"] > 0 and rest.rows[0]["step_ms"] > 0
+    log_full, log_chunk = _rows(tmp_path / "full" / LOG_NAME), _rows(tmp_path / "chunk" / LOG_NAME)
+    assert [[r[k] for k in LOSS_KEYS] for r in log_full] == [[r[k] for k in LOSS_KEYS] for r in log_chunk]
+
+
+def test_resume_with_another_train_iter_keeps_the_earlier_log_rows(tmp_path, bundle):
+    cfg = _cfg(tmp_path, "run", total_steps=3)
+    train(cfg, device="cpu", assets_path=bundle, progress=False, max_steps=2)
+    before = _rows(tmp_path / "run" / LOG_NAME)
+    with pytest.warns(UserWarning) as record:
+        train(replace_path(cfg, "train_iter", 3), device="cpu", assets_path=bundle, progress=False, resume=True)
+    assert any("added ['pose_it2']" in str(w.message) and "kept" in str(w.message) for w in record)
+    after = _rows(tmp_path / "run" / LOG_NAME)
+    assert [r["step"] for r in after] == ["1", "2", "3"]
+    for old, new in zip(before, after[:2], strict=True):  # the earlier rows, an empty cell for pose_it2
+        assert new["pose_it2"] == "" and all(new[k] == old[k] for k in old)
+    assert after[2]["pose_it2"] != ""
+
+    # Fewer iterations: the dropped column's values go, the others stay.
+    with pytest.warns(UserWarning, match=r"dropped \['pose_it1', 'pose_it2'\]"):
+        train_mod._prepare_log(tmp_path / "run" / LOG_NAME, train_mod._log_columns(replace_path(cfg, "train_iter", 1)),
+                               keep_until=3)
+    short = _rows(tmp_path / "run" / LOG_NAME)
+    assert [r["pose_it0"] for r in short] == [r["pose_it0"] for r in after] and "pose_it1" not in short[0]
+
+
+def test_export_false_never_exports_even_with_an_export_path(tmp_path, bundle):
+    target = tmp_path / "w.safetensors"
+    res = train(_cfg(tmp_path, "run", total_steps=1), device="cpu", assets_path=bundle, progress=False,
+                export=False, export_path=target)
+    assert res.finished and res.export_path is None and not target.exists()
+    assert not (tmp_path / "run" / MODEL_NAME).exists()
 
 
 def test_init_weights_fine_tunes_from_an_exported_file(tmp_path, bundle):

@@ -59,15 +59,17 @@ bar shows the step, the losses, samples/s and the rendering share. At every chec
 (:func:`deepim_warp.training.curves.plot_curves`) redraws the log as learning curves.
 
 Checkpoints (rank 0 writes, atomically: temporary file, then ``os.replace``) hold the model, the optimizer,
-the step, every rank's random-generator states and the resolved config; ``resume=True`` continues from
-``out_dir/checkpoint.pt`` to the same step, so the next step's losses are those of an uninterrupted run (on
-CPU bit for bit; on CUDA up to the nondeterminism of cuDNN). ``max_minutes`` (and SIGTERM / SIGINT)
-checkpoint and stop cleanly after the current step, so a run can be spread over several commands of a few
-minutes each. Beside every checkpoint goes a portable **snapshot** (:data:`SNAPSHOT_NAME`,
-:data:`SNAPSHOT_AUX_NAME`: all weights in bfloat16, with the step and the config, about 20 MB for
-``h100_20min`` against the checkpoint's 115 MB), for moving a run where the checkpoint does not fit (a
-fresh machine reached through a 64 MiB transfer): resuming from it alone is a warm restart (the weights
-continue, the optimizer state restarts with a re-warmed learning rate), not an exact one. At the end the
+the step, every rank's random-generator states, the resolved config, the step of the warm restart the run
+continues (its learning rate re-warms from there) and the log interval in progress (its loss sums, so the row
+that closes it averages all its steps); ``resume=True`` continues from ``out_dir/checkpoint.pt`` to the same
+step, so the next step's losses and log rows are those of an uninterrupted run (on CPU bit for bit; on CUDA up
+to the nondeterminism of cuDNN). ``max_minutes`` (and SIGTERM / SIGINT) checkpoint and stop cleanly after
+the current step, so a run can be spread over several commands of a few minutes each. Beside every checkpoint
+goes a portable **snapshot** (:data:`SNAPSHOT_NAME`, :data:`SNAPSHOT_AUX_NAME`: all weights in bfloat16, with
+the step and the config, about 20 MB for ``h100_20min`` against the checkpoint's 115 MB), for moving a run
+where the checkpoint does not fit (a fresh machine reached through a 64 MiB transfer): resuming from it alone
+is a warm restart (the weights continue, the optimizer state restarts with a re-warmed learning rate), not an
+exact one. Its two files are checked to be of one step (:func:`load_snapshot`). At the end the
 weights are exported with :func:`deepim_warp.network.save_model` (auxiliary heads dropped; bfloat16 when
 float32 would exceed the size budget).
 
@@ -79,6 +81,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import json
 import os
 import signal
@@ -542,7 +545,11 @@ def _init_from_weights(model: DeepIMNet, config: TrainConfig) -> None:
     aux_path = path.parent / SNAPSHOT_AUX_NAME
     if path.name == SNAPSHOT_NAME and aux_path.is_file() and want.aux_heads:
         own = model.state_dict()
-        aux = {k: v.float() for k, v in load_file(str(aux_path)).items()}
+        try:  # load_snapshot also checks that the two files are of one step
+            snap = load_snapshot(path.parent)["model"]
+        except ValueError as e:
+            raise ValueError(f"init_weights: {e}") from None
+        aux = {k: v for k, v in snap.items() if k.startswith("aux.")}
         wrong = sorted(k for k in set(aux) | {k for k in own if k.startswith("aux.")}
                        if k not in own or k not in aux or own[k].shape != aux[k].shape)
         if wrong:
@@ -555,8 +562,14 @@ def _init_from_weights(model: DeepIMNet, config: TrainConfig) -> None:
         raise RuntimeError(f"init_weights: {path} does not match the network's tensors: {stray[:5]}")
 
 
-def _save_checkpoint(state: _State, step: int, elapsed: float, path: Path) -> None:
-    """Gather every rank's RNG state; rank 0 writes the checkpoint atomically."""
+def _save_checkpoint(state: _State, step: int, elapsed: float, path: Path, restart_step: int | None = None,
+                     interval: dict | None = None) -> None:
+    """Gather every rank's RNG state; rank 0 writes the checkpoint atomically.
+
+    ``restart_step``: the step of the warm restart this run continues (its learning rate is re-warmed from
+    there), or None. ``interval``: the log interval in progress (``{"sums", "steps", "seconds"}``: the loss
+    terms summed over its steps so far, their count, its wall-clock seconds), so that a resumed run logs the
+    row that closes it over all its steps."""
     rngs = state.ctx.gather_objects({k: (v.cpu() if v is not None else None) for k, v in _rng_state(state).items()})
     if state.ctx.is_main:
         _atomic_torch_save(
@@ -570,6 +583,8 @@ def _save_checkpoint(state: _State, step: int, elapsed: float, path: Path) -> No
                 "rng": rngs,
                 "world_size": state.ctx.world_size,
                 "train_seconds": elapsed,
+                "restart_step": restart_step,
+                "interval": interval if interval is not None else {"sums": {}, "steps": 0, "seconds": 0.0},
             },
             path,
         )
@@ -595,7 +610,10 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
 
     Returns:
         A dict with ``step``, ``config`` (a :class:`TrainConfig`), ``model`` and ``optimizer`` state dicts,
-        ``rng`` (one entry per rank), ``world_size`` and ``train_seconds``.
+        ``rng`` (one entry per rank), ``world_size``, ``train_seconds``, ``restart_step`` (the step of the warm
+        restart whose re-warmed learning rate the run continues, or None) and ``interval`` (the log interval in
+        progress: ``sums`` of the loss terms over its ``steps``, and its ``seconds``). Checkpoints written before
+        the last two were recorded read as None and an empty interval.
 
     Raises:
         FileNotFoundError: no file at ``path``. ValueError: not a deepim-warp training checkpoint.
@@ -611,20 +629,43 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
         raise ValueError(f"path: {path} is not a deepim-warp training checkpoint (format {_CKPT_FORMAT!r})")
     ckpt = dict(ckpt)
     ckpt["config"] = config_from_dict(TrainConfig, ckpt["config"])
+    ckpt.setdefault("restart_step", None)
+    ckpt.setdefault("interval", {"sums": {}, "steps": 0, "seconds": 0.0})
     return ckpt
+
+
+def _pose_network(model: DeepIMNet, config: TrainConfig) -> DeepIMNet:
+    """A copy of the trained network as refine() loads it: auxiliary heads dropped, and the pose update
+    (``delta_mode``) and zoom (``zoom_lambda``) it was trained with, which refine() must use with it."""
+    net = DeepIMNet(dataclasses.replace(model.config, aux_heads=False))
+    state = {k: v for k, v in model.state_dict().items() if not k.startswith("aux.")}
+    net.load_state_dict(state, strict=True)
+    net.delta_mode, net.zoom_lambda = config.delta_mode, config.zoom_lambda
+    return net
+
+
+def _file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def _write_snapshot(model: DeepIMNet, config: TrainConfig, step: int, train_seconds: float, out_dir: Path) -> None:
     """The portable snapshot: all weights in bfloat16 in two files of about 12 and 6 MiB (h100_20min), small
-    enough to travel where the full checkpoint (weights, Adam moments: ~115 MB) cannot."""
-    net_cfg = dataclasses.replace(model.config, aux_heads=False)
-    main = DeepIMNet(net_cfg)
-    state = model.state_dict()
-    main.load_state_dict({k: v for k, v in state.items() if not k.startswith("aux.")}, strict=True)
-    save_model(main, out_dir / SNAPSHOT_NAME, dtype=torch.bfloat16)
-    aux = {k: v.detach().to("cpu", torch.bfloat16).contiguous() for k, v in state.items() if k.startswith("aux.")}
+    enough to travel where the full checkpoint (weights, Adam moments: ~115 MB) cannot.
+
+    The pose network (a weights file, as :func:`export_weights` writes it) goes first, then the aux file, whose
+    metadata holds the step and the main file's SHA-256: a run killed between the two writes leaves a main file
+    that the aux file does not describe, which :func:`load_snapshot` refuses instead of labelling the newer
+    weights with the older step."""
+    main_path = save_model(_pose_network(model, config), out_dir / SNAPSHOT_NAME, dtype=torch.bfloat16,
+                           train_iter=config.train_iter)
+    aux = {k: v.detach().to("cpu", torch.bfloat16).contiguous()
+           for k, v in model.state_dict().items() if k.startswith("aux.")}
     meta = {"format": _SNAPSHOT_FORMAT, "step": str(step), "train_seconds": repr(float(train_seconds)),
-            "config": json.dumps(config.to_dict(), sort_keys=True)}
+            "config": json.dumps(config.to_dict(), sort_keys=True), "main_sha256": _file_sha256(main_path)}
     atomic_write(out_dir / SNAPSHOT_AUX_NAME, lambda tmp: save_file(aux, str(tmp), metadata=meta))
 
 
@@ -636,7 +677,10 @@ def load_snapshot(out_dir: str | os.PathLike) -> dict:
         heads included)}``.
 
     Raises:
-        FileNotFoundError: a snapshot file is missing. ValueError: not a deepim-warp snapshot.
+        FileNotFoundError: a snapshot file is missing.
+        ValueError: not a deepim-warp snapshot, or its two files are not of the same step (a run stopped between
+            their writes). Snapshots written before the aux file recorded the main file's digest are not
+            checked.
     """
     out_dir = Path(out_dir)
     main_path, aux_path = out_dir / SNAPSHOT_NAME, out_dir / SNAPSHOT_AUX_NAME
@@ -647,10 +691,22 @@ def load_snapshot(out_dir: str | os.PathLike) -> dict:
         meta = f.metadata() or {}
     if meta.get("format") != _SNAPSHOT_FORMAT:
         raise ValueError(f"out_dir: {aux_path} is not a deepim-warp training snapshot")
+    step = int(meta["step"])
+    if "main_sha256" in meta and _file_sha256(main_path) != meta["main_sha256"]:
+        # The main file is written first: one the aux file does not describe is of a later step.
+        later = "of a later step"
+        with suppress(FileNotFoundError, ValueError):  # the checkpoint is written just before the snapshot
+            later = f"of step {load_checkpoint(out_dir / CHECKPOINT_NAME)['step']}, that of {CHECKPOINT_NAME}"
+        raise ValueError(
+            f"out_dir: the snapshot in {out_dir} is not one unit: {aux_path.name} records step {step}, but "
+            f"{main_path.name} holds other weights (most likely {later}: the run was stopped between the two "
+            f"writes); resume from {CHECKPOINT_NAME} where there is one, or restore both snapshot files of one "
+            f"step (e.g. copied together from the run's machine), or remove both to start the run afresh"
+        )
     state = {k: v.float() for k, v in load_model(main_path).state_dict().items()}
     state.update({k: v.float() for k, v in load_file(str(aux_path)).items()})
     config = config_from_dict(TrainConfig, json.loads(meta["config"]))
-    return {"step": int(meta["step"]), "train_seconds": float(meta.get("train_seconds", 0.0)), "config": config,
+    return {"step": step, "train_seconds": float(meta.get("train_seconds", 0.0)), "config": config,
             "model": state}
 
 
@@ -674,11 +730,7 @@ def export_weights(model: DeepIMNet, config: TrainConfig, path: str | os.PathLik
     Raises:
         ValueError: the written file exceeds ``config.max_export_mb`` (the message gives both sizes).
     """
-    net_cfg = dataclasses.replace(model.config, aux_heads=False)
-    export = DeepIMNet(net_cfg)
-    state = {k: v for k, v in model.state_dict().items() if not k.startswith("aux.")}
-    export.load_state_dict(state, strict=True)
-    export.delta_mode, export.zoom_lambda = config.delta_mode, config.zoom_lambda  # how refine() must use it
+    export = _pose_network(model, config)
     n = count_parameters(export)
     budget = config.max_export_mb * 1e6
     if config.export_dtype == "float32":
@@ -702,10 +754,14 @@ def export_weights(model: DeepIMNet, config: TrainConfig, path: str | os.PathLik
 # the CSV log
 
 
+def _loss_columns(cfg: TrainConfig) -> list[str]:
+    """The loss terms a step reports (:meth:`_StepLosses.read`) and a log row averages."""
+    return ["loss", "pose", "flow", "mask", "pose_init"] + [f"pose_it{i}" for i in range(cfg.train_iter)]
+
+
 def _log_columns(cfg: TrainConfig) -> list[str]:
     return (
-        ["step", "lr", "loss", "pose", "flow", "mask"]
-        + ["pose_init"] + [f"pose_it{i}" for i in range(cfg.train_iter)]
+        ["step", "lr"] + _loss_columns(cfg)
         + ["samples_per_s", "sample_iters_per_s", "step_ms", "profiled_step_ms"]
         + [f"share_{p}" for p in PHASES]
         + ["train_seconds"]
@@ -713,13 +769,22 @@ def _log_columns(cfg: TrainConfig) -> list[str]:
 
 
 def _prepare_log(path: Path, columns: list[str], keep_until: int) -> None:
-    """Start the CSV, or on resume keep only the rows up to the checkpoint's step (rewritten atomically)."""
+    """Start the CSV, or on resume keep only the rows up to the checkpoint's step (rewritten atomically).
+
+    Where the columns changed (a resume with another ``train_iter`` has other ``pose_itK`` columns), the earlier
+    rows are kept under the new header: a new column's cells stay empty, a dropped column's values go, and a
+    warning says which."""
     rows = []
     if path.is_file() and keep_until > 0:
         with open(path, newline="") as f:
             reader = csv.DictReader(f)
-            if reader.fieldnames == columns:
-                rows = [r for r in reader if int(r["step"]) <= keep_until]
+            old = list(reader.fieldnames or [])
+            rows = [{k: r.get(k) or "" for k in columns} for r in reader if int(r["step"]) <= keep_until]
+        added = [c for c in columns if c not in old]
+        dropped = [c for c in old if c not in columns]
+        if rows and (added or dropped):
+            warnings.warn(f"log: {path}'s columns change (added {added}, dropped {dropped}); its {len(rows)} earlier "
+                          "rows are kept under the new header, empty in the added columns", stacklevel=4)
 
     def write(tmp: Path) -> None:
         with open(tmp, "w", newline="") as f:
@@ -803,8 +868,9 @@ def train(
         max_steps: stop (with a checkpoint) once the run reaches this step, before ``total_steps``.
         assets_path: the asset bundle to train on (``deepim-warp assets pack``); None: the bundled default.
         progress: show a tqdm progress bar (rank 0).
-        export: export the weights (:func:`export_weights`) when the run finishes.
-        export_path: where to export them; None: ``out_dir/model.safetensors``.
+        export: export the weights (:func:`export_weights`) when the run finishes; False: no export, whatever
+            ``export_path`` says.
+        export_path: where to export them (with ``export=True``); None: ``out_dir/model.safetensors``.
         on_step: called after every step (e.g. a ``torch.profiler.profile``'s ``step``; the loop names its
             phases with ``record_function("phase:NAME")``).
 
@@ -830,7 +896,9 @@ def train(
     cudnn_benchmark = torch.backends.cudnn.benchmark
     torch.backends.cudnn.benchmark = ctx.device.type == "cuda"
     try:
-        export_to = Path(export_path) if export_path is not None else (out_dir / MODEL_NAME if export else None)
+        export_to = None
+        if export:  # export_path only says where: export=False never exports
+            export_to = Path(export_path) if export_path is not None else out_dir / MODEL_NAME
         return _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, export_to, t_start,
                     out_dir, ckpt_path, on_step)
     finally:
@@ -884,10 +952,14 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
     state = _State(config, ctx, model, net, optimizer, assets, objects, generator, _resolve_amp(config, dev))
 
     start_step, train_seconds, restart_step = 0, 0.0, None
+    resumed_interval = {"sums": {}, "steps": 0, "seconds": 0.0}
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         start_step, train_seconds = int(ckpt["step"]), float(ckpt["train_seconds"])
+        # A run that continues a warm restart keeps re-warming its learning rate from that restart's step.
+        restart_step = None if ckpt["restart_step"] is None else int(ckpt["restart_step"])
+        resumed_interval = ckpt["interval"]
         rngs = ckpt["rng"]
         if ctx.rank < len(rngs):
             _set_rng_state(state, rngs[ctx.rank])
@@ -925,10 +997,20 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
     step = start_step
     result = TrainResult(step=start_step, finished=done(), stop_reason=None, model=model)
     bar = _ProgressBar(config, start_step, train_seconds, ctx.world_size) if progress and ctx.is_main else None
+    # The log interval in progress: the loss terms summed over its steps, as a checkpoint left them (a stop in
+    # the middle of an interval), so that its row averages all its steps as an uninterrupted run's does.
     interval: dict[str, float] = {}
-    timer = _Timer(dev)
-    t_interval = time.perf_counter()
     steps_in_interval = 0
+    if resumed_interval["steps"] > 0:
+        if set(resumed_interval["sums"]) == set(_loss_columns(config)):
+            interval = {k: float(v) for k, v in resumed_interval["sums"].items()}
+            steps_in_interval = int(resumed_interval["steps"])
+        elif ctx.is_main:  # train_iter changed: the saved sums have other pose_itK terms
+            warnings.warn(f"log: the {resumed_interval['steps']} steps of the log interval before step {start_step} "
+                          "reported other loss terms (train_iter changed); the next row averages the resumed "
+                          "steps only", stacklevel=3)
+    timer = _Timer(dev)
+    t_interval = time.perf_counter() - (float(resumed_interval["seconds"]) if steps_in_interval else 0.0)
     step_times: list[float] = []
     pending: list[_StepLosses] = []  # launched steps whose losses the host has not read yet (at most one)
     # Each step's time and stop requests, agreed over the ranks (max) and read one step late under DDP
@@ -941,6 +1023,13 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
         while pending:
             for k, v in pending.pop(0).read().items():
                 interval[k] = interval.get(k, 0.0) + v
+
+    def save_checkpoint() -> None:
+        """Checkpoint the run at ``step`` (every pending step read), with the log interval in progress."""
+        progress_so_far = {"sums": dict(interval), "steps": steps_in_interval,
+                           "seconds": time.perf_counter() - t_interval}
+        _save_checkpoint(state, step, train_seconds, ckpt_path, restart_step=restart_step, interval=progress_so_far)
+        result.checkpoint_path = ckpt_path if ctx.is_main else None
 
     def settle(keep: int) -> str | None:
         """Read the agreed step figures but the last ``keep``: the steps' time into ``train_seconds`` and a stop
@@ -1037,8 +1126,7 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
                     read_pending()  # a checkpoint follows only steps whose losses and time were read
                     reason = settle(keep=0) or reason
                     if not done():
-                        _save_checkpoint(state, step, train_seconds, ckpt_path)
-                        result.checkpoint_path = ckpt_path if ctx.is_main else None
+                        save_checkpoint()
                 if reason is not None:
                     result.stop_reason = reason
                     break
@@ -1054,8 +1142,7 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
     result.step = step
     result.finished = done()
     if step > start_step or not ckpt_path.is_file():
-        _save_checkpoint(state, step, train_seconds, ckpt_path)  # with the snapshot
-        result.checkpoint_path = ckpt_path if ctx.is_main else None
+        save_checkpoint()  # with the snapshot
     if result.finished and export_to is not None and ctx.is_main:
         result.export_path = export_weights(model, config, export_to)
     ctx.barrier()
