@@ -22,13 +22,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from deepim_warp.bench import machine, size_arg, timeit
+from deepim_warp.files import atomic_write
 from deepim_warp.fused import space_to_depth_conv, space_to_depth_input, space_to_depth_weight
 
 VARIANTS = ("direct", "s2d", "s2d_conv")
@@ -99,10 +99,8 @@ def main() -> None:
                     rows.append(row)
                     print(f"| {h}x{w} | {b} | {width} | {pass_} | "
                           f"{' | '.join(f'{ms[v]:.3f}' for v in VARIANTS)} | {diff:.1e} |", flush=True)
-                    if args.json:
-                        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-                        with open(args.json, "w") as f:
-                            json.dump(rows, f, indent=1)
+                    if args.json:  # rewritten after every row, atomically: a run cut short keeps its rows
+                        atomic_write(args.json, lambda tmp: tmp.write_text(json.dumps(rows, indent=1)))
 
 
 if __name__ == "__main__":

@@ -12,7 +12,11 @@
 #      target's 480x640 network input and at the h100_20min preset's 192x256, then at 480x640 with conv1 as a
 #      space-to-depth convolution; and a kernel profile of three steps at 480x640, per phase).
 # Each step gets what is left of the budget (a step cut short keeps what it wrote; the tests at most a quarter
-# of it, so a short call still reaches the tables); outputs go to OUT_DIR.
+# of it, so a short call still reaches the tables); outputs go to OUT_DIR. At the end of its share a step gets
+# SIGTERM, and SIGKILL 10 s later if it is still running (train_throughput.py stops at the end of a training
+# step, which can take that long), so the suite may run up to 10 s past its budget. The suite exits with the
+# highest exit status of its steps (0 when all succeeded; 124: a step ran out of time, 137: it was then killed),
+# after its final pack, and each step's log ends with its own (rc=N).
 #
 # Usage: bash benchmarks/gpu_suite.sh OUT_DIR [SECONDS] (default 540). STEPS (default "tests conv1 pointwise
 # render refine queue throughput") picks the steps, so a host that may be taken back mid-call can run them as several short
@@ -50,14 +54,19 @@ kornia.__version__)" >> "$out/gpu.txt" 2>&1
 cat "$out/gpu.txt"
 
 # run NAME LABEL SECONDS LOG TAIL CMD...: where STEPS has NAME, CMD under `timeout` (at most SECONDS of what is
-# left), its output and exit status in OUT_DIR/LOG, the last TAIL lines of it echoed.
+# left, then SIGTERM, then SIGKILL 10 s later), its output and exit status in OUT_DIR/LOG, the last TAIL lines of
+# it echoed; the highest exit status so far in `worst`.
+worst=0
 run() {
-  local name=$1 label=$2 secs=$3 log=$out/$4 n=$5
+  local name=$1 label=$2 secs=$3 log=$out/$4 n=$5 rc
   shift 5
   want "$name" || return 0
   step "$label"
-  timeout "$(cap "$secs")" "$@" > "$log" 2>&1
-  echo "rc=$?" >> "$log"; tail -n "$n" "$log"
+  timeout -k 10 "$(cap "$secs")" "$@" > "$log" 2>&1
+  rc=$?
+  echo "rc=$rc" >> "$log"; tail -n "$n" "$log"
+  if (( rc > worst )); then worst=$rc; fi
+  return 0
 }
 
 run tests "tests (CUDA cases)" $(( budget / 4 < 120 ? budget / 4 : 120 )) tests_cuda.txt 6 \
@@ -81,3 +90,4 @@ run throughput "training throughput" 200 train_throughput.txt 15 \
   --conv1-s2d
 step "done"
 pack
+exit "$worst"

@@ -14,6 +14,8 @@
 # eval_run/ and eval_bundled/ (eval.json and the overlays). PACK=FILE.tgz keeps an archive of OUT_DIR, without
 # the weights and the overlay PNGs, up to date after every step, and copies the weights and the run's snapshot
 # beside it (see gpu_layout.sh), so that a run the host takes with it can go on elsewhere.
+# Exits, after the last pack, with the training command's exit status where it failed, else the export's, else
+# the first failed evaluation's (0: all succeeded); each log (train.txt, export.txt, eval_*.txt) ends with rc=N.
 set -u
 out=${1:?usage: gpu_train.sh OUT_DIR MINUTES [RUN_DIR] [-- train arguments]}
 minutes=${2:?usage: gpu_train.sh OUT_DIR MINUTES [RUN_DIR] [-- train arguments]}
@@ -36,10 +38,15 @@ if [[ -f $run/checkpoint.pt || ( -f $run/snapshot.safetensors && -f $run/snapsho
 else
   $cli train --out-dir "$run" --max-minutes "$minutes" "${a[@]}" --no-progress "$@" 2>&1 | tee "$out/train.txt"
 fi
-echo "rc=${PIPESTATUS[0]}" >> "$out/train.txt"
+rc=${PIPESTATUS[0]}
+echo "rc=$rc" >> "$out/train.txt"
 cp "$run"/log.csv "$run"/curves.png "$run"/config.json "$out"/ 2>/dev/null
 pack
+# keep RC: the exit status of the first failed step (training first), 0 while all succeeded.
+keep() { (( rc == 0 )) && rc=$1; return 0; }
+rm -f "$out/model.safetensors"  # an older chunk's weights must not pass for this one's if the export fails
 $cli train --out-dir "$run" --export-only --export-to "$out/model.safetensors" > "$out/export.txt" 2>&1
+s=$?; echo "rc=$s" >> "$out/export.txt"; keep "$s"
 if [[ -n ${PACK:-} ]]; then
   for f in "$out/model.safetensors" "$run/snapshot.safetensors" "$run/snapshot_aux.safetensors"; do
     [[ -f $f ]] && cp "$f" "$(dirname "$PACK")/"
@@ -49,9 +56,12 @@ pack
 if (( n > 0 )) && [[ -f $out/model.safetensors ]]; then
   $cli eval --weights "$out/model.safetensors" "${a[@]}" --train-config "$run/config.json" --n "$n" \
     --out-dir "$out/eval_run" --no-progress > "$out/eval_run.txt" 2>&1
+  s=$?; echo "rc=$s" >> "$out/eval_run.txt"; keep "$s"
   pack
   $cli eval "${a[@]}" --train-config "$run/config.json" --n "$n" --out-dir "$out/eval_bundled" --no-progress \
     > "$out/eval_bundled.txt" 2>&1
+  s=$?; echo "rc=$s" >> "$out/eval_bundled.txt"; keep "$s"
   pack
   tail -n 30 "$out/eval_run.txt" "$out/eval_bundled.txt"
 fi
+exit "$rc"

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 
 import torch
 import torch.nn.functional as F
@@ -44,6 +43,7 @@ import torch.nn.functional as F
 import deepim_warp.fused as fused
 import deepim_warp.network as network
 from deepim_warp.bench import machine, size_arg, timeit
+from deepim_warp.files import atomic_write
 from deepim_warp.network import _ENCODER
 
 _SLOPE = 0.1
@@ -99,10 +99,8 @@ def main() -> None:
     result = {"machine": machine(device), "dtype": str(dtype), "bias_act": [], "upsample": []}
 
     def dump():
-        if args.json:
-            os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-            with open(args.json, "w") as f:
-                json.dump(result, f, indent=1)
+        if args.json:  # rewritten after every row, atomically: a run cut short keeps its rows
+            atomic_write(args.json, lambda tmp: tmp.write_text(json.dumps(result, indent=1)))
 
     acts = ("torch", "warp x1", "warp runs", "warp")
     print(f"# bias + LeakyReLU over the 10 encoder activations of one forward pass, {dtype}, on {machine(device)}")

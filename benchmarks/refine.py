@@ -37,6 +37,7 @@ import torch
 import warp as wp
 
 from deepim_warp.bench import profiler_options, size_arg
+from deepim_warp.files import atomic_write
 from deepim_warp.geometry import euler_to_rotation_matrix
 from deepim_warp.mesh import load_mesh, make_sphere
 from deepim_warp.network import DeepIMNet, NetworkConfig, count_parameters
@@ -76,7 +77,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--amp", choices=["auto", "on", "off"], default="auto",
                    help="bf16 autocast for the network: auto = on for CUDA, off for CPU")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", default=None, help="write the results to this JSON file")
+    p.add_argument("--json", default=None,
+                   help='write the results to this JSON file, rewritten after every batch size ("complete": false '
+                        'until the last)')
     p.add_argument("--count-ops", action="store_true",
                    help="count the torch operators one call at the smallest batch dispatches (torch.profiler), "
                         "views and metadata excluded: each is a kernel launch on CUDA, so this device-independent "
@@ -157,8 +160,7 @@ def _write_cprofile(call, device: torch.device, path: str) -> None:
     buf = io.StringIO()
     for key in ("cumulative", "tottime"):
         pstats.Stats(prof, stream=buf).sort_stats(key).print_stats(45)
-    with open(path, "w") as f:
-        f.write(buf.getvalue())
+    atomic_write(path, lambda tmp: tmp.write_text(buf.getvalue()))
     print(f"wrote {path}")
 
 
@@ -167,16 +169,16 @@ def _write_kernel_profile(calls: dict, device: torch.device, path: str, rows: in
     from torch.profiler import profile
 
     activities, sort = profiler_options(device)
-    with open(path, "w") as f:
-        for name, call in calls.items():
-            call()  # warm: the profile shows a steady-state call (a graph replay, not its capture)
+    parts = []
+    for name, call in calls.items():
+        call()  # warm: the profile shows a steady-state call (a graph replay, not its capture)
+        _sync(device)
+        with profile(activities=activities) as prof:
+            call()
             _sync(device)
-            with profile(activities=activities) as prof:
-                call()
-                _sync(device)
-            f.write(f"## {name}\n\n")
-            f.write(prof.key_averages().table(sort_by=sort, row_limit=rows, max_name_column_width=70))
-            f.write("\n\n")
+        parts.append(f"## {name}\n\n"
+                     + prof.key_averages().table(sort_by=sort, row_limit=rows, max_name_column_width=70) + "\n\n")
+    atomic_write(path, lambda tmp: tmp.write_text("".join(parts)))
     print(f"wrote {path}")
 
 
@@ -189,6 +191,7 @@ def _time_graph(args, device, image, K, T0, mesh, net, amp) -> dict:
     first_s = _timed(call, device)
     for _ in range(args.warmup):
         call()
+    _sync(device)
     times = [_timed(call, device) for _ in range(args.repeats)]
     median_ms = statistics.median(times) * 1e3
     B = T0.shape[0]
@@ -243,7 +246,28 @@ def main(argv: list[str] | None = None) -> dict:
           f"mesh {mesh.name} with {mesh.num_faces} faces; iters {args.iters}; "
           f"amp {'bf16' if (amp if amp is not None else device.type == 'cuda') else 'off'}")
 
-    rows = []
+    rows: list[dict] = []
+    result = {
+        "device": str(device),
+        "device_name": dev_name,
+        "torch": torch.__version__,
+        "warp": wp.__version__,
+        "config": {
+            "width_mult": args.width_mult, "input_size": list(args.input_size),
+            "image_size": list(args.image_size), "iters": args.iters, "amp": args.amp,
+            "mesh": mesh.name, "mesh_faces": mesh.num_faces, "repeats": args.repeats, "warmup": args.warmup,
+            "parameters": count_parameters(net),
+        },
+        "complete": False,
+        "rows": rows,
+    }
+
+    def write(complete: bool) -> None:
+        """The JSON so far, rewritten after every row (atomically): a run cut short keeps what it measured."""
+        result["complete"] = complete
+        if args.json:
+            atomic_write(args.json, lambda tmp: tmp.write_text(json.dumps(result, indent=2) + "\n"))
+
     for B in args.batch:
         image, K, T0 = _scene(B, args.image_size, gen)
         image, K, T0 = image.to(device), K.to(device), T0.to(device)
@@ -266,15 +290,6 @@ def main(argv: list[str] | None = None) -> dict:
         if args.cprofile and B == min(args.batch):
             _write_cprofile(call, device, args.cprofile)
         ops = _count_ops(call) if args.count_ops and B == min(args.batch) else None
-        if args.kernel_profile and B == max(args.batch):
-            calls = {f"default path, batch {B}": call}
-            if args.cuda_graph:
-                calls[f"cuda_graph=True replay, batch {B}"] = functools.partial(
-                    refine, image, K, mesh, T0, iters=args.iters, model=net, amp=amp, cuda_graph=True)
-            try:
-                _write_kernel_profile(calls, device, args.kernel_profile)
-            except Exception as e:  # a profiler without device support must not cost the timing rows
-                print(f"--kernel-profile failed: {type(e).__name__}: {e}")
         graph = None
         if args.cuda_graph:
             try:
@@ -308,6 +323,7 @@ def main(argv: list[str] | None = None) -> dict:
             **({"ops": ops} if ops else {}),
             **({"graph": graph} if graph else {}),
         })
+        write(False)
         g_ms = graph.get("latency_ms_median") if graph else None
         s2d_ms = graph.get("conv1_s2d", {}).get("latency_ms_median") if graph else None
         print(f"batch {B}: {median_ms:.2f} ms/call, {B * args.iters / (median_ms / 1e3):.0f} object-iterations/s"
@@ -317,6 +333,18 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"batch {B}: {ops['compute_ops']} compute operators per call ({ops['compute_ops'] / args.iters:.0f} "
                   f"per iteration), {ops['host_syncs']} host reads (item / nonzero), {ops['all_aten_ops']} aten "
                   f"calls in all; most frequent: {', '.join(f'{k[6:]} {v}' for k, v in ops['top'][:8])}")
+        # After the graph timing, whose first call must be the one that captures the graph (a profile's warm-up
+        # call with the same graph-cache key would capture it, and "first call (capture)" would time a replay),
+        # and after the row is written, so that a profile cut short costs no row.
+        if args.kernel_profile and B == max(args.batch):
+            calls = {f"default path, batch {B}": call}
+            if graph is not None and "error" not in graph:
+                calls[f"cuda_graph=True replay, batch {B}"] = functools.partial(
+                    refine, image, K, mesh, T0, iters=args.iters, model=net, amp=amp, cuda_graph=True)
+            try:
+                _write_kernel_profile(calls, device, args.kernel_profile)
+            except Exception as e:  # a profiler without device support must not cost the timing rows
+                print(f"--kernel-profile failed: {type(e).__name__}: {e}")
 
     cols = ["batch", "ms/call", "min ms", *[f"{k} ms" for k in (*PHASES, "other")], "obj/s", "obj*it/s"]
     print()
@@ -357,23 +385,8 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"issue 4 targets (480x640, full width, H100): 1 object x 4 iters < {TARGET_LATENCY_MS_1x4} ms; "
               f">= {TARGET_OBJECT_ITERS_PER_S} object-iterations/s batched.")
 
-    result = {
-        "device": str(device),
-        "device_name": dev_name,
-        "torch": torch.__version__,
-        "warp": wp.__version__,
-        "config": {
-            "width_mult": args.width_mult, "input_size": list(args.input_size),
-            "image_size": list(args.image_size), "iters": args.iters, "amp": args.amp,
-            "mesh": mesh.name, "mesh_faces": mesh.num_faces, "repeats": args.repeats, "warmup": args.warmup,
-            "parameters": count_parameters(net),
-        },
-        "rows": rows,
-    }
+    write(True)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=2)
-            f.write("\n")
         print(f"wrote {args.json}")
     return result
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 
 import torch
 from deepim_warp.training.assets import load_assets
@@ -28,6 +27,7 @@ from deepim_warp.training.synth import synthesize
 from tqdm import tqdm
 
 from deepim_warp.bench import machine
+from deepim_warp.files import atomic_write
 from deepim_warp.metrics import rotation_error, translation_error
 from deepim_warp.refine import projected_bounds
 
@@ -102,9 +102,7 @@ def main() -> None:
                        ("init_translation_error_cm", "initial translation error, cm")):
         print(f"{label:34s} " + " ".join(f"{result[key][q]:8.3g}" for q in _QNAMES))
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=1)
+        atomic_write(args.json, lambda tmp: tmp.write_text(json.dumps(result, indent=1)))
 
 
 _QNAMES = ("min", "p10", "median", "p90", "max")

@@ -4,7 +4,11 @@ Runs ``deepim-warp train``'s loop (:func:`deepim_warp.training.train.train`) for
 network input size on the asset bundle, in a temporary folder (nothing is exported), and reads its CSV log:
 the first logged interval (cuDNN autotuning, warp's kernel loads) is dropped, the rest give medians.
 The phase shares come from the one CUDA-synchronised step that closes each log interval. Prints a table and
-writes JSON. Example (the issue's target is stated at 480x640, batch 64, auxiliary heads on)::
+writes JSON, rewritten (atomically) after every row with ``"complete": false`` until the last. SIGTERM / SIGINT
+(``timeout``, a host taken back) stop the running row at the end of its step: it is kept with
+``"stopped": "signal"`` (``"measured": false`` and null figures where no interval after the first closed),
+no further row or kernel profile starts, and the script exits non-zero. Example (the issue's target is stated
+at 480x640, batch 64, auxiliary heads on)::
 
     python benchmarks/train_throughput.py --assets out/assets.npz --input-sizes 480x640 192x256 \\
         --json out/train_throughput.json
@@ -25,6 +29,7 @@ from deepim_warp.training.config import PRESETS, replace_path
 from deepim_warp.training.train import LOG_NAME, PHASES, train
 
 from deepim_warp.bench import machine, profiler_options, size_arg
+from deepim_warp.files import atomic_write
 
 
 def main() -> None:
@@ -49,36 +54,40 @@ def main() -> None:
         ap.error(f"--steps: expected at least 2 x --log-interval = {2 * args.log_interval}, got {args.steps}")
 
     device = torch.device(args.device)
-    rows = []
+    rows: list[dict] = []
+
+    def write(complete: bool) -> None:
+        """The JSON so far, rewritten after every row (atomically): a run cut short keeps what it measured."""
+        if args.json:
+            doc = {"machine": machine(device), "preset": args.preset, "assets": args.assets, "steps": args.steps,
+                   "complete": complete, "rows": rows}
+            atomic_write(args.json, lambda tmp: tmp.write_text(json.dumps(doc, indent=1)))
+
     runs = [(h, w, False) for h, w in args.input_sizes]
     if args.conv1_s2d:
         runs.append((*args.input_sizes[0], True))
+    stopped = None
     for h, w, s2d in runs:
         cfg = replace_path(_config(args, h, w), "conv1_space_to_depth", s2d)
         with tempfile.TemporaryDirectory() as tmp:
             cfg = dataclasses.replace(cfg, out_dir=tmp, log_interval=args.log_interval,
                                       checkpoint_interval=10**9, time_budget_minutes=None,
                                       total_steps=max(cfg.total_steps, args.steps))
-            train(cfg, device=device, max_steps=args.steps, assets_path=args.assets, progress=False,
-                  export=False)
-            with open(os.path.join(tmp, LOG_NAME), newline="") as f:
-                log = list(csv.DictReader(f))[1:]  # the first interval holds the warm-up
-        med = lambda key, log=log: statistics.median(float(r[key]) for r in log)
-        rows.append({
-            "input_size": [h, w],
-            "batch_size": cfg.batch_size,
-            "train_iter": cfg.train_iter,
-            "width_mult": cfg.network.width_mult,
-            "aux_heads": cfg.network.aux_heads,
-            "conv1_space_to_depth": s2d,
-            "image_size": list(cfg.synth.image_size),
-            "intervals": len(log),
-            "samples_per_s": med("samples_per_s"),
-            "sample_iters_per_s": med("sample_iters_per_s"),
-            "step_ms": med("step_ms"),
-            "profiled_step_ms": med("profiled_step_ms"),
-            "shares": {p: med(f"share_{p}") for p in PHASES},
-        })
+            result = train(cfg, device=device, max_steps=args.steps, assets_path=args.assets, progress=False,
+                           export=False)
+            log_path = os.path.join(tmp, LOG_NAME)
+            log = []  # no file: stopped before the first interval closed
+            if os.path.exists(log_path):
+                with open(log_path, newline="") as f:
+                    log = list(csv.DictReader(f))[1:]  # the first interval holds the warm-up
+        row = _row(cfg, h, w, s2d, log)
+        if result.stop_reason not in (None, "max_steps"):  # "signal": SIGTERM / SIGINT (timeout, the host taken)
+            stopped = result.stop_reason
+            row.update(stopped=stopped, steps_done=result.step)
+        rows.append(row)
+        write(False)
+        if stopped:
+            break
 
     print(f"machine: {machine(device)}; preset {args.preset}; assets {args.assets or 'the bundled demo set'}; "
           f"{args.steps} steps per row, medians of {args.log_interval}-step intervals after the first")
@@ -88,18 +97,58 @@ def main() -> None:
     print("|" + "---:|" * len(head))
     for r in rows:
         conv1 = "space-to-depth" if r["conv1_space_to_depth"] else "direct"
-        cells = [f"{r['input_size'][0]}x{r['input_size'][1]}", conv1, r["batch_size"], r["train_iter"], r["width_mult"],
-                 f"{r['samples_per_s']:.1f}", f"{r['sample_iters_per_s']:.1f}", f"{r['step_ms']:.1f}"]
-        cells += [f"{100 * r['shares'][p]:.1f}" for p in PHASES]
+        cells = [f"{r['input_size'][0]}x{r['input_size'][1]}", conv1, r["batch_size"], r["train_iter"], r["width_mult"]]
+        if r["measured"]:
+            cells += [f"{r['samples_per_s']:.1f}", f"{r['sample_iters_per_s']:.1f}", f"{r['step_ms']:.1f}"]
+            cells += [f"{100 * r['shares'][p]:.1f}" for p in PHASES]
+        else:
+            cells += ["not measured"] + [""] * (len(head) - len(cells) - 1)
         print("| " + " | ".join(str(c) for c in cells) + " |")
+    if stopped:
+        r = rows[-1]
+        print(f"the last row was stopped ({stopped}) at step {r['steps_done']} of {args.steps}: "
+              + (f"medians of its first {r['intervals']} intervals after the first" if r["measured"]
+                 else "not measured"))
+        raise SystemExit(f"train_throughput.py: stopped ({stopped}) after {len(rows)} of {len(runs)} rows"
+                         + (f"; {args.json} holds them, with complete: false" if args.json else "")
+                         + ("; no kernel profile" if args.kernel_profile else ""))
+    write(True)
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump({"machine": machine(device), "preset": args.preset, "assets": args.assets, "steps": args.steps,
-                       "rows": rows}, f, indent=1)
         print(f"wrote {args.json}")
     if args.kernel_profile:  # last, so a call cut short keeps the rows above
-        _kernel_profile(_config(args, *args.input_sizes[0]), device, args)
+        stopped = _kernel_profile(_config(args, *args.input_sizes[0]), device, args)
+        if stopped:
+            raise SystemExit(f"train_throughput.py: --kernel-profile stopped ({stopped}); nothing written to "
+                             f"{args.kernel_profile}")
+
+
+def _row(cfg, h: int, w: int, s2d: bool, log: list[dict]) -> dict:
+    """One JSON row: the run's settings and the medians of its ``log`` rows (the CSV rows after the first).
+
+    Without log rows (a run stopped before its second interval closed) the row says ``"measured": false`` and
+    its figures are null.
+    """
+    measured = len(log) > 0
+
+    def med(key: str) -> float | None:
+        return statistics.median(float(r[key]) for r in log) if measured else None
+
+    return {
+        "input_size": [h, w],
+        "batch_size": cfg.batch_size,
+        "train_iter": cfg.train_iter,
+        "width_mult": cfg.network.width_mult,
+        "aux_heads": cfg.network.aux_heads,
+        "conv1_space_to_depth": s2d,
+        "image_size": list(cfg.synth.image_size),
+        "intervals": len(log),
+        "measured": measured,
+        "samples_per_s": med("samples_per_s"),
+        "sample_iters_per_s": med("sample_iters_per_s"),
+        "step_ms": med("step_ms"),
+        "profiled_step_ms": med("profiled_step_ms"),
+        "shares": {p: med(f"share_{p}") for p in PHASES},
+    }
 
 
 def _config(args, h: int, w: int):
@@ -108,11 +157,12 @@ def _config(args, h: int, w: int):
     return cfg if args.batch_size is None else replace_path(cfg, "batch_size", args.batch_size)
 
 
-def _kernel_profile(cfg, device: torch.device, args, rows: int = 50) -> None:
+def _kernel_profile(cfg, device: torch.device, args, rows: int = 50) -> str | None:
     """Profile ``--profile-steps`` training steps after one warm-up step (a run of its own) and write the table.
 
     The run's first step compiles and autotunes, so the profiler starts at the second (``schedule``); the
-    training loop names each phase with ``record_function("phase:NAME")``.
+    training loop names each phase with ``record_function("phase:NAME")``. Returns why the run stopped early
+    (``"signal"``: nothing is written), else None.
     """
     from torch.profiler import profile, schedule
 
@@ -125,14 +175,16 @@ def _kernel_profile(cfg, device: torch.device, args, rows: int = 50) -> None:
             ready: list = []  # the active window's averages and per-range kernels, taken when it closes
             with profile(activities=activities, schedule=schedule(wait=0, warmup=1, active=steps, repeat=1),
                          on_trace_ready=lambda p: ready.append((p.key_averages(), _kernels_by_range(p)))) as prof:
-                train(cfg, device=device, max_steps=steps + 1, assets_path=args.assets, progress=False,
-                      export=False, on_step=prof.step)
+                result = train(cfg, device=device, max_steps=steps + 1, assets_path=args.assets, progress=False,
+                               export=False, on_step=prof.step)
         except Exception as e:  # a profiler without device support must not cost the timing rows
             print(f"--kernel-profile failed: {type(e).__name__}: {e}")
-            return
+            return None
+    if result.stop_reason not in (None, "max_steps"):
+        return result.stop_reason
     if not ready:
         print("--kernel-profile: the profiler returned no trace")
-        return
+        return None
     averages, by_range = ready[0]
     table = averages.table(sort_by=sort, row_limit=rows, max_name_column_width=70)
     # The step's phases ("phase:NAME", train.py) and the synthesis' stages within its synth phase ("synth:NAME").
@@ -141,12 +193,12 @@ def _kernel_profile(cfg, device: torch.device, args, rows: int = 50) -> None:
         dev_us = getattr(e, "device_time_total", getattr(e, "cuda_time_total", 0.0))
         name = e.key[6:] if e.key.startswith("phase:") else e.key
         phases.append(f"| {name} | {e.count} | {e.cpu_time_total / 1e3:.1f} | {dev_us / 1e3:.1f} |")
-    os.makedirs(os.path.dirname(os.path.abspath(args.kernel_profile)), exist_ok=True)
-    with open(args.kernel_profile, "w") as f:
-        f.write(f"## {steps} training steps, input {cfg.network.input_size}, batch {cfg.batch_size}, "
-                f"{cfg.train_iter} iterations ({machine(device)})\n\n" + "\n".join(phases) + "\n\n"
-                + by_range + f"\n\n{table}\n")
+    text = (f"## {steps} training steps, input {cfg.network.input_size}, batch {cfg.batch_size}, "
+            f"{cfg.train_iter} iterations ({machine(device)})\n\n" + "\n".join(phases) + "\n\n"
+            + by_range + f"\n\n{table}\n")
+    atomic_write(args.kernel_profile, lambda tmp: tmp.write_text(text))
     print(f"wrote {args.kernel_profile}")
+    return None
 
 
 def _kernels_by_range(prof, top: int = 8) -> str:

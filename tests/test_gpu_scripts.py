@@ -1,14 +1,18 @@
-"""The GPU-host scripts of benchmarks/: step selection and the result archive (run here on CPU, where every CUDA
-step fails fast, which is all these tests need)."""
+"""The GPU-host scripts of benchmarks/ and what they rely on in the benchmarks: step selection, exit status, the
+result archive, rows that survive a failure or a signal (run here on CPU, where every CUDA step fails fast, or
+with a stand-in for Python, which is all these tests need; the benchmarks themselves at tiny sizes)."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tarfile
+import threading
 from pathlib import Path
 
 import pytest
@@ -76,10 +80,9 @@ def test_pack_is_off_without_PACK(tmp_path):
                                               ("queue", "large-triangle queue table", "raster_queue_cuda.txt")])
 def test_suite_runs_only_the_chosen_steps_and_packs(tmp_path, step, label, log):
     out, pack = tmp_path / "out", tmp_path / "suite.tgz"
-    subprocess.run(
+    r = subprocess.run(
         ["bash", str(BENCH / "gpu_suite.sh"), str(out), "40"],
         env=_env(STEPS=step, PACK=str(pack)),
-        check=True,
         capture_output=True,
         timeout=120,
     )
@@ -89,6 +92,88 @@ def test_suite_runs_only_the_chosen_steps_and_packs(tmp_path, step, label, log):
     with tarfile.open(pack) as tar:
         names = {n.lstrip("./") for n in tar.getnames()}
     assert {"timeline.txt", log, "gpu.txt"} <= names
+    # The step ran as far as its device (here, without CUDA, it fails there): its options were accepted.
+    text = (out / log).read_text()
+    assert "usage:" not in text and "unrecognized arguments" not in text and "error: argument" not in text, text
+    assert r.returncode == _rc(text)  # the suite exits with its (one) step's status
+
+
+def _rc(log: str) -> int:
+    """The exit status a GPU-host script logged as the last line of a step's log (``rc=N``)."""
+    last = log.rstrip("\n").rsplit("\n", 1)[-1]
+    assert last.startswith("rc="), log[-500:]
+    return int(last[3:])
+
+
+def _fake_python(path: Path, body: str) -> str:
+    """An executable bash script at ``path`` standing in for Python (PYTHON=...): ``-c`` checks succeed."""
+    path.write_text("#!/bin/bash\n[[ ${1:-} == -c ]] && exit 0  # the import checks\n" + body)
+    path.chmod(0o755)
+    return str(path)
+
+
+def test_suite_exits_with_its_worst_step_and_kills_a_step_deaf_to_SIGTERM(tmp_path):
+    # conv1 fails, pointwise ignores timeout's SIGTERM (killed 10 s later: rc 137), refine succeeds; the suite
+    # goes on after each, packs at the end and exits with the highest status.
+    py = _fake_python(tmp_path / "python", """case $(basename -- "$1") in
+  conv1.py) echo "conv1 fails"; exit 3 ;;
+  pointwise.py) trap '' TERM; exec sleep 60 ;;
+  *) exit 0 ;;
+esac
+""")
+    out, pack = tmp_path / "out", tmp_path / "suite.tgz"
+    r = subprocess.run(
+        ["bash", str(BENCH / "gpu_suite.sh"), str(out), "7"],
+        env=_env(PYTHON=py, STEPS="conv1 pointwise refine", PACK=str(pack)),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 137, r.stdout + r.stderr
+    timeline = [line.split("] ", 1)[1] for line in (out / "timeline.txt").read_text().splitlines()]
+    assert timeline == ["conv1 table", "pointwise tables", "refine tables", "done"]
+    logs = {name: _rc((out / name).read_text()) for name in ("conv1_cuda.txt", "pointwise_cuda.txt", "refine_cuda.txt")}
+    assert logs == {"conv1_cuda.txt": 3, "pointwise_cuda.txt": 137, "refine_cuda.txt": 0}
+    with tarfile.open(pack) as tar:  # the final pack came after the last step
+        assert "./refine_cuda.txt" in tar.getnames() and "./timeline.txt" in tar.getnames()
+        assert tar.extractfile("./timeline.txt").read().decode().rstrip().endswith("done")
+
+
+# The `deepim-warp train` / `eval` stand-in for gpu_train.sh: exits with FAKE_TRAIN_RC, FAKE_EXPORT_RC
+# (writing --export-to on success) or FAKE_EVAL_RC.
+_FAKE_CLI = """args=" $* "
+if [[ $args == *" --export-only "* ]]; then
+  if (( ${FAKE_EXPORT_RC:-0} == 0 )); then
+    prev=; for x in "$@"; do [[ $prev == --export-to ]] && echo weights > "$x"; prev=$x; done
+  fi
+  exit "${FAKE_EXPORT_RC:-0}"
+fi
+[[ $args == *" eval "* ]] && exit "${FAKE_EVAL_RC:-0}"
+exit "${FAKE_TRAIN_RC:-0}"
+"""
+
+
+@pytest.mark.parametrize("train, export, evaluate, expected", [(0, 0, 0, 0), (3, 0, 0, 3), (0, 1, 0, 1), (3, 1, 0, 3),
+                                                                (0, 0, 4, 4)])
+def test_train_exits_with_the_first_failed_step(tmp_path, train, export, evaluate, expected):
+    py = _fake_python(tmp_path / "python", _FAKE_CLI)
+    out, pack = tmp_path / "out", tmp_path / "ret" / "train.tgz"
+    r = subprocess.run(
+        ["bash", str(BENCH / "gpu_train.sh"), str(out), "1", str(tmp_path / "run")],
+        env=_env(PYTHON=py, EVAL_N="1", PACK=str(pack), FAKE_TRAIN_RC=str(train), FAKE_EXPORT_RC=str(export),
+                 FAKE_EVAL_RC=str(evaluate)),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == expected, r.stdout + r.stderr
+    assert _rc((out / "train.txt").read_text()) == train and _rc((out / "export.txt").read_text()) == export
+    if export == 0:  # evaluated with the exported weights
+        assert _rc((out / "eval_run.txt").read_text()) == evaluate
+    else:
+        assert not (out / "eval_run.txt").exists()
+    with tarfile.open(pack) as tar:  # packed after the last step, whatever failed
+        assert "./export.txt" in tar.getnames()
 
 
 def test_train_rejects_a_bad_EVAL_N_before_training(tmp_path):
@@ -113,3 +198,92 @@ def test_raster_queue_benchmark_agrees_across_settings_on_cpu(tmp_path):
     doc = json.loads(out.read_text())
     assert doc["complete"] and {row["setting"] for row in doc["rows"]} >= {"default", "capped"}
     assert all(row["queued_per_view"] > 0 for row in doc["rows"])
+
+
+def test_train_throughput_cut_by_a_signal_keeps_its_rows_flagged(tmp_path):
+    # Two rows (64x64 direct, then with conv1 as space-to-depth); SIGTERM once the second row's training logs
+    # its first interval: the first row stays, the second is kept flagged, no kernel profile, non-zero exit.
+    out, prof = tmp_path / "tt.json", tmp_path / "kernels.txt"
+    cmd = [sys.executable, str(BENCH / "train_throughput.py"), "--device", "cpu", "--preset", "tiny",
+           "--input-sizes", "64x64", "--conv1-s2d", "--steps", "20", "--log-interval", "2", "--json", str(out),
+           "--kernel-profile", str(prof)]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
+                         env=_env(PYTHONUNBUFFERED="1"))
+    watchdog = threading.Timer(120, p.kill)
+    watchdog.start()
+    lines, firsts = [], 0
+    try:
+        for line in p.stdout:
+            lines.append(line)
+            if line.startswith("step 2/"):  # a row's first log interval: inside train(), its handler installed
+                firsts += 1
+                if firsts == 2:
+                    p.send_signal(signal.SIGTERM)
+        rc = p.wait()
+    finally:
+        watchdog.cancel()
+    text = "".join(lines)
+    assert firsts == 2 and rc == 1, text[-3000:]
+    assert "stopped (signal)" in text
+    doc = json.loads(out.read_text())
+    assert doc["complete"] is False and len(doc["rows"]) == 2
+    first, cut = doc["rows"]
+    assert "stopped" not in first and first["measured"] and first["intervals"] == 9
+    assert cut["conv1_space_to_depth"] and cut["stopped"] == "signal" and 2 <= cut["steps_done"] < 20
+    assert cut["measured"] == (cut["intervals"] > 0) and (cut["samples_per_s"] is None) == (not cut["measured"])
+    assert not prof.exists()
+
+
+def _load_refine_benchmark():
+    spec = importlib.util.spec_from_file_location("refine_benchmark", BENCH / "refine.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+_TINY_REFINE = ["--device", "cpu", "--width-mult", "0.125", "--input-size", "32x32", "--image-size", "48x64",
+                "--subdivisions", "1", "--repeats", "1", "--warmup", "0"]
+
+
+def test_refine_benchmark_times_the_graph_capture_before_the_kernel_profile(tmp_path, monkeypatch):
+    bench = _load_refine_benchmark()
+    order = []
+
+    def recorded(name):
+        real = getattr(bench, name)
+
+        def call(*args, **kwargs):
+            order.append(name)
+            return real(*args, **kwargs)
+
+        return call
+
+    for name in ("_time_graph", "_write_kernel_profile"):
+        monkeypatch.setattr(bench, name, recorded(name))
+    out = tmp_path / "refine.json"
+    bench.main([*_TINY_REFINE, "--batch", "1", "--cuda-graph", "--kernel-profile", str(tmp_path / "k.txt"),
+                "--json", str(out)])
+    # The graph timing's first call must be the first cuda_graph=True call (on CUDA, the capture).
+    assert order == ["_time_graph", "_write_kernel_profile"]
+    doc = json.loads(out.read_text())
+    assert doc["complete"] is True and [r["batch"] for r in doc["rows"]] == [1]
+    assert "first_call_s" in doc["rows"][0]["graph"]
+    assert "cuda_graph=True replay" in (tmp_path / "k.txt").read_text()
+
+
+def test_refine_benchmark_keeps_its_rows_when_a_later_one_fails(tmp_path, monkeypatch):
+    bench = _load_refine_benchmark()
+    real = bench.refine
+
+    def refine(image, K, mesh, T0, **kw):
+        if T0.shape[0] == 2:
+            raise RuntimeError("the second row fails")
+        return real(image, K, mesh, T0, **kw)
+
+    monkeypatch.setattr(bench, "refine", refine)
+    out = tmp_path / "refine.json"
+    with pytest.raises(RuntimeError, match="second row"):
+        bench.main([*_TINY_REFINE, "--batch", "1,2", "--json", str(out)])
+    doc = json.loads(out.read_text())
+    assert doc["complete"] is False and [r["batch"] for r in doc["rows"]] == [1]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["refine.json"]  # no temporary file left
