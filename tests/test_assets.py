@@ -285,6 +285,7 @@ def test_bad_arguments_name_themselves(tmp_path):
 
 
 @pytest.mark.filterwarnings("ignore:no background photos in the bundle")  # YCB objects only, by design
+@pytest.mark.filterwarnings("ignore:mesh .* pass the probes but not all")  # the finder's note on a rejected axis
 def test_bundles_store_each_meshes_symmetries(tmp_path):
     from deepim_warp.symmetry import find_symmetries
 
@@ -349,6 +350,7 @@ def test_bundle_symmetries_reach_the_loss_and_the_benchmark_and_old_bundles_get_
     assert again.symmetries[1] is None and again.manifest["objects"] == a.manifest["objects"]
 
 
+@pytest.mark.filterwarnings("ignore:scikit-image is not installed")  # the [assets] extra is optional
 def test_cli_assets_pack(tmp_path, capsys):
     out = tmp_path / "cli.npz"
     assert main(["assets", "pack", "--out", str(out), "--objects", "ycb", "--faces", "300",
