@@ -314,7 +314,7 @@ def _zbuffer(
         raise ValueError(f"near, far: expected 0 < near < far, got near={near}, far={far}")
     if far >= 2.0 ** (63 - 32 - _raster.DEPTH_BITS):
         raise ValueError(f"far: expected less than {2.0 ** (63 - 32 - _raster.DEPTH_BITS):g} m, got {far}")
-    B, N = _check_raster_inputs(mesh_set, verts_pix, mesh_ids)
+    B, N = mesh_ids.shape  # checked by the public entry points (_check_raster_inputs) or built by render()
     device = verts_pix.device
     zbuf = torch.full((B, H, W), _raster.EMPTY_KEY, dtype=torch.int64, device=device)
     if B == 0 or N == 0:  # nothing to draw (and nothing warp can wrap: an empty array has no inner strides)
@@ -359,10 +359,10 @@ def _zbuffer(
     return zbuf
 
 
-def _check_raster_inputs(mesh_set: MeshSet, verts_pix: torch.Tensor, mesh_ids: torch.Tensor) -> tuple[int, int]:
+def _check_raster_inputs(mesh_set: MeshSet, verts_pix: torch.Tensor, mesh_ids: torch.Tensor) -> None:
     """Check what the rasterization kernels read, which index without bounds checks: ``verts_pix`` float
     ``(B, N, max_vertices, 3)``, ``mesh_ids`` integer ``(B, N)`` on the same device and (outside
-    :func:`~deepim_warp.checks.trusted`) in [-1, M). Returns ``(B, N)``."""
+    :func:`~deepim_warp.checks.trusted`) in [-1, M)."""
     vmax = mesh_set.max_vertices
     if not isinstance(verts_pix, torch.Tensor) or verts_pix.dim() != 4 or verts_pix.shape[2:] != (vmax, 3):
         got = tuple(verts_pix.shape) if isinstance(verts_pix, torch.Tensor) else type(verts_pix).__name__
@@ -376,7 +376,6 @@ def _check_raster_inputs(mesh_set: MeshSet, verts_pix: torch.Tensor, mesh_ids: t
     check_shape(mesh_ids, (B, N), "mesh_ids")
     check_same_device({"verts_pix": verts_pix, "mesh_ids": mesh_ids})
     _check_mesh_id_range(mesh_set, mesh_ids)
-    return B, N
 
 
 def rasterize(
@@ -410,6 +409,13 @@ def rasterize(
     """
     mesh_set = as_mesh_set(meshes)
     H, W = _check_size(size)
+    _check_raster_inputs(mesh_set, verts_pix, mesh_ids)
+    return _rasterize(mesh_set, verts_pix, mesh_ids, H, W, near, far, cull_backfaces)
+
+
+def _rasterize(mesh_set: MeshSet, verts_pix: torch.Tensor, mesh_ids: torch.Tensor, H: int, W: int, near: float,
+               far: float, cull_backfaces: bool) -> Rasterization:
+    """:func:`rasterize` of inputs already checked (render()'s own projection and ids)."""
     zbuf = _zbuffer(mesh_set, verts_pix, mesh_ids, H, W, near, far, cull_backfaces)
     B = mesh_ids.shape[0]
     device = verts_pix.device
@@ -466,6 +472,7 @@ def zbuffer(
     """
     mesh_set = as_mesh_set(meshes)
     H, W = _check_size(size)
+    _check_raster_inputs(mesh_set, verts_pix, mesh_ids)
     return _zbuffer(mesh_set, verts_pix, mesh_ids, H, W, near, far, cull_backfaces)
 
 
@@ -579,7 +586,7 @@ def render(
                             float((light or Light()).shininess), shading, near, far, cull_backfaces, wanted,
                             zbuffer)
         return _select(_with_background(out, background, H, W), wanted)
-    ras = rasterize(mesh_set, verts_pix, ids, (H, W), near=near, far=far, cull_backfaces=cull_backfaces)
+    ras = _rasterize(mesh_set, verts_pix, ids, H, W, near, far, cull_backfaces)  # ids checked above
 
     fg = ras.slot >= 0
     pix = fg.nonzero()  # (P, 3): b, v, u
