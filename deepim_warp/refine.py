@@ -62,7 +62,7 @@ from deepim_warp.geometry import DeltaMode, check_pose, delta_to_pose, sanitize_
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.network import WEIGHTS_ENV, DeepIMNet, default_weights_path, depth_parts, load_model
 from deepim_warp.network import _usage as network_usage
-from deepim_warp.render import Light, coverage, project_vertices, render
+from deepim_warp.render import ROTATION_ATOL, Light, coverage, project_vertices, render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
 __all__ = ["PHASES", "RefineResult", "projected_bounds", "refine", "rendered_masks"]
@@ -72,7 +72,6 @@ PHASES: tuple[str, ...] = ("prepare", "render", "zoom", "network", "update")
 once per call: input checks, conversion and transfer to the device)."""
 
 _NEAR, _FAR = 0.01, 100.0  # render()'s defaults: the vertex bounds, masks and crop render must agree
-_POSE_ATOL = 1e-4  # accepted deviation of pose0's rotation blocks from orthonormal, any dtype
 _MM_HINT_M = 20.0  # a hand-held object beyond this many metres is a sign of millimetres
 
 
@@ -835,7 +834,7 @@ def _prepare_pose(pose0) -> tuple[torch.Tensor, tuple[int, ...], str]:
     check_shape(T, ("...", 4, 4), "pose0")
     # Poses often come from float32 sources or rounded text files (BOP): accept rotation blocks that are
     # orthonormal to 1e-4 whatever the dtype; the computation re-orthonormalises them (_orthonormalise).
-    check_pose(T, "pose0", atol=_POSE_ATOL)
+    check_pose(T, "pose0", atol=ROTATION_ATOL)  # as render() accepts T_co
     lead = tuple(T.shape[:-2])
     T = T.detach().reshape(-1, 4, 4)
     if T.shape[0] == 0:

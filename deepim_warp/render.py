@@ -172,7 +172,8 @@ OUTPUTS = ("rgb", "depth", "mask", "instance", "tri_id", "bary", "mesh_id")
 ROTATION_ATOL = 1e-4
 """Accepted deviation of ``T_co``'s rotation blocks from orthonormal (``max |R R^T - I|``; ten times that for
 ``det R - 1``), float32 and float64 alike: poses from float32 sources and rounded text files pass, a scaled or
-sheared block does not (it would be shaded differently by the two paths, its normals no longer unit)."""
+sheared block does not (it would be shaded differently by the two paths, its normals no longer unit). refine()
+accepts ``pose0`` to the same bound."""
 _ROTATION_ATOL_16BIT = 1e-2  # float16 / bfloat16 poses: their rounding alone moves R R^T by about 1e-3
 
 
