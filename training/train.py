@@ -546,24 +546,27 @@ def _init_from_weights(model: DeepIMNet, config: TrainConfig) -> None:
     if path.name == SNAPSHOT_NAME and aux_path.is_file() and want.aux_heads:
         own = model.state_dict()
         try:  # load_snapshot also checks that the two files are of one step
-            snap = load_snapshot(path.parent)["model"]
+            state = load_snapshot(path.parent)["model"]  # the same main weights, and the aux heads
         except ValueError as e:
             raise ValueError(f"init_weights: {e}") from None
-        aux = {k: v for k, v in snap.items() if k.startswith("aux.")}
-        wrong = sorted(k for k in set(aux) | {k for k in own if k.startswith("aux.")}
-                       if k not in own or k not in aux or own[k].shape != aux[k].shape)
+        wrong = sorted(k for k in {k for k in (*state, *own) if k.startswith("aux.")}
+                       if k not in own or k not in state or own[k].shape != state[k].shape)
         if wrong:
             raise ValueError(f"init_weights: the auxiliary heads in {aux_path} do not fit config.network "
                              f"(e.g. {wrong[:3]}); remove that file to start them afresh")
-        state.update(aux)
     missing, unexpected = model.load_state_dict(state, strict=False)
     stray = [k for k in missing if not k.startswith("aux.")] + list(unexpected)
     if stray:  # equal configs give equal tensors: this would be a bug, never a user error
         raise RuntimeError(f"init_weights: {path} does not match the network's tensors: {stray[:5]}")
 
 
-def _save_checkpoint(state: _State, step: int, elapsed: float, path: Path, restart_step: int | None = None,
-                     interval: dict | None = None) -> None:
+def _no_interval() -> dict:
+    """A log interval with no step in it yet (what a checkpoint of an older format reads as)."""
+    return {"sums": {}, "steps": 0, "seconds": 0.0}
+
+
+def _save_checkpoint(state: _State, step: int, elapsed: float, path: Path, restart_step: int | None,
+                     interval: dict) -> None:
     """Gather every rank's RNG state; rank 0 writes the checkpoint atomically.
 
     ``restart_step``: the step of the warm restart this run continues (its learning rate is re-warmed from
@@ -584,7 +587,7 @@ def _save_checkpoint(state: _State, step: int, elapsed: float, path: Path, resta
                 "world_size": state.ctx.world_size,
                 "train_seconds": elapsed,
                 "restart_step": restart_step,
-                "interval": interval if interval is not None else {"sums": {}, "steps": 0, "seconds": 0.0},
+                "interval": interval,
             },
             path,
         )
@@ -630,7 +633,7 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     ckpt = dict(ckpt)
     ckpt["config"] = config_from_dict(TrainConfig, ckpt["config"])
     ckpt.setdefault("restart_step", None)
-    ckpt.setdefault("interval", {"sums": {}, "steps": 0, "seconds": 0.0})
+    ckpt.setdefault("interval", _no_interval())
     return ckpt
 
 
@@ -952,7 +955,7 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
     state = _State(config, ctx, model, net, optimizer, assets, objects, generator, _resolve_amp(config, dev))
 
     start_step, train_seconds, restart_step = 0, 0.0, None
-    resumed_interval = {"sums": {}, "steps": 0, "seconds": 0.0}
+    resumed_interval = _no_interval()
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
