@@ -234,9 +234,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         sources += [synthetic_source(assets, s, n=args.n, seed=args.seed, synth_config=synth, device=device)
                     for s in splits]
     if args.bop:
-        from deepim_warp.network import load_model
+        from deepim_warp.network import weights_config
 
-        use_depth = load_model(weights).config.use_depth  # a depth variant also reads the dataset's depth maps
+        use_depth = weights_config(weights).use_depth  # a depth variant also reads the dataset's depth maps
         sources.append(bop_source(args.bop, args.bop_split, obj_ids=args.obj_ids, results_csv=args.bop_results,
                                   max_items=args.bop_max, seed=args.seed, targets=args.bop_targets, noise=synth,
                                   load_depth=use_depth))

@@ -119,6 +119,7 @@ __all__ = [
     "save_model",
     "stack_input",
     "trained_iterations",
+    "weights_config",
 ]
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "deepim_warp.safetensors"
@@ -651,6 +652,12 @@ def trained_iterations(path: str | os.PathLike) -> int | None:
     ``train_iter``), or None where the file does not record it."""
     value = _read_metadata(Path(path)).get("train_iter")
     return int(value) if value is not None else None
+
+
+def weights_config(path: str | os.PathLike) -> NetworkConfig:
+    """The :class:`NetworkConfig` a weights file records (read from its metadata, no tensors loaded), e.g. to
+    tell a depth variant before loading it."""
+    return NetworkConfig.from_dict(json.loads(_read_metadata(Path(path))["config"]))
 
 
 def _read_metadata(path: Path) -> dict:
