@@ -4,9 +4,10 @@ A symmetry ``S (4, 4)`` maps the model onto itself, so a pose ``T_co`` and ``T_c
 Symmetry sets are ``(S, 4, 4)`` tensors whose first entry is the identity, in metres. They come from BOP
 ``models_info.json`` entries (:func:`symmetries_from_bop`) or from the mesh itself (:func:`find_symmetries`:
 the turns under which its shape *and* its colours map onto themselves, which is what makes two renders
-equal) and serve the metrics (errors against the closest symmetric ground truth, through
-:func:`closest_symmetric_pose`) and the training loss (the closest of the equivalent targets, paper section
-4.5, through :func:`deepim_warp.losses.closest_target`).
+equal) and serve the metrics (errors against every symmetric ground truth, an estimate matching one of them:
+:func:`deepim_warp.metrics.pose_errors`) and the training loss (the closest of the equivalent targets, paper
+section 4.5, through :func:`deepim_warp.losses.closest_target`). :func:`closest_symmetric_pose` picks the
+equivalent ground truth closest by mean model-point distance.
 """
 
 from __future__ import annotations

@@ -910,8 +910,8 @@ def draw_symmetries(assets: Assets, path: str | os.PathLike, tile: int = 112, pe
     width = max(len(t) for t in tiles)
     padded = [torch.cat([t, torch.ones(width - len(t), 3, tile, tile)]) for t in tiles]
     grid = torch.cat(padded)  # objects one after another, each ``width`` tiles
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(overlay_grid(grid, ncols=width * per_row, pad=3)).save(path)
+    picture = Image.fromarray(overlay_grid(grid, ncols=width * per_row, pad=3))
+    atomic_write(path, lambda tmp: picture.save(tmp, format="PNG"))
     return len(chosen)
 
 
