@@ -112,7 +112,7 @@ from deepim_warp.flow import flow_target
 from deepim_warp.geometry import delta_to_pose, sanitize_delta
 from deepim_warp.losses import closest_target, deepim_loss, point_matching_loss
 from deepim_warp.mesh import MeshSet
-from deepim_warp.network import DeepIMNet, count_parameters, depth_parts, load_model, save_model
+from deepim_warp.network import DeepIMNet, count_parameters, depth_parts, load_model, save_model, weights_config
 from deepim_warp.refine import projected_bounds
 from deepim_warp.render import render
 from deepim_warp.transfer import to_host_later
@@ -532,8 +532,7 @@ def _init_from_weights(model: DeepIMNet, config: TrainConfig) -> None:
     path = Path(config.init_weights)
     if not path.is_file():
         raise FileNotFoundError(f"init_weights: no weights file at {path}")
-    source = load_model(path)
-    have, want = source.config, config.network
+    have, want = weights_config(path), config.network
     differ = [f.name for f in dataclasses.fields(want)
               if f.name != "aux_heads" and getattr(have, f.name) != getattr(want, f.name)]
     if differ:
@@ -541,9 +540,10 @@ def _init_from_weights(model: DeepIMNet, config: TrainConfig) -> None:
         raise ValueError(f"init_weights: the network in {path} differs from config.network ({shown}); train with "
                          f"the config it came with (e.g. --config {path.with_suffix('.json')} or its .train.json)"
                          " or override those network fields")
-    state = source.state_dict()
     aux_path = path.parent / SNAPSHOT_AUX_NAME
-    if path.name == SNAPSHOT_NAME and aux_path.is_file() and want.aux_heads:
+    if not (path.name == SNAPSHOT_NAME and aux_path.is_file() and want.aux_heads):
+        state = load_model(path).state_dict()
+    else:
         own = model.state_dict()
         try:  # load_snapshot also checks that the two files are of one step
             state = load_snapshot(path.parent)["model"]  # the same main weights, and the aux heads
