@@ -33,6 +33,7 @@ from deepim_warp.checks import (
     check_finite,
     check_float,
     check_intrinsics,
+    check_number,
     check_same_device,
     check_shape,
     checking_values,
@@ -114,12 +115,12 @@ def zoom_box(
         K: ``(B, 3, 3)`` or ``(3, 3)`` float, intrinsics of the full image, pixels.
         mask_obs: ``(B, 1, H, W)`` bool or float, optional observed mask (training); an empty one is ignored
             for its sample.
-        lam: expansion ratio (paper: 1.4), > 0.
-        aspect: ``r``, width / height of the network input (640 / 480 in the paper), > 0.
+        lam: expansion ratio (paper: 1.4), finite, > 0.
+        aspect: ``r``, width / height of the network input (640 / 480 in the paper), finite, > 0.
         fallback_points: ``(B, N, 3)`` or ``(N, 3)`` float, model points in the object frame, metres; used
             where ``mask_rend`` is empty.
         min_size: the smallest box width and height in pixels (a tiny object still gets a box of at least
-            ``min_size`` pixels on its shorter side, never a zero-size one), > 0.
+            ``min_size`` pixels on its shorter side, never a zero-size one), finite, > 0.
         rend_bounds: ``(B, 4)`` float ``(left, top, right, bottom)`` in full-image pixels (box edges), the
             rendered object's bounds, in place of ``mask_rend`` (exactly one of the two); the caller makes sure
             they are finite (``fallback_points`` is not used with them).
@@ -131,7 +132,8 @@ def zoom_box(
     Raises:
         ShapeError: an argument has the wrong shape.
         ValueError: ``mask_rend`` is empty for some sample and ``fallback_points`` is not given (or all its
-            points are behind the camera); the object origin is behind the camera; a scalar is not > 0.
+            points are behind the camera); the object origin is behind the camera; a scalar is not a finite
+            number > 0.
     """
     if (mask_rend is None) == (rend_bounds is None):
         raise ValueError("mask_rend, rend_bounds: expected exactly one of the two, got "
@@ -149,8 +151,7 @@ def zoom_box(
     check_intrinsics(K, "K")
     K = _batch_K(K, B)
     for name, value in (("lam", lam), ("aspect", aspect), ("min_size", min_size)):
-        if not value > 0:
-            raise ValueError(f"{name}: expected a number > 0, got {value!r}")
+        check_number(value, name)  # (inf would give infinite boxes)
     if mask_obs is not None:
         check_shape(mask_obs, (B, 1, H, W), "mask_obs")
     check_same_device({"T_co": T_co, "mask_rend": mask_rend, "mask_obs": mask_obs, "rend_bounds": rend_bounds})

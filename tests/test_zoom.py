@@ -203,6 +203,17 @@ def test_zoom_box_bad_inputs(device):
         zoom_box(m, T, K, lam=0.0)
 
 
+@pytest.mark.parametrize("name", ["lam", "aspect", "min_size"])
+@pytest.mark.parametrize("value", [math.inf, math.nan, -1.0])
+def test_zoom_box_rejects_non_finite_scalars(device, name, value):
+    # lam = inf used to pass the "> 0" check and return infinite boxes (aspect = inf likewise): a box with
+    # a finite size needs finite scalars.
+    K, T = _K(1, device), _T([0.0, 0.0, 1.0], device)
+    m = _rect_mask(1, device, [(20, 20, 30, 30)])
+    with pytest.raises(ValueError, match=f"^{name}: expected a finite number > 0"):
+        zoom_box(m, T, K, **{name: value})
+
+
 def test_crop_intrinsics_identity_box(device):
     K = _K(2, device)
     boxes = torch.tensor([[-0.5, -0.5, W - 0.5, H - 0.5]] * 2, dtype=torch.float64, device=device)
