@@ -298,6 +298,9 @@ def _quaternion_to_rotation_matrix(q: torch.Tensor) -> torch.Tensor:
     outer product ``2 q q^T / |q|^2``. kornia's conversion (the tests' reference, with scipy) gives the same
     matrices in 36 operations; inside refine's loop each operation is a kernel launch.
     """
+    # Scaled by the largest |component| first: in float32, |q|^2 of a quaternion above ~1.8e19 overflows, and
+    # 2 / inf = 0 would turn every such rotation into the identity.
+    q = q / q.abs().amax(dim=-1, keepdim=True)
     outer = q[..., :, None] * (q * (2.0 / (q * q).sum(dim=-1, keepdim=True)))[..., None, :]  # 2 q q^T / |q|^2
     eye = torch.eye(3, dtype=q.dtype, device=q.device)
     # Row i of the cross-product matrix [a]_x is e_i x a, here with a = 2 w v.
@@ -529,7 +532,12 @@ def sanitize_delta(quat: torch.Tensor, trans: torch.Tensor) -> tuple[torch.Tenso
         ``(quat, trans, ok)``: the updates with every sample whose quaternion or translation is not finite, or
         whose quaternion has norm <= 1e-12, set to the identity quaternion and zero translation, and the
         ``(B,)`` bool mask of the samples that were fine.
+
+    Raises:
+        ShapeError naming ``quat`` or ``trans`` for other shapes.
     """
+    B = check_shape(quat, ("B", 4), "quat")["B"]
+    check_shape(trans, (B, 3), "trans")
     ok = finite(torch.cat([quat, trans], dim=-1)).all(-1) & (quat.norm(dim=-1) > 1e-12)
     identity = torch.zeros_like(quat)
     identity[:, 0].fill_(1.0)  # (no host-to-device copy: CUDA-graph safe)

@@ -355,6 +355,33 @@ def test_sanitize_delta_replaces_unusable_updates_by_no_change():
     assert torch.equal(q[1:], torch.tensor([[1.0, 0, 0, 0]]).expand(3, 4)) and torch.equal(t[1:], torch.zeros(3, 3))
 
 
+def test_sanitize_delta_bad_shapes_name_the_argument():
+    from deepim_warp.geometry import sanitize_delta
+
+    with pytest.raises(ShapeError, match="^quat:"):
+        sanitize_delta(torch.tensor([1.0, 0.0, 0.0, 0.0]), torch.zeros(1, 3))
+    with pytest.raises(ShapeError, match="^trans:"):
+        sanitize_delta(torch.tensor([[1.0, 0.0, 0.0, 0.0]]), torch.zeros(3))
+    with pytest.raises(ShapeError, match="^trans:"):
+        sanitize_delta(torch.tensor([[1.0, 0.0, 0.0, 0.0]] * 2), torch.zeros(3, 3))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("scale", [1e-6, 1.0, 1e20, 1e30])
+def test_quaternion_of_any_finite_norm_matches_scipy(gen, dtype, scale):
+    # The float32 squared norm of a quaternion above ~1.8e19 overflows: its matrix came out as the identity
+    # (2 / inf = 0) whatever the rotation. scipy (float64, unit quaternion) is the reference.
+    q = torch.randn(64, 4, generator=gen, dtype=torch.float64)
+    want = torch.from_numpy(Rotation.from_quat(q[:, [1, 2, 3, 0]].numpy()).as_matrix())
+    qs = (q * scale).to(dtype)
+    atol = 1e-12 if dtype == torch.float64 else 1e-5
+    torch.testing.assert_close(quaternion_to_rotation_matrix(qs).double(), want, rtol=0, atol=atol)
+    T = torch.eye(4, dtype=dtype)
+    T[2, 3] = 1.0
+    got = delta_to_pose(T, qs, torch.zeros(64, 3, dtype=dtype))
+    torch.testing.assert_close(got[:, :3, :3].double(), want, rtol=0, atol=atol)
+
+
 def test_broadcast_leading_agrees_with_torch(gen):
     # The hand-written broadcasting rule (no torch._refs import) against torch.broadcast_shapes, on random
     # shapes of 0 to 3 dimensions with sizes 0, 1, 2 and 3, matching and not.
