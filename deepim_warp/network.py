@@ -475,6 +475,7 @@ class DeepIMNet(nn.Module):
                 part may not straddle the RGB/mask channels (0 - 7) and the depth ones (8, 9).
         """
         cfg = self.config
+        _check_parts(parts)
         shifts, c = [], 0
         for i, p in enumerate(parts):
             k = p.shape[1]
@@ -525,6 +526,9 @@ def depth_parts(rendered: torch.Tensor, observed: torch.Tensor, T: torch.Tensor)
         observed: ``(B, 1, h, w)`` observed depth crop, metres, 0 where unknown.
         T: ``(B, 4, 4)`` the current (rendered) poses.
     """
+    dims = check_shape(rendered, ("B", 1, "h", "w"), "rendered")
+    check_shape(observed, (dims["B"], 1, dims["h"], dims["w"]), "observed")
+    check_shape(T, (dims["B"], 4, 4), "T")
     tz = T[:, 2, 3].float()[:, None, None, None]
     d_r, d_o = rendered.float(), observed.float()
     return [torch.where(d_r > 0, d_r - tz, 0.0), torch.where(d_o > 0, d_o - tz, 0.0)]
@@ -539,6 +543,7 @@ def stack_input(parts: list[torch.Tensor], channels_last: bool = False, dtype: t
     all the parts (:func:`deepim_warp.fused.stack_channels_last`); else one torch write per part.
     ``space_to_depth=k``: that stack in the layout of :func:`deepim_warp.fused.space_to_depth_input` ``(stack,
     k)`` (the kernel writes it in the same pass; elsewhere it is rearranged after)."""
+    _check_parts(parts)
     b, _, h, w = parts[0].shape
     fmt = torch.channels_last if channels_last else torch.contiguous_format
     if dtype is None:
@@ -560,6 +565,16 @@ def stack_input(parts: list[torch.Tensor], channels_last: bool = False, dtype: t
             out.copy_(p)
         c += p.shape[1]
     return space_to_depth_input(x, space_to_depth) if space_to_depth else x
+
+
+def _check_parts(parts: list[torch.Tensor]) -> None:
+    """Each part a ``(B, C_i, H, W)`` tensor with the first one's B, H and W, as ``torch.cat(parts, 1)``
+    asks (the writes into slices of one buffer would broadcast a smaller part, or leave a slice unwritten)."""
+    if not isinstance(parts, (list, tuple)) or not parts:
+        raise ValueError(f"parts: expected a non-empty list of (B, C_i, H, W) tensors, got {parts!r:.80}")
+    dims = check_shape(parts[0], ("B", "C", "H", "W"), "parts[0]")
+    for i, p in enumerate(parts[1:], 1):
+        check_shape(p, (dims["B"], "C", dims["H"], dims["W"]), f"parts[{i}]")
 
 
 def count_parameters(model: nn.Module, include_aux: bool = True, trainable_only: bool = False) -> int:

@@ -18,6 +18,7 @@ from deepim_warp.network import (
     DeepIMNet,
     NetworkConfig,
     count_parameters,
+    depth_parts,
     load_model,
     save_model,
     stack_input,
@@ -502,3 +503,39 @@ def test_make_input_checks_its_parts():
         net.make_input([p(3), p(3), p(4)])
     with pytest.raises(ShapeError, match="expected 10 channels in all, got 8"):
         net.make_input([p(3), p(3), p(1), p(1)])
+
+
+def test_stack_input_rejects_parts_that_torch_cat_rejects():
+    """A part of another batch or spatial size: torch.cat raises, so must the stack (it broadcast a B=1 part
+    over the batch, and left a slice of its buffer unwritten for a part of another height)."""
+    g = torch.Generator().manual_seed(0)
+    for bad in (torch.rand(1, 3, 8, 8, generator=g), torch.rand(4, 3, 1, 8, generator=g)):
+        parts = [torch.rand(4, 3, 8, 8, generator=g), bad, torch.rand(4, 2, 8, 8, generator=g)]
+        with pytest.raises(RuntimeError):
+            torch.cat(parts, 1)
+        with pytest.raises(ShapeError, match=r"parts\[1\]"):
+            stack_input(parts)
+    net = _net()
+    b, (h, w) = 2, net.config.input_size
+    parts = [torch.rand(b, 3, h, w), torch.rand(b, 3, 1, w), torch.rand(b, 1, h, w), torch.rand(b, 1, h, w)]
+    with pytest.raises(ShapeError, match=r"parts\[1\]"):
+        net.make_input(parts)
+
+
+def test_depth_parts_hand_worked_and_checked():
+    rendered = torch.tensor([0.0, 0.9, 1.1, 1.0]).reshape(1, 1, 2, 2).repeat(2, 1, 1, 1)
+    observed = torch.tensor([1.2, 0.0, 0.7, 1.0]).reshape(1, 1, 2, 2).repeat(2, 1, 1, 1)
+    T = torch.eye(4).repeat(2, 1, 1)
+    T[:, 2, 3] = torch.tensor([1.0, 0.5])
+    d_r, d_o = depth_parts(rendered, observed, T)
+    want_r = torch.tensor([[0.0, -0.1, 0.1, 0.0], [0.0, 0.4, 0.6, 0.5]]).reshape(2, 1, 2, 2)
+    want_o = torch.tensor([[0.2, 0.0, -0.3, 0.0], [0.7, 0.0, 0.2, 0.5]]).reshape(2, 1, 2, 2)
+    torch.testing.assert_close(d_r, want_r)
+    torch.testing.assert_close(d_o, want_o)
+    # One pose for a batch of two crops, or one crop for two poses, broadcast silently before.
+    with pytest.raises(ShapeError, match="T"):
+        depth_parts(rendered, observed, T[:1])
+    with pytest.raises(ShapeError, match="rendered|observed|T"):
+        depth_parts(rendered[:1], observed[:1], T)
+    with pytest.raises(ShapeError, match="observed"):
+        depth_parts(rendered, observed[..., :1], T)
