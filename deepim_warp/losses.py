@@ -207,7 +207,7 @@ def mask_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
     Args:
         logits: (B, 1, H, W) float, mask logits (the network's ``"mask_logits"``).
-        target: (B, 1, H, W) observed mask, bool or float in [0, 1].
+        target: (B, 1, H, W) observed mask, bool or float in [0, 1] (checked outside ``trusted()``).
 
     Returns:
         Scalar.
@@ -215,6 +215,11 @@ def mask_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     sizes = check_shape(logits, ("B", 1, "H", "W"), "logits")
     check_float(logits, "logits")
     check_shape(target, (sizes["B"], 1, sizes["H"], sizes["W"]), "target")
+    # A 0/255 mask would give a finite, meaningless loss; the host read is skipped inside trusted().
+    if checking_values() and target.dtype != torch.bool and target.numel():
+        lo, hi = float(target.min()), float(target.max())
+        if not (0.0 <= lo and hi <= 1.0):
+            raise ValueError(f"target: expected values in [0, 1] (a bool or 0/1 mask), got min {lo:g}, max {hi:g}")
     return F.binary_cross_entropy_with_logits(logits, target.to(logits.dtype))
 
 

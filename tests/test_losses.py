@@ -268,6 +268,17 @@ def test_mask_loss_matches_bce_with_logits(gen):
         mask_loss(logits, target[:1])
 
 
+def test_mask_loss_rejects_targets_outside_zero_one(gen):
+    """A 0/255 uint8 mask gave a finite loss, not the cross-entropy of the mask it stands for."""
+    logits = torch.randn(2, 1, 8, 8, generator=gen) * 3
+    m = torch.rand(2, 1, 8, 8, generator=gen) > 0.5
+    ref = F.binary_cross_entropy_with_logits(logits, m.float())
+    torch.testing.assert_close(mask_loss(logits, m.to(torch.uint8)), ref)  # 0/1 integers are fine
+    for bad in (m.to(torch.uint8) * 255, m.float() * 2 - 1, torch.full_like(logits, float("nan"))):
+        with pytest.raises(ValueError, match="target"):
+            mask_loss(logits, bad)
+
+
 def test_loss_config_validation():
     assert LossConfig() == LossConfig(alpha=0.1, beta=0.25, gamma=0.03, pose_scale=0.1, flow_scale=20.0,
                                       pose_loss="point_matching")
