@@ -17,6 +17,7 @@ import torch
 import warp as wp
 
 from deepim_warp.checks import check_finite, check_float, check_intrinsics, check_shape
+from deepim_warp.geometry import check_pose
 from deepim_warp.kernels.flow import flow_target_kernel
 from deepim_warp.warp_runtime import warp_device, warp_stream
 
@@ -50,8 +51,8 @@ def flow_target(
         depth_rend_crop: ``(B, 1, h, w)`` float, rendered depth of the crop, metres, 0 where empty (resample
             it with :func:`deepim_warp.zoom.zoom` mode ``"depth"``, so silhouette pixels hold real depths).
         K_crop: ``(B, 3, 3)`` or ``(3, 3)`` float, the crop intrinsics (:func:`deepim_warp.zoom.crop_intrinsics`).
-        T_rend: ``(B, 4, 4)`` float, object-to-camera pose of the rendering, metres.
-        T_obs: ``(B, 4, 4)`` float, object-to-camera target (observed) pose, metres.
+        T_rend: ``(B, 4, 4)`` float, object-to-camera pose of the rendering, metres (a rigid transform).
+        T_obs: ``(B, 4, 4)`` float, object-to-camera target (observed) pose, metres (a rigid transform).
         depth_obs_crop: ``(B, 1, h, w)`` float, optional observed depth crop, metres, 0 where unknown.
         occlusion_tol: metres, the depth slack of the visibility test (>= 0).
 
@@ -71,7 +72,10 @@ def flow_target(
     for name, T in (("T_rend", T_rend), ("T_obs", T_obs)):
         check_shape(T, (B, 4, 4), name)
         check_float(T, name)
-        check_finite(T, name)
+        # Rigid transforms (T_rend is inverted as [R^T, -R^T t]), to render's tolerance (1e-4; 16-bit poses in
+        # float32, to 1e-2, their rounding).
+        wide = T.dtype in (torch.float32, torch.float64)
+        check_pose(T if wide else T.float(), name, atol=1e-4 if wide else 1e-2)
     if depth_obs_crop is not None:
         check_shape(depth_obs_crop, (B, 1, h, w), "depth_obs_crop")
         check_float(depth_obs_crop, "depth_obs_crop")

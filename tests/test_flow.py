@@ -175,6 +175,27 @@ def test_bad_inputs(device):
         flow_target(depth * float("nan"), K, T, T)
 
 
+def test_non_rigid_poses_are_rejected(device):
+    """T_rend is inverted as a rigid transform; a scaled rotation gave a silently wrong flow (a general inverse
+    of the same matrices gives another)."""
+    Z = 1.0
+    depth = torch.full((1, 1, h, w), Z, dtype=torch.float64, device=device)
+    T_obs = _T(t=(0.02, 0.0, Z), device=device)
+    T_rend = _T(R=torch.eye(3, dtype=torch.float64) * 1.2, t=(0.0, 0.0, Z), device=device)
+    # float64 reference with a general inverse at the pixel on the principal ray's row and column (19, 14)
+    T_rel = (T_obs @ torch.linalg.inv(T_rend))[0].cpu().numpy()
+    K = _K(1, "cpu")[0].numpy()
+    X = Z * np.linalg.solve(K, [19.0, 14.0, 1.0])
+    p = K @ (T_rel[:3, :3] @ X + T_rel[:3, 3])
+    assert abs(p[0] / p[2] - 19.0 - 1.0) > 0.05  # not the rigid result (1 px), so a flow would be meaningless
+    with pytest.raises(ValueError, match="T_rend"):
+        flow_target(depth, _K(1, device), T_rend, T_obs)
+    bad_row = T_obs.clone()
+    bad_row[:, 3, 2] = 0.5
+    with pytest.raises(ValueError, match="T_obs"):
+        flow_target(depth, _K(1, device), _T(t=(0.0, 0.0, Z), device=device), bad_row)
+
+
 def _coloured_box():
     """A subdivided box whose vertex colours vary smoothly with position (an appearance that pins points)."""
     import trimesh
