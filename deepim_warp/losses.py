@@ -19,8 +19,11 @@ scales 1 the sum is the literal formula. The returned terms stay in metres and p
 - ``L_flow``: the FlowNet end-point error, the mean over valid pixels of the Euclidean norm of the flow error.
 - ``L_mask``: sigmoid cross-entropy of the observed-mask logits.
 
-Rotationally symmetric objects: the pose losses take, per sample, the closest of the equivalent target poses
-``T_tgt @ S_k`` for the object-frame symmetry transforms ``S_k`` (the minimum of the loss over k).
+Rotationally symmetric objects: given the object-frame symmetry transforms ``S_k``, the pose losses take, per
+sample, the equivalent target ``T_tgt @ S_k`` closest to the prediction (in mean squared point distance; for
+far-off predictions not always the target of the smallest L1 loss). Training instead fixes, per iteration,
+the equivalent target closest to the rendered pose (:func:`closest_target`), as the paper does (4.5), and
+passes that target without symmetries.
 """
 
 from __future__ import annotations
@@ -97,8 +100,9 @@ def point_matching_loss(
             the identity (pad per-sample sets with identities). Each sample's loss is the minimum over the
             equivalent targets ``T_tgt @ S_k``, the one whose points are closest to the prediction's in mean
             squared distance (picked without gradient, from the points' first and second moments: B * S * 9
-            numbers, however many points and targets; the paper picks the closest equivalent pose too, 4.5).
-            That is the target of the smallest loss but where two nearly tie.
+            numbers, however many points and targets). For nearby predictions that is the target of the
+            smallest loss; for far-off ones not always. (The paper's training target is the equivalent pose
+            closest to the rendered one: :func:`closest_target` of the rendered pose, symmetries None here.)
         reduction: ``"mean"`` (scalar) or ``"none"`` (B,).
 
     Returns:
@@ -120,8 +124,9 @@ def closest_target(
 ) -> torch.Tensor:
     """Per sample, the equivalent target ``T_tgt @ S_k`` closest to ``T`` in mean squared point distance.
 
-    The target :func:`point_matching_loss` takes for a prediction ``T``; the training step also aims the flow
-    target at the one closest to the rendered pose (paper 4.5 picks the closest equivalent pose so). No gradient.
+    The target :func:`point_matching_loss` takes for a prediction ``T``; the training step takes the one closest
+    to the rendered pose as its flow and pose target (paper 4.5: p* = argmin over Q of Theta(p, p_src)). No
+    gradient.
 
     Args:
         T: (B, 4, 4) poses (predicted, or rendered).

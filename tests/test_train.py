@@ -121,24 +121,36 @@ def test_depth_variant_trains_on_the_scene_depth_relative_to_the_pose(tmp_path, 
     assert exported.config.use_depth and exported.config.in_channels == 10
 
 
-def test_symmetric_objects_train_against_the_closest_targets(tmp_path, sym_bundle, monkeypatch):
-    """The demo bundle with 36 turns about z given to one object: the step's pose loss and flow target take
-    the equivalent target closest to the prediction and to the rendered pose."""
+def test_symmetric_objects_train_against_the_target_closest_to_the_rendered_pose(tmp_path, sym_bundle, monkeypatch):
+    """The demo bundle with 36 turns about z given to one object: each iteration's flow target and pose loss
+    take one target, the equivalent pose closest to the rendered one (paper 4.5), checked by brute force over
+    the turns in float64."""
     sym_path, _, turned = sym_bundle
     calls = []
     closest = train_mod.closest_target
-    monkeypatch.setattr(train_mod, "closest_target", lambda *a: calls.append(a[3].shape) or closest(*a))
+    monkeypatch.setattr(train_mod, "closest_target", lambda *a: calls.append((a, closest(*a))) or calls[-1][1])
     losses = []
     loss = train_mod.deepim_loss
-    monkeypatch.setattr(train_mod, "deepim_loss", lambda *a, **kw: losses.append(kw["symmetries"]) or loss(*a, **kw))
+    monkeypatch.setattr(train_mod, "deepim_loss", lambda *a, **kw: losses.append((a, kw)) or loss(*a, **kw))
+    flows = []
+    flow = train_mod.flow_target
+    monkeypatch.setattr(train_mod, "flow_target", lambda *a, **kw: flows.append(a[3]) or flow(*a, **kw))
     cfg = _cfg(tmp_path, "sym", total_steps=1)
     res = train(cfg, device="cpu", assets_path=sym_path, progress=False)
-    assert res.finished and len(calls) == len(losses) == cfg.train_iter
-    assert all(shape == (cfg.batch_size, 36, 4, 4) for shape in calls)
+    assert res.finished and len(calls) == len(losses) == len(flows) == cfg.train_iter
     eye = torch.eye(4).expand(36, 4, 4)
-    for sets in losses:  # each sample's own set: its mesh's turns, or identities for the others
+    for ((T, T_gt, points, sets), chosen), (args, kw), T_flow in zip(calls, losses, flows, strict=True):
         assert sets.shape == (cfg.batch_size, 36, 4, 4)
-        assert all(torch.equal(x, eye) or torch.equal(x, turned) for x in sets)
+        assert all(torch.equal(x, eye) or torch.equal(x, turned) for x in sets)  # its mesh's turns, or identities
+        assert "symmetries" not in kw and torch.equal(args[1], chosen) and torch.equal(T_flow, chosen)
+        P = points.double()
+        for b in range(cfg.batch_size):  # brute force: mean squared distance of the points to the rendered pose's
+            cand = T_gt[b].double() @ sets[b].double()  # (36, 4, 4)
+            X = P[b] @ T[b, :3, :3].double().T + T[b, :3, 3].double()
+            Xc = torch.einsum("nj,kij->kni", P[b], cand[:, :3, :3]) + cand[:, None, :3, 3]
+            d = ((Xc - X) ** 2).sum(-1).mean(-1)
+            near = d <= d.min() * (1 + 1e-4) + 1e-12  # ties (identical sets) may go either way
+            assert any(torch.allclose(chosen[b].double(), cand[k], atol=1e-5) for k in near.nonzero()[:, 0]), b
 
 
 def test_separate_regressor_is_rejected_by_name():

@@ -14,16 +14,17 @@ noise) and then runs ``train_iter`` **iterations** on it. Iteration ``i``:
 2. *render*: the mesh rendered straight into the crop at the network size with ``K_crop`` (RGB, mask, depth)
    under the default headlight, the light refine() renders with;
 3. targets: the flow from the rendered crop to the observed one (:func:`deepim_warp.flow.flow_target`, from
-   the rendered depth and the relative pose, occlusion-checked against the observed scene depth; for a
-   symmetric object, to the equivalent pose closest to the rendered one) and the observed visible mask;
+   the rendered depth and the relative pose, occlusion-checked against the observed scene depth) and the
+   observed visible mask; for a symmetric object the target pose of this step's flow and pose loss is the
+   equivalent pose closest to the rendered one (paper 4.5), one target for the iteration;
 4. *forward*: the 8-channel stack (observed RGB, rendered RGB, observed-mask channel, rendered mask; the
    observed-mask channel is set by :attr:`TrainConfig.observed_mask_input`: by default the rendered mask, as
    refine() feeds at test time; the depth variant adds the rendered and the observed depth relative to the
    pose's ``t_z``, :func:`deepim_warp.network.depth_parts`, the observed one, the scene's noise-free depth,
    cropped as refine() crops it), the network with its auxiliary heads under bf16 autocast on CUDA, the
    update applied to the current pose (:func:`deepim_warp.geometry.delta_to_pose`), and
-   :func:`deepim_warp.losses.deepim_loss`: point matching on the mesh's sampled points (against the closest
-   symmetric target where the bundle gives symmetries), flow EPE, mask BCE against the visible mask;
+   :func:`deepim_warp.losses.deepim_loss`: point matching on the mesh's sampled points (against that
+   target), flow EPE, mask BCE against the visible mask;
 5. *backward* and an Adam update;
 6. the predicted pose, detached, becomes the pose rendered in iteration ``i + 1`` (a prediction that is not
    finite or not in front of the camera keeps the previous pose).
@@ -433,10 +434,10 @@ def _step(state: _State, step: int, timer: _Timer) -> _StepLosses:
             rend = render(state.objects.mesh_set, T, K_crop, (h, w), mesh_ids=mesh_ids, near=_NEAR, far=_FAR,
                           outputs=("rgb", "mask", "depth"))
         with timer("zoom"), torch.no_grad():
-            # For a symmetric object, the flow to the equivalent pose closest to the rendered one: the motion
-            # the image shows (the pose loss takes the closest target to the prediction likewise).
-            T_flow = T_gt if syms is None else closest_target(T, T_gt, points, syms)
-            flow_tgt, flow_valid = flow_target(rend.depth, K_crop, T, T_flow, depth_obs_crop=obs["depth"])
+            # For a symmetric object, the target is the equivalent pose closest to the rendered one (paper 4.5,
+            # p* = argmin_Q Theta(p, p_src)), for the flow (the motion the image shows) and the pose loss alike.
+            T_tgt = T_gt if syms is None else closest_target(T, T_gt, points, syms)
+            flow_tgt, flow_valid = flow_target(rend.depth, K_crop, T, T_tgt, depth_obs_crop=obs["depth"])
             mask_tgt = (obs["mask"] > 0.5).float()
             mask_in = rend.mask if cfg.observed_mask_input == "rendered" else obs["mask_dilated"]
             parts = [obs["rgb"], rend.rgb, mask_in, rend.mask]
@@ -457,7 +458,7 @@ def _step(state: _State, step: int, timer: _Timer) -> _StepLosses:
             if cfg.network.aux_heads:
                 aux = dict(flow_pred=out["flow"].float(), flow_tgt=flow_tgt, flow_valid=flow_valid,
                            mask_logits=out["mask_logits"].float(), mask_tgt=mask_tgt)
-            losses = deepim_loss(T_pred, T_gt, points, symmetries=syms, config=cfg.loss, **aux)
+            losses = deepim_loss(T_pred, T_tgt, points, config=cfg.loss, **aux)
             values = torch.stack([losses["total"], losses["pose"], losses["flow"], losses["mask"]]).detach()
             ok = torch.isfinite(values).all() & out_ok
             if deferred:  # no host read: the optimiser skips the update where any rank's flag is set
