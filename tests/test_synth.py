@@ -47,6 +47,20 @@ def test_config_rejects_bad_fields_by_name(field, value):
         SynthConfig(**{field: value})
 
 
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("elevation_deg", (math.nan, 90.0)), ("translation_mean", (0.0, math.nan, 0.8)),
+     ("translation_std", (0.1, math.inf, 0.1)), ("cluster_std", (math.nan, 0.1, 0.1)),
+     ("rotation_noise_deg", math.nan), ("rotation_noise_deg", math.inf), ("translation_noise", (0.01, math.nan, 0.05)),
+     ("focal_px", (math.nan, 1000.0)), ("principal_px", (math.inf, 1.0)), ("occluder_gap", (0.7, math.inf)),
+     ("blur_sigma", (math.nan, 1.0)), ("depth_range", (0.4, math.nan))],
+)
+def test_config_rejects_non_finite_numbers_by_name(field, value):
+    # NaN passes every comparison-based range check (nan < lo is False): a NaN noise std made non-finite T_init
+    with pytest.raises(ValueError, match=field):
+        SynthConfig(**{field: value})
+
+
 def test_config_defaults_are_the_papers():
     c = SynthConfig()
     assert c.rotation_noise_deg == 15.0 and c.max_rotation_deg == 45.0
@@ -117,6 +131,35 @@ def test_ycb_scenes_really_occlude_the_target(assets):
     assert (b.poses[:, 1, 2, 3] < b.poses[:, 0, 2, 3]).float().mean() > 0.8
     single = _batch(assets, style="single", B=4, seed=1)
     torch.testing.assert_close(single.visible_fraction, torch.ones(4))
+
+
+def test_an_occluder_hidden_behind_a_removed_one_is_removed_too(monkeypatch):
+    """Hand-made scene: a large box far away (the target), a box in front covering it, and a nearer box that
+    covers that one wherever the target is. The scene hides the whole target, so every object in front of it
+    must go: the middle box too, though the scene's z-buffer never shows it over the target."""
+    from deepim_warp.training.assets import Assets
+
+    from deepim_warp.mesh import make_box
+
+    meshes = [make_box((0.4, 0.4, 0.4), n_points=10), make_box((0.3, 0.3, 0.3), n_points=10),
+              make_box((0.22, 0.22, 0.22), n_points=10)]
+    assets = Assets(meshes=meshes, names=["t", "b", "a"], splits=["train"] * 3, sources=["box"] * 3,
+                    diameters=torch.tensor([m.diameter for m in meshes]), backgrounds=torch.zeros(0, 3, 64, 64,
+                    dtype=torch.uint8), background_names=[], background_sources=[], manifest={})
+    K = torch.tensor([[100.0, 0, 31.5], [0, 100.0, 31.5], [0, 0, 1]], dtype=torch.float64)[None]
+    T = torch.eye(4, dtype=torch.float64).repeat(1, 3, 1, 1)
+    T[0, :, 2, 3] = torch.tensor([2.0, 1.5, 1.0], dtype=torch.float64)  # target, middle box, near box
+    ids = torch.tensor([[0, 1, 2]])
+    monkeypatch.setattr(synth, "_scene_layout", lambda *a: (ids, T, K))
+    cfg = SynthConfig(style="occlusion", num_objects=(3, 3), image_size=(64, 64))
+    # the premise, checked by rendering: the middle box covers the target, and shows nowhere over it in the scene
+    alone = render(assets.mesh_set, T[:, :1].float(), K.float(), (64, 64), mesh_ids=ids[:, :1]).instance == 1
+    two = render(assets.mesh_set, T[:, :2].float(), K.float(), (64, 64), mesh_ids=ids[:, :2]).instance
+    three = render(assets.mesh_set, T.float(), K.float(), (64, 64), mesh_ids=ids).instance
+    assert alone.sum() > 100 and (two[alone] == 2).all() and not (three[alone] == 2).any()
+    b = synthesize(assets, cfg, 1, torch.Generator().manual_seed(0))
+    assert b.mesh_ids.tolist() == [[0, -1, -1]]
+    assert torch.equal(b.mask_visible.bool(), alone) and b.visible_fraction.item() == 1.0
 
 
 def test_occlusion_scenes_hold_three_to_eight_objects(assets):

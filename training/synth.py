@@ -58,8 +58,8 @@ _REF_SIZE = (480, 640)
 
 
 def _pair(x, name: str, lo: float | None = None, hi: float | None = None, ordered: bool = True) -> None:
-    if not (isinstance(x, tuple) and len(x) == 2 and all(isinstance(v, (int, float)) for v in x)):
-        raise ValueError(f"{name}: expected a tuple of 2 numbers, got {x!r}")
+    if not (isinstance(x, tuple) and len(x) == 2 and all(isinstance(v, (int, float)) and math.isfinite(v) for v in x)):
+        raise ValueError(f"{name}: expected a tuple of 2 finite numbers, got {x!r}")
     if ordered and x[0] > x[1]:
         raise ValueError(f"{name}: expected (low, high) with low <= high, got {x!r}")
     if (lo is not None and min(x) < lo) or (hi is not None and max(x) > hi):
@@ -67,8 +67,8 @@ def _pair(x, name: str, lo: float | None = None, hi: float | None = None, ordere
 
 
 def _triple(x, name: str, nonneg: bool = False) -> None:
-    if not (isinstance(x, tuple) and len(x) == 3 and all(isinstance(v, (int, float)) for v in x)):
-        raise ValueError(f"{name}: expected a tuple of 3 numbers, got {x!r}")
+    if not (isinstance(x, tuple) and len(x) == 3 and all(isinstance(v, (int, float)) and math.isfinite(v) for v in x)):
+        raise ValueError(f"{name}: expected a tuple of 3 finite numbers, got {x!r}")
     if nonneg and min(x) < 0:
         raise ValueError(f"{name}: expected non-negative values, got {x!r}")
 
@@ -223,8 +223,8 @@ class SynthConfig:
         m = self.mask_dilation_max_px
         if not isinstance(m, int) or isinstance(m, bool) or not (0 <= m <= 10):
             raise ValueError(f"mask_dilation_max_px: expected an int in [0, 10], got {m!r}")
-        if not isinstance(self.rotation_noise_deg, (int, float)) or self.rotation_noise_deg < 0:
-            raise ValueError(f"rotation_noise_deg: expected a number >= 0, got {self.rotation_noise_deg!r}")
+        if not isinstance(self.rotation_noise_deg, (int, float)) or not (0 <= self.rotation_noise_deg < math.inf):
+            raise ValueError(f"rotation_noise_deg: expected a finite number >= 0, got {self.rotation_noise_deg!r}")
         if not isinstance(self.max_rotation_deg, (int, float)) or not (0 < self.max_rotation_deg <= 180):
             raise ValueError(f"max_rotation_deg: expected a number in (0, 180], got {self.max_rotation_deg!r}")
         _triple(self.translation_noise, "translation_noise", nonneg=True)
@@ -761,6 +761,16 @@ def _draw_and_render(
             hit = torch.stack([(cover & (tri >= s * F_) & (tri < (s + 1) * F_)).any((1, 2)) for s in range(1, N)],
                               1)  # (B, N - 1)
             ids_d = torch.cat([ids_d[:, :1], torch.where(hit, -1, ids_d[:, 1:])], 1)
+            # An occluder hidden over the target behind a removed one shows there next: the scene is drawn
+            # again without the removed ones (slot projections do not depend on the others) until no object in
+            # front of the target is left; N - 1 occluders stacked need N - 2 more passes (fixed: no host read).
+            for _ in range(N - 2):
+                if device.type == "cpu" and not bool(hit.any()):  # nothing removed: the rest change nothing
+                    break
+                tri = zbuffer(mesh_set, vpix[:B], ids_d, (H, W)) & 0xFFFFFFFF
+                hit = torch.stack([(cover & (tri >= s * F_) & (tri < (s + 1) * F_)).any((1, 2))
+                                   for s in range(1, N)], 1)
+                ids_d = torch.cat([ids_d[:, :1], torch.where(hit, -1, ids_d[:, 1:])], 1)
             # Two slots: a scene that lost its occluder is its target alone, already rasterized.
             final_keys = torch.where(hit[:, :1, None], keys[B:], keys[:B]) if N == 2 else None
         T = torch.where((ids_d < 0)[..., None, None], torch.eye(4, device=device), T)
