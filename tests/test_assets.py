@@ -169,6 +169,23 @@ def test_sweet_home_models_sized_by_the_catalogue_and_split_by_creator(tmp_path)
     assert (a.colors == [255, 0, 0]).all()  # the material colour, baked onto the vertices
 
 
+def test_a_held_out_creators_co_credited_models_are_held_out_too(tmp_path):
+    # Debian's catalogue credits some models jointly ("Jay-Artist & eTeks", "Jay-Artist, Kator Legaz & eTeks"):
+    # a held-out creator's work must stay out of training under any credit line.
+    box = trimesh.creation.box(extents=[2.0, 1.0, 4.0])
+    obj = "".join(f"v {x} {y} {z}\n" for x, y, z in box.vertices)
+    obj += "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in box.faces)
+    base = {"doorOrWindow": "false", "width": "10", "height": "5", "depth": "20"}
+    credits = {"a": "Jay-Artist & eTeks", "b": "Jay-Artist, Kator Legaz & eTeks", "c": "eTeks", "d": "Jay-Artistic",
+               "e": "Kator Legaz"}
+    entries = [dict(base, id=f"Test#{k}", name=k, model=f"/test/box{k}/box.obj", creator=v) for k, v in credits.items()]
+    _fake_catalogue(tmp_path / "sh3d", entries, obj, "")
+    recs = sh3d_objects(tmp_path / "sh3d", unseen_creators=("Jay-Artist", "Kator Legaz"), faces=500)
+    assert {r.meta["creator"]: r.split for r in recs} == {
+        "Jay-Artist & eTeks": "unseen", "Jay-Artist, Kator Legaz & eTeks": "unseen", "eTeks": "train",
+        "Jay-Artistic": "train", "Kator Legaz": "unseen"}
+
+
 def test_a_broken_catalogue_is_skipped_with_a_note_and_the_others_load(tmp_path):
     box = trimesh.creation.box(extents=[2.0, 1.0, 4.0])
     obj = "".join(f"v {x} {y} {z}\n" for x, y, z in box.vertices)
@@ -272,6 +289,13 @@ def test_bad_arguments_name_themselves(tmp_path):
         pack_assets(tmp_path / "x.npz", objects=("shapenet",))
     with pytest.raises(ValueError, match="max_backgrounds"):
         pack_assets(tmp_path / "x.npz", max_backgrounds=-1)
+    # checked up front, by the names pack_assets takes (decimate's own check names its target_faces)
+    for kw, name in ((dict(faces=2), "faces"), (dict(faces=True), "faces"), (dict(max_furniture=-1), "max_furniture"),
+                     (dict(max_furniture=2.5), "max_furniture")):
+        with pytest.raises(ValueError, match=rf"^{name}:"):
+            pack_assets(tmp_path / "x.npz", objects=("ycb",), ycb_names=["025_mug"], backgrounds=(), progress=False,
+                        **kw)
+        assert not (tmp_path / "x.npz").exists()
     with pytest.raises(FileNotFoundError, match="path"):
         load_assets(tmp_path / "nothing.npz")
     np.savez(tmp_path / "other.npz", x=np.zeros(3))

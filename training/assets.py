@@ -551,10 +551,12 @@ def sh3d_objects(
                     _note(notes, f"skipped Sweet Home 3D model {cid!r} from {pack.name}: {type(exc).__name__}: {exc}")
                     continue
             creator = e.get("creator", "")
+            # A joint credit ("Jay-Artist & eTeks", "A, B & C") names each creator: any held-out one holds it out.
+            credited = {c.strip() for c in re.split(r",|&|\band\b", creator)} | {creator.strip()}
             slug = re.sub(r"[^A-Za-z0-9_.-]+", "_", cid.split("#")[-1])
             records.append(ObjectRecord(
                 name=f"sh3d/{pack.stem}/{slug}",
-                split="unseen" if creator in unseen_creators else "train",
+                split="unseen" if credited & set(unseen_creators) else "train",
                 source="sh3d",
                 vertices=v.astype(np.float32),
                 faces=f.astype(np.int32),
@@ -755,6 +757,11 @@ def pack_assets(
             raise ValueError(f"objects: expected 'ycb' and/or 'sh3d', got {s!r}")
     if not isinstance(n_points, int) or n_points < 1:
         raise ValueError(f"n_points: expected a positive int, got {n_points!r}")
+    if not isinstance(faces, int) or isinstance(faces, bool) or faces < 4:
+        raise ValueError(f"faces: expected an int >= 4, got {faces!r}")
+    if max_furniture is not None and (not isinstance(max_furniture, int) or isinstance(max_furniture, bool)
+                                      or max_furniture < 0):
+        raise ValueError(f"max_furniture: expected None or an int >= 0, got {max_furniture!r}")
     if max_backgrounds is not None and (not isinstance(max_backgrounds, int) or max_backgrounds < 0):
         raise ValueError(f"max_backgrounds: expected None or an int >= 0, got {max_backgrounds!r}")
     notes: list[str] = []
