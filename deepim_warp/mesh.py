@@ -150,11 +150,16 @@ def load_mesh(
     scales = {"m": 1.0, "mm": 1e-3, "cm": 1e-2, "auto": 1.0}
     if units not in scales:
         raise ValueError(f"units: expected one of {sorted(scales)}, got {units!r}")
-    if not isinstance(n_points, int) or n_points < 1:
+    if not isinstance(n_points, int) or isinstance(n_points, bool) or n_points < 1:
         raise ValueError(f"n_points: expected a positive int, got {n_points!r}")
-    color_t = torch.as_tensor(color, dtype=torch.float32)
-    if color_t.shape != (3,) or bool(((color_t < 0) | (color_t > 1)).any()):
-        raise ValueError(f"color: expected 3 values in [0, 1], got {list(color)}")
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ValueError(f"seed: expected an int >= 0, got {seed!r}")
+    try:
+        color_t = torch.as_tensor(color, dtype=torch.float32)
+    except (TypeError, ValueError, RuntimeError):
+        color_t = None
+    if color_t is None or color_t.shape != (3,) or not bool(((color_t >= 0) & (color_t <= 1)).all()):  # NaN fails
+        raise ValueError(f"color: expected 3 values in [0, 1], got {color!r}")
 
     if isinstance(source, (trimesh.Trimesh, trimesh.Scene)):
         tm = source
@@ -215,8 +220,11 @@ def mesh_from_trimesh(
 
     vertex_colors = uvs = texture = None
     visual = tm.visual
-    if isinstance(visual, trimesh.visual.TextureVisuals) and visual.uv is not None and len(visual.uv) == len(vertices):
-        image = _material_image(visual.material)
+    if isinstance(visual, trimesh.visual.TextureVisuals):
+        # A texture needs a UV per vertex; without them (an MTL's Kd with no ``vt``, a GLB's baseColorFactor
+        # with no TEXCOORD) the material's colour still applies, as a uniform albedo.
+        has_uv = visual.uv is not None and len(visual.uv) == len(vertices)
+        image = _material_image(visual.material) if has_uv else None
         if image is not None:
             uvs = torch.as_tensor(np.asarray(visual.uv, dtype=np.float32))
             texture = image

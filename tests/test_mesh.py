@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -243,3 +245,31 @@ def test_material_colour_scale_follows_the_dtype(tmp_path):
                        torch.tensor([1.0, 128 / 255, 0.0]))
     floats = _material_color(SimpleNamespace(diffuse=np.array([0.2, 0.4, 1.0, 1.0])))
     assert torch.allclose(floats, torch.tensor([0.2, 0.4, 1.0]))
+
+
+def test_material_colour_without_uvs_is_kept(tmp_path):
+    # A material colour needs no UVs: an MTL's Kd on an OBJ without ``vt``, a GLB's baseColorFactor without
+    # TEXCOORD_0. Both must come out as that uniform colour, not the default grey.
+    (tmp_path / "a.mtl").write_text("newmtl red\nKd 0.9 0.1 0.2\n")
+    (tmp_path / "a.obj").write_text("mtllib a.mtl\nusemtl red\nv 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nv 0 0 0.1\n"
+                                    "f 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
+    obj = load_mesh(tmp_path / "a.obj", color=(0.5, 0.5, 0.5))
+    assert obj.appearance == "uniform"
+    assert torch.allclose(obj.color, torch.tensor([0.9, 0.1, 0.2]), atol=1 / 255)
+    box = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
+    box.visual = trimesh.visual.TextureVisuals(
+        material=trimesh.visual.material.PBRMaterial(baseColorFactor=[255, 0, 51, 255]))
+    box.export(tmp_path / "b.glb")
+    glb = load_mesh(tmp_path / "b.glb", color=(0.5, 0.5, 0.5))
+    assert glb.appearance == "uniform"
+    assert torch.allclose(glb.color, torch.tensor([1.0, 0.0, 0.2]), atol=1 / 255)
+
+
+@pytest.mark.parametrize(("kw", "name"), [
+    (dict(color=(math.nan, 0.5, 0.5)), "color"), (dict(color="red"), "color"), (dict(n_points=True), "n_points"),
+    (dict(seed=-1), "seed"), (dict(seed=1.5), "seed"),
+])
+def test_bad_appearance_and_sampling_arguments_name_themselves(kw, name):
+    # a NaN colour passed the range check (NaN < 0 and NaN > 1 are both False) and rendered as NaN albedo
+    with pytest.raises(ValueError, match=name):
+        load_mesh(_box_tm(), **kw)
