@@ -619,8 +619,8 @@ def save_model(model: DeepIMNet, path: str | os.PathLike, dtype: torch.dtype | N
     path = Path(path)
     if path.suffix == ".json":
         raise ValueError(f"path: the weights file must not end in .json (the config goes there), got {path}")
-    if dtype is not None and not dtype.is_floating_point:
-        raise ValueError(f"dtype: expected a floating-point dtype or None, got {dtype}")
+    if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+        raise ValueError(f"dtype: expected a floating-point torch.dtype or None, got {dtype!r}")
     if train_iter is not None and (not _is_int(train_iter) or train_iter < 1):
         raise ValueError(f"train_iter: expected None or an int >= 1, got {train_iter!r}")
     tensors = {}

@@ -270,6 +270,14 @@ def test_trained_iterations_are_recorded(tmp_path):
         trained_iterations(tmp_path / "missing.safetensors")
 
 
+@pytest.mark.parametrize("bad", ["bfloat16", torch.int8, 16])
+def test_save_model_names_a_bad_dtype(tmp_path, bad):
+    # a dtype given as a string raised AttributeError ('str' object has no attribute 'is_floating_point')
+    with pytest.raises(ValueError, match="^dtype: expected a floating-point torch.dtype"):
+        save_model(_net(), tmp_path / "bad.safetensors", dtype=bad)
+    assert not (tmp_path / "bad.safetensors").exists()
+
+
 def test_how_refine_uses_the_network_is_recorded(tmp_path):
     from safetensors import safe_open
 
