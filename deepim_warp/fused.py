@@ -39,7 +39,7 @@ def _bias_dtype(x_dtype: torch.dtype) -> torch.dtype:
 # Every overload declared up front, so the kernel module compiles once (a later overload would rebuild it).
 _OVERLOADS = {
     dt: wp.overload(bias_leaky_relu_kernel, {"x": wp.array(dtype=_WP[dt]), "bias": wp.array(dtype=_WP[_bias_dtype(dt)]),
-                                             "y": wp.array(dtype=_WP[dt])})
+                                             "slope": _WP[_bias_dtype(dt)], "y": wp.array(dtype=_WP[dt])})
     for dt in _WP
 }
 
@@ -176,7 +176,7 @@ def _launch(x: torch.Tensor, bias: torch.Tensor, slope: float) -> torch.Tensor:
                 wp.from_torch(b, requires_grad=False, return_ctype=True),
                 inner,
                 x.shape[1],
-                float(slope),
+                _WP[_bias_dtype(x.dtype)](float(slope)),  # in the arithmetic's type: float64 keeps all its digits
                 n,
                 thread_step,
                 elem_step,
@@ -220,6 +220,8 @@ def bias_leaky_relu(x: torch.Tensor, bias: torch.Tensor, slope: float) -> torch.
         raise ValueError(
             f"bias: expected shape ({x.shape[1]},) for x of {x.shape[1]} channels, got {tuple(bias.shape)}"
         )
+    if not float(slope) >= 0:  # the gradient is taken from the output's sign, which a negative slope flips
+        raise ValueError(f"slope: expected a number >= 0, got {slope!r}")
     return _BiasLeakyReLU.apply(x, bias, float(slope))
 
 

@@ -43,7 +43,7 @@ def bias_leaky_relu_kernel(
     bias: wp.array(dtype=Any),
     inner: int,
     channels: int,
-    slope: float,
+    slope: Any,
     per_thread: int,
     thread_step: int,
     elem_step: int,
@@ -56,7 +56,7 @@ def bias_leaky_relu_kernel(
         i = i0 + k * elem_step
         v = bias.dtype(x[i]) + bias[c + k * channel_step]
         if v < bias.dtype(0.0):
-            v = v * bias.dtype(slope)
+            v = v * slope
         y[i] = y.dtype(v)
 
 

@@ -77,6 +77,13 @@ def test_gradient_matches_torch_in_float64(device, gen):
     torch.testing.assert_close(gb, rb, rtol=1e-12, atol=1e-12)
 
 
+def test_float64_keeps_the_slope_in_float64(device, gen):
+    # The negative branch in float64 multiplies by the slope as given, not by its float32 rounding.
+    x = torch.randn(2, 3, 4, 5, generator=gen, dtype=torch.float64).to(device)
+    b = torch.randn(3, generator=gen, dtype=torch.float64).to(device)
+    torch.testing.assert_close(bias_leaky_relu(x, b, 0.1), F.leaky_relu(x + b[:, None, None], 0.1), rtol=0, atol=0)
+
+
 def test_bad_input_is_named():
     x = torch.zeros(2, 3, 4, 4)
     with pytest.raises(ValueError, match=r"bias: expected shape \(3,\)"):
@@ -85,6 +92,8 @@ def test_bad_input_is_named():
         bias_leaky_relu(x[0], torch.zeros(3), 0.1)
     with pytest.raises(TypeError, match="x: expected float32"):
         bias_leaky_relu(x.to(torch.int32), torch.zeros(3), 0.1)
+    with pytest.raises(ValueError, match="slope: expected a number >= 0"):  # its backward could not run
+        bias_leaky_relu(x, torch.zeros(3), -0.1)
 
 
 @pytest.mark.parametrize("kind", ["conv", "deconv"])
