@@ -71,7 +71,9 @@ def colorize_instances(instance: torch.Tensor) -> torch.Tensor:
     g = torch.Generator().manual_seed(7)
     palette = torch.rand(256, 3, generator=g) * 0.7 + 0.3
     palette[0] = 0
-    return palette[instance[:, 0].long().cpu() % 256].permute(0, 3, 1, 2)
+    ids = instance[:, 0].long().cpu()
+    ids = torch.where(ids > 0, (ids - 1) % 255 + 1, 0)  # ids past 255 cycle through the colours, never to black
+    return palette[ids].permute(0, 3, 1, 2)
 
 
 def depth_to_image(depth: torch.Tensor) -> torch.Tensor:

@@ -189,7 +189,9 @@ def find_symmetries(
 
     Candidate axes go through the surface's area centroid along its principal axes, and also, where two or
     three principal moments are equal within 5% (a square section, a cylinder, a cube), along directions
-    every 3 degrees in that plane or about 8 degrees apart over the sphere. About each axis: turns by 1/2,
+    every 3 degrees in that plane or, all three equal, through the mesh's vertices, edge midpoints and face
+    centroids (up to 5000 of them: a cube's axes, whatever its orientation) and about 8 degrees apart over the
+    sphere. About each axis: turns by 1/2,
     1/3, 1/4, 1/5, 1/6 and 1/8 (over the sphere 1/2 to 1/5); an axis that passes five unrelated angles is
     continuous and is discretised into ``continuous_steps`` turns (1 degree by default: the closest target
     the loss picks is then within half a degree). The set returned is a group, every element of which
@@ -288,16 +290,20 @@ def find_symmetries(
 
     # Which turns an axis can have follows from the second moments, which every symmetry preserves: a turn
     # other than a half turn (and a continuous one) needs equal moments across the axis, unless all three are.
-    candidates, round_ = _candidate_axes(moments, axes)
+    candidates, round_ = _candidate_axes(moments, axes, _feature_directions(V, F, c))
     round_axes = [a for a, r in zip(candidates, round_) if r]
     probes = [_turn(a, math.radians(g)) for a in round_axes for g in _CONTINUOUS_PROBES]
     ok = plausible(probes).reshape(len(round_axes), len(_CONTINUOUS_PROBES)).all(1) if round_axes else []
-    continuous = [a for a, o in zip(round_axes, ok) if o
-                  and all(passes(_turn(a, math.radians(g))) for g in _CONTINUOUS_PROBES)]
-    continuous = _distinct_axes(continuous)
+    continuous: list[np.ndarray] = []
+    for a, o in zip(round_axes, ok):
+        if (o and len(_distinct_axes([*continuous, a])) > len(continuous)
+                and all(passes(_turn(a, math.radians(g))) for g in _CONTINUOUS_PROBES)):
+            continuous.append(a)
+            if len(continuous) > 1:
+                break  # a second axis: a sphere (the other axes need not be tried)
     if len(continuous) > 1:
         warnings.warn(
-            f"mesh {mesh.name!r} looks the same under turns about {len(continuous)} axes (a sphere): only the "
+            f"mesh {mesh.name!r} looks the same under turns about several axes (a sphere): only the "
             "turns about the first are kept", stacklevel=2,
         )
         continuous = continuous[:1]
@@ -347,18 +353,22 @@ def _surface_samples(mesh: Mesh, V, F, area, n: int, rng) -> tuple[np.ndarray, n
     points = np.einsum("nk,nkj->nj", w, V[F[f]])
     normals = np.einsum("nk,nkj->nj", w, mesh.normals.detach().double().cpu().numpy()[f])
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    # The renderer's albedo: the vertex colours (white for a textured mesh without them, else the uniform colour),
+    # times the texture where there is one.
     if mesh.vertex_colors is not None:
         vc = mesh.vertex_colors.detach().double().cpu().numpy()
         colors = np.einsum("nk,nkj->nj", w, vc[F[f]])
-    elif mesh.texture is not None and mesh.uvs is not None:
+    elif mesh.texture is not None:
+        colors = np.ones((n, 3))
+    else:
+        colors = np.broadcast_to(mesh.color.detach().double().cpu().numpy(), (n, 3))
+    if mesh.texture is not None and mesh.uvs is not None:
         uv = np.einsum("nk,nkj->nj", w, mesh.uvs.detach().double().cpu().numpy()[F[f]])
         tex = mesh.texture.detach().double().cpu().numpy()  # (3, Ht, Wt), row 0 the top (v = 1)
         ht, wt = tex.shape[1:]
         col = np.clip(np.round((uv[:, 0] % 1.0) * wt - 0.5), 0, wt - 1).astype(np.int64)
         row = np.clip(np.round((1.0 - uv[:, 1] % 1.0) * ht - 0.5), 0, ht - 1).astype(np.int64)
-        colors = tex[:, row, col].T
-    else:
-        colors = np.broadcast_to(mesh.color.detach().double().cpu().numpy(), (n, 3))
+        colors = colors * tex[:, row, col].T
     return points, colors, normals
 
 
@@ -366,12 +376,33 @@ def _turn(axis: np.ndarray, angle: float) -> np.ndarray:
     return _axis_angle_matrix(torch.from_numpy(np.asarray(axis, np.float64)), angle).numpy()
 
 
-def _candidate_axes(moments: np.ndarray, axes: np.ndarray) -> tuple[list[np.ndarray], list[bool]]:
+_MAX_FEATURES = 5000  # the most vertices, edge midpoints and face centroids turned into candidate axes
+
+
+def _feature_directions(V: np.ndarray, F: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Unit directions from ``c`` to the mesh's vertices, edge midpoints and face centroids, ``(n, 3)``.
+
+    Where a turn maps a mesh onto itself, its axis meets the surface at a fixed point: a vertex, the midpoint of
+    an edge whose ends it swaps, or the centroid of a triangle it turns by a third (or, for a square face split
+    along a diagonal, that diagonal's midpoint). These give such axes exactly, where the moments cannot (all
+    three equal: a cube's principal axes are any three). None for a mesh with more than ``_MAX_FEATURES``."""
+    edges = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    if len(V) + len(edges) + len(F) > _MAX_FEATURES:
+        return np.zeros((0, 3))
+    pts = np.concatenate([V, V[edges].mean(1), V[F].mean(1)]) - c
+    norm = np.linalg.norm(pts, axis=1)
+    keep = norm > 1e-6 * max(float(norm.max()), 1e-30)
+    return pts[keep] / norm[keep, None]
+
+
+def _candidate_axes(moments: np.ndarray, axes: np.ndarray,
+                    features: np.ndarray | None = None) -> tuple[list[np.ndarray], list[bool]]:
     """Candidate symmetry axes and, for each, whether it may carry more than a half turn.
 
     The principal axes; where two principal moments are equal (within 5% of the larger), directions every 3
     degrees in their plane (half turns only), and the third axis may carry any turn; where all three are,
-    directions about 8 degrees apart over the sphere, any turn.
+    the ``features`` directions (:func:`_feature_directions`), then directions about 8 degrees apart over the
+    sphere, any turn.
     """
     equal = lambda i, j: abs(moments[i] - moments[j]) <= 0.05 * max(moments[i], moments[j], 1e-30)
     if equal(0, 1) and equal(1, 2):
@@ -380,7 +411,9 @@ def _candidate_axes(moments: np.ndarray, axes: np.ndarray) -> tuple[list[np.ndar
         z = k / n
         phi = math.pi * (1.0 + math.sqrt(5.0)) * k
         r = np.sqrt(1.0 - z * z)
-        out = [axes[:, i] for i in range(3)] + list(np.stack([r * np.cos(phi), r * np.sin(phi), z], 1) @ axes.T)
+        exact = [] if features is None else list(features)  # first: the near-duplicates after them are dropped
+        out = exact + [axes[:, i] for i in range(3)] + list(np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
+                                                             @ axes.T)
         out = _distinct_axes(out)
         return out, [True] * len(out)
     out, round_ = [], []

@@ -275,6 +275,31 @@ def test_a_square_prism_has_the_eight_turns_of_its_square():
     _renders_equal(prism, syms)
 
 
+def test_a_cube_turned_in_its_model_frame_keeps_its_24_turns():
+    """A cube's principal axes are any three (equal moments): its turns must be found whatever its orientation,
+    as a group (each product and inverse in the set) of 24 turns, each rendering the same."""
+    import trimesh
+
+    from deepim_warp.symmetry import find_symmetries
+
+    tm = trimesh.creation.box(extents=[0.06, 0.06, 0.06])
+    R = torch.eye(4, dtype=torch.float64)
+    R[:3, :3] = torch.from_numpy(Rotation.random(random_state=2).as_matrix())
+    tm.apply_transform(R.numpy())
+    cube = _solid(tm, name="turned cube")
+    syms = find_symmetries(cube)
+    assert len(syms) == 24 and torch.equal(syms[0], torch.eye(4))
+    S = syms.double()
+    flat = S.reshape(24, 16)
+    products = (S[:, None] @ S[None]).reshape(-1, 16)
+    assert torch.cdist(products, flat).min(dim=1).values.max() < 1e-5
+    # every turn maps the cube's corners onto its corners (brute force over all pairs)
+    corners = torch.from_numpy(tm.vertices).double()
+    for T in S:
+        assert nearest_distance(corners @ T[:3, :3].T + T[:3, 3], corners) < 1e-6
+    _renders_equal(cube, syms[::3])
+
+
 def test_a_cylinder_turns_continuously_and_flips_and_a_cone_only_turns():
     import trimesh
 
@@ -319,6 +344,25 @@ def test_a_mug_handle_or_a_colour_band_breaks_the_turns():
     banded = _solid(cyl, vertex_colors=colors, name="banded")
     syms = find_symmetries(banded, continuous_steps=36)
     assert len(syms) == 36 and all(float(S[2, 2]) > 0.999 for S in syms)
+
+
+def test_vertex_colours_and_a_texture_both_count():
+    """The renderer multiplies the vertex colours by the texture: a texture that breaks a turn breaks it even under
+    white vertex colours (each turn kept must render the same)."""
+    from deepim_warp.mesh import make_box
+    from deepim_warp.symmetry import find_symmetries
+
+    box = make_box((0.08, 0.06, 0.04))
+    V = box.vertices.double()
+    box.uvs = torch.stack([V[:, 0] / 0.08 + 0.5, V[:, 1] / 0.06 + 0.5], 1).float()
+    tex = torch.full((3, 8, 8), 0.7)
+    tex[:, :, :4] = torch.tensor([0.9, 0.1, 0.1])[:, None, None]  # the half u < 0.5 red: x < 0 red
+    box.texture = tex
+    textured = find_symmetries(box)
+    box.vertex_colors = torch.ones(box.num_vertices, 3)
+    both = find_symmetries(box)
+    assert len(both) == len(textured) == 2  # the half turn about x keeps x < 0 where it was; the others do not
+    _renders_equal(box, both)
 
 
 def test_find_symmetries_bad_input():
