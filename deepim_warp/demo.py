@@ -125,8 +125,8 @@ def demo_scene(
     d = torch.tensor([float(m.diameter) for m in meshes], dtype=torch.float64)
     gaps = 0.85 * d
     centres = torch.cumsum(gaps, 0) - gaps / 2
-    centres = centres - centres[-1] / 2 if n > 1 else centres * 0
     span = float(gaps.sum())
+    centres = centres - span / 2  # the row [0, span] centred on the optical axis
     z = max(float(K[0, 0]) * span / (0.8 * W), 0.45)
     T = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
     T[:, :3, :3] = _random_rotations(n, gen)

@@ -23,6 +23,19 @@ def test_demo_scene_is_fixed_by_its_seed(bundle):
     assert (a.T_init - a.T_gt).abs().max() > 1e-3  # the paper's noise was applied
 
 
+def test_demo_row_is_centred_on_the_optical_axis(bundle):
+    """The row of objects spans an interval centred on the image: the first object's left end and the last's
+    right end (each centre plus or minus half its share of the row) sit symmetrically about x = 0."""
+    scene = demo_scene(load_assets(bundle), seed=3)
+    d = torch.tensor([float(m.diameter) for m in scene.meshes], dtype=torch.float64)
+    x = scene.T_gt[:, 0, 3].double()
+    assert len(d) >= 2
+    share = (x[1] - x[0]) / ((d[0] + d[1]) / 2)  # the row's spacing per metre of diameter, as laid out
+    left, right = x[0] - share * d[0] / 2, x[-1] + share * d[-1] / 2
+    torch.testing.assert_close(right - left, share * d.sum(), rtol=1e-5, atol=1e-6)  # spaced by the diameters
+    assert abs(float(left + right)) < 1e-5, (float(left), float(right))
+
+
 def test_demo_runs_with_a_weights_file_from_the_environment(tmp_path, bundle, weights, monkeypatch, capsys):
     monkeypatch.setenv(WEIGHTS_ENV, weights)
     png, js = tmp_path / "demo.png", tmp_path / "demo.json"
@@ -89,3 +102,13 @@ def test_demo_scores_a_symmetric_object_against_its_closest_equivalent_pose(tmp_
         e = pose_errors(T, T_gt, mesh.points.double(), res.scene.K.double(), turns.double())
         assert doc["rot_err_deg"][key][obj] == pytest.approx(float(e["rot_deg"]), abs=1e-3)
         assert doc["trans_err_cm"][key][obj] == pytest.approx(float(e["trans_cm"]), abs=1e-4)
+
+
+def test_colorize_instances_keeps_only_the_background_black():
+    from deepim_warp.scenes import colorize_instances
+
+    ids = torch.tensor([0, 1, 7, 255, 256, 257, 510, 511, 1000]).view(1, 1, 1, -1)
+    rgb = colorize_instances(ids)[0, :, 0].T  # (n, 3)
+    black = (rgb == 0).all(dim=1)
+    assert black.tolist() == [i == 0 for i in ids.flatten().tolist()]
+    assert torch.equal(rgb[1], colorize_instances(torch.ones(1, 1, 1, 1, dtype=torch.long))[0, :, 0, 0])
