@@ -367,6 +367,7 @@ def cmd_refine(args: argparse.Namespace) -> int:
     import numpy as np
     from PIL import Image
 
+    from deepim_warp.checks import trusted
     from deepim_warp.evaluate import GREEN, RED, pose_contours
     from deepim_warp.mesh import load_mesh
     from deepim_warp.metrics import rotation_error, translation_error
@@ -408,7 +409,8 @@ def cmd_refine(args: argparse.Namespace) -> int:
           f"weights {weights.name}")
     print(f"{'mesh':<28} {'refined':>7} {'moved cm':>9} {'turned deg':>10}   t refined (m)")
     rows = []
-    moved, turned = translation_error(T, T0).tolist(), rotation_error(T, T0).tolist()
+    with trusted():  # refine checked T0 (rigid to render.ROTATION_ATOL); the metrics' float64 check is 1e-8
+        moved, turned = translation_error(T, T0).tolist(), rotation_error(T, T0).tolist()
     for i, m in enumerate(meshes):
         flag = "no" if bool(res.outside[i]) else "yes"
         print(f"{m.name[:28]:<28} {flag:>7} {moved[i]:>9.2f} {turned[i]:>10.2f}   "

@@ -122,6 +122,28 @@ def test_refine_command_matches_the_library_call(tmp_path, weights, capsys):
         assert again["objects"][0]["pose_refined"] == got["objects"][0]["pose_refined"]
 
 
+def test_refine_command_takes_a_rotation_written_to_six_decimals(tmp_path, weights, capsys):
+    # A turned pose as people write it (and BOP stores it): orthonormal to ~1e-6, not to float64's 1e-8. The
+    # summary's update sizes checked it at 1e-8 and crashed after refining, writing nothing.
+    _refine_inputs(tmp_path)
+    c, s = 0.877583, 0.479426  # a turn of 0.5 rad about x, rounded
+    rows = [[1, 0, 0, -0.05], [0, c, -s, 0.0], [0, s, c, 0.5]]
+    (tmp_path / "turned.txt").write_text("\n".join(" ".join(str(v) for v in r) for r in rows))
+    out = tmp_path / "r.json"
+    assert main(["refine", "--image", str(tmp_path / "image.png"), "--K", str(tmp_path / "K.json"), "--mesh",
+                 str(tmp_path / "box.ply"), "--pose", str(tmp_path / "turned.txt"), "--iters", "1", "--weights",
+                 weights, "--out", str(out), "--device", "cpu"]) == 0
+    obj = json.loads(out.read_text())["objects"][0]
+    A, B = np.array(obj["pose_init"]), np.array(obj["pose_refined"])
+    u, _, vt = np.linalg.svd(A[:3, :3])  # the nearest rotation to the rounded one, float64
+    R = (u @ vt).T @ B[:3, :3]
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2  # sin(angle) * axis
+    turned = np.degrees(np.arctan2(np.linalg.norm(axis), (np.trace(R) - 1) / 2))  # (arccos loses small angles)
+    moved = 100 * np.linalg.norm(B[:3, 3] - A[:3, 3])
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("box"))
+    assert [float(x) for x in line.split()[2:4]] == pytest.approx([moved, turned], abs=0.011)
+
+
 def test_refine_command_with_a_depth_variant_reads_the_depth_image(tmp_path):
     import torch
 
