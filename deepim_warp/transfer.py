@@ -31,11 +31,12 @@ def to_device(x: torch.Tensor, device: torch.device | str, dtype: torch.dtype | 
 
 def to_host_later(x: torch.Tensor) -> tuple[torch.Tensor, torch.cuda.Event | None]:
     """A host copy of ``x`` and the event to wait on before reading it: on CUDA, pinned memory filled by a copy
-    queued on the current stream (``event.synchronize()`` before use); elsewhere ``x`` itself and ``None``."""
+    queued on ``x``'s device's current stream (``event.synchronize()`` before use); elsewhere ``x`` itself and
+    ``None``."""
     if x.device.type != "cuda":
         return x, None
     host = torch.empty(x.shape, dtype=x.dtype, pin_memory=True)
     host.copy_(x, non_blocking=True)
     ready = torch.cuda.Event()
-    ready.record()
+    ready.record(torch.cuda.current_stream(x.device))  # the copy's stream: x's device's, not the current device's
     return host, ready
