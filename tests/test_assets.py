@@ -291,7 +291,8 @@ def test_bad_arguments_name_themselves(tmp_path):
         pack_assets(tmp_path / "x.npz", max_backgrounds=-1)
     # checked up front, by the names pack_assets takes (decimate's own check names its target_faces)
     for kw, name in ((dict(faces=2), "faces"), (dict(faces=True), "faces"), (dict(max_furniture=-1), "max_furniture"),
-                     (dict(max_furniture=2.5), "max_furniture")):
+                     (dict(max_furniture=2.5), "max_furniture"), (dict(background_size=(8, 640)), "background_size"),
+                     (dict(background_size=480), "background_size"), (dict(jpeg_quality=100), "jpeg_quality")):
         with pytest.raises(ValueError, match=rf"^{name}:"):
             pack_assets(tmp_path / "x.npz", objects=("ycb",), ycb_names=["025_mug"], backgrounds=(), progress=False,
                         **kw)

@@ -764,6 +764,12 @@ def pack_assets(
         raise ValueError(f"max_furniture: expected None or an int >= 0, got {max_furniture!r}")
     if max_backgrounds is not None and (not isinstance(max_backgrounds, int) or max_backgrounds < 0):
         raise ValueError(f"max_backgrounds: expected None or an int >= 0, got {max_backgrounds!r}")
+    # (photo_backgrounds checks these too, under its own names, but only after the objects took their minutes)
+    if not (isinstance(background_size, (tuple, list)) and len(background_size) == 2
+            and all(isinstance(x, int) and not isinstance(x, bool) and x >= 16 for x in background_size)):
+        raise ValueError(f"background_size: expected (H, W) ints >= 16, got {background_size!r}")
+    if not (isinstance(jpeg_quality, int) and not isinstance(jpeg_quality, bool) and 1 <= jpeg_quality <= 95):
+        raise ValueError(f"jpeg_quality: expected an int in [1, 95], got {jpeg_quality!r}")
     notes: list[str] = []
     records: list[ObjectRecord] = []
     if "ycb" in objects:
