@@ -1,0 +1,161 @@
+"""Tracking (deepim_warp.tracking): each frame refined from the last, the paper's loss rule, re-initialisation."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from deepim_warp.checks import ShapeError
+from deepim_warp.geometry import euler_to_rotation_matrix
+from deepim_warp.refine import refine
+from deepim_warp.render import render
+from deepim_warp.tracking import Tracker, lost_objects
+
+H, W = 120, 160
+K = torch.tensor([[150.0, 0, 79.5], [0, 150.0, 59.5], [0, 0, 1]], dtype=torch.float64)
+
+
+@pytest.fixture(scope="module")
+def video(bundle):
+    """Two objects of the demo bundle moving 1 cm and 2 degrees a frame: (meshes, frames, (F, 2, 4, 4) T_gt)."""
+    from deepim_warp.training.assets import load_assets
+
+    meshes = load_assets(bundle).meshes[:2]
+    F = 5
+    T = torch.eye(4, dtype=torch.float64).repeat(F, 2, 1, 1)
+    for f in range(F):
+        for i, (x, z) in enumerate(((-0.07, 0.5), (0.07, 0.55))):
+            T[f, i, :3, :3] = euler_to_rotation_matrix(torch.tensor([0.3 + 0.035 * f, 0.5 * i, 0.2],
+                                                                    dtype=torch.float64))
+            T[f, i, :3, 3] = torch.tensor([x + 0.01 * f, 0.005 * f, z], dtype=torch.float64)
+    out = render(meshes, T.float(), K.float(), (H, W), mesh_ids=torch.tensor([[0, 1]] * F))
+    return meshes, out.rgb, T
+
+
+def test_lost_rule_hand_worked():
+    rot = torch.tensor([[1.0, 2.0, 3.0], [20.0, 9.0, 2.0], [0.0, 0.0, 0.0], [12.0, 12.0, 12.0]])
+    trans = torch.tensor([[0.5, 1.5, 1.2], [0.1, 0.1, 0.1], [0.9, 1.0, 1.1], [0.0, 0.0, 0.0]])
+    count = torch.tensor([3, 5, 3, 2])
+    # means: rot 2, 10.33, 0, 12; trans 1.067, 0.1, 1.0, 0; the last window is not full yet
+    assert lost_objects(rot, trans, count).tolist() == [True, True, False, False]
+    assert lost_objects(rot, trans, count, max_rot_deg=11.0, max_trans_cm=1.1).tolist() == [False] * 4
+
+
+def test_tracker_refines_each_frame_from_the_last(video, weights):
+    meshes, frames, T_gt = video
+    pose0 = T_gt[0].clone()
+    pose0[:, :3, 3] += torch.tensor([0.01, -0.005, 0.02], dtype=torch.float64)
+    tracker = Tracker(meshes, K, pose0, model=weights, iters=2)
+    steps = tracker.track(frames, progress=False)
+    T = pose0.clone()  # the reference: refine called by hand, frame after frame
+    for f, step in enumerate(steps):
+        assert step.index == f
+        torch.testing.assert_close(step.pose_init, T, atol=1e-9, rtol=0)
+        T, res = refine(frames[f], K, meshes, T, iters=2, model=weights, return_history=True)
+        torch.testing.assert_close(step.T_co, T.double(), atol=1e-6, rtol=0)
+        torch.testing.assert_close(step.rot_update_deg, res.rot_update_deg[-1].float())
+        torch.testing.assert_close(step.trans_update_cm, res.trans_update_cm[-1].float())
+        assert not step.reinitialised.any() and not step.outside.any()
+    assert tracker.frame == len(frames) and tracker.pose.shape == (2, 4, 4)
+
+
+def test_the_bundled_weights_follow_a_moving_object(video):
+    meshes, frames, T_gt = video
+    pose0 = T_gt[0].clone()
+    pose0[:, :3, 3] += torch.tensor([0.01, -0.005, 0.02], dtype=torch.float64)
+    steps = Tracker(meshes, K, pose0).track(frames, progress=False)
+    tracked = torch.stack([(s.T_co[:, :3, 3] - T_gt[f, :, :3, 3]).norm(dim=-1) for f, s in enumerate(steps)])
+    still = torch.stack([(pose0[:, :3, 3] - T_gt[f, :, :3, 3]).norm(dim=-1) for f in range(len(frames))])
+    # the objects move 4.1 cm in all; a tracker that follows keeps the error well below a pose left behind
+    assert float(tracked.mean()) < 0.5 * float(still.mean()), (tracked, still)
+
+
+def test_lost_objects_are_reinitialised_at_the_next_frame(video, weights):
+    meshes, frames, T_gt = video
+    calls = []
+
+    def source(frame, image, lost):
+        calls.append((frame, lost.clone()))
+        assert torch.equal(torch.as_tensor(image), frames[frame])
+        return T_gt[frame].numpy()  # a detector's poses for this frame
+
+    # Every update exceeds 0 cm: lost as soon as a window of 2 frames is full (frames 1, 3: windows restart)
+    tracker = Tracker(meshes, K, T_gt[0], model=weights, iters=1, reinit=source, window=2, max_trans_cm=0.0)
+    steps = tracker.track(frames, progress=False)
+    assert [s.lost.tolist() for s in steps] == [[False, False], [True, True], [False, False], [True, True],
+                                                [False, False]]
+    assert [s.reinitialised.tolist() for s in steps] == [[False] * 2, [False] * 2, [True] * 2, [False] * 2,
+                                                         [True] * 2]
+    assert [c[0] for c in calls] == [2, 4] and all(c[1].all() for c in calls)
+    torch.testing.assert_close(steps[2].pose_init, T_gt[2])
+    torch.testing.assert_close(steps[3].pose_init, steps[2].T_co)  # then on from the refined pose
+    # Without a source the object goes on from its pose; its window starts again all the same.
+    steps = Tracker(meshes, K, T_gt[0], model=weights, iters=1, window=2, max_trans_cm=0.0).track(frames,
+                                                                                                progress=False)
+    assert [bool(s.lost[0]) for s in steps] == [False, True, False, True, False]
+    assert not any(s.reinitialised.any() for s in steps)
+
+
+def test_an_object_outside_the_image_is_lost_at_once(video, weights):
+    meshes, frames, T_gt = video
+    pose0 = T_gt[0].clone()
+    pose0[1, :3, 3] = torch.tensor([3.0, 0.0, 0.5], dtype=torch.float64)  # far off to the right
+    step = Tracker(meshes, K, pose0, model=weights, iters=1).step(frames[0])
+    assert step.outside.tolist() == [False, True] and step.lost.tolist() == [False, True]
+    torch.testing.assert_close(step.T_co[1], pose0[1])
+
+
+def test_one_object_keeps_the_shape_of_its_pose(video, weights):
+    meshes, frames, T_gt = video
+    tracker = Tracker(meshes[0], K, T_gt[0, 0].numpy(), model=weights, iters=1,
+                      reinit=lambda f, im, lost: T_gt[f, 0], window=1, max_rot_deg=0.0)
+    a, b = tracker.step(frames[0]), tracker.step(frames[1])
+    assert a.T_co.shape == (4, 4) and a.lost.shape == () and bool(a.lost) and tracker.lost.shape == ()
+    assert bool(b.reinitialised)
+    torch.testing.assert_close(b.pose_init, T_gt[1, 0])
+
+
+def test_bad_arguments_name_themselves(video, weights):
+    meshes, frames, T_gt = video
+    ok = dict(model=weights, iters=1)
+    for kw, name in ((dict(window=0), "window"), (dict(window=2.0), "window"),
+                     (dict(max_rot_deg=math.nan), "max_rot_deg"), (dict(max_trans_cm=-1.0), "max_trans_cm")):
+        with pytest.raises(ValueError, match=f"^{name}:"):
+            Tracker(meshes, K, T_gt[0], **ok, **kw)
+    with pytest.raises(TypeError, match="^reinit:"):
+        Tracker(meshes, K, T_gt[0], reinit=T_gt[1], **ok)
+    with pytest.raises(TypeError, match="^depth:"):
+        Tracker(meshes, K, T_gt[0], depth=np.zeros((H, W)), **ok)
+    with pytest.raises(ShapeError, match="^pose0:"):
+        Tracker(meshes, K, T_gt[0, :, :3], **ok)
+    bent = T_gt[0].clone()
+    bent[0, :3, :3] *= 1.1
+    with pytest.raises(ValueError, match="^pose0:"):
+        Tracker(meshes, K, bent, **ok)
+    t = Tracker(meshes, K, T_gt[0], reinit=lambda f, im, lost: T_gt[f, :1], window=1, max_trans_cm=0.0, **ok)
+    t.step(frames[0])
+    with pytest.raises(ShapeError, match="^reinit: expected poses for the 2"):
+        t.step(frames[1])
+    assert t.frame == 1  # the failed step changed nothing
+
+
+def test_a_source_without_a_pose_leaves_the_object_as_it_is(video, weights):
+    meshes, frames, T_gt = video
+
+    def source(frame, image, lost):
+        if frame == 2:
+            return None  # nothing for this frame
+        T = T_gt[frame].clone()
+        T[0] = float("nan")  # nothing for object 0
+        return T
+
+    steps = Tracker(meshes, K, T_gt[0], model=weights, iters=1, reinit=source, window=1,
+                    max_trans_cm=0.0).track(frames, progress=False)
+    assert [s.reinitialised.tolist() for s in steps] == [[False, False], [False, True], [False, False],
+                                                         [False, True], [False, True]]
+    torch.testing.assert_close(steps[1].pose_init[1], T_gt[1, 1])
+    torch.testing.assert_close(steps[1].pose_init[0], steps[0].T_co[0])
+    torch.testing.assert_close(steps[2].pose_init, steps[1].T_co)
