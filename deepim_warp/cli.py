@@ -37,12 +37,20 @@ def _device(name: str | None) -> torch.device:
 
 
 def _load_meshes(paths: list[str] | None, units: str):
+    """``--mesh``: every file loaded with ``--units`` (none: the built-in objects); a file that does not load ends
+    the command, named."""
     from deepim_warp.mesh import load_mesh
     from deepim_warp.scenes import builtin_meshes
 
     if not paths:
         return builtin_meshes()
-    return [load_mesh(p, units=units) for p in paths]
+    meshes = []
+    for path in paths:
+        try:
+            meshes.append(load_mesh(path, units=units))
+        except (FileNotFoundError, ValueError) as e:
+            raise SystemExit(f"--mesh: {path}: {e}") from None
+    return meshes
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -306,25 +314,31 @@ def _intrinsics(text: str) -> torch.Tensor:
 def _pose(text: str) -> torch.Tensor:
     """``--pose``: T_co in metres as 16 or 12 numbers (row-major 4x4 or 3x4), or a JSON dict with ``R`` (9)
     and ``t`` (3, metres), or BOP's ``cam_R_m2c`` and ``cam_t_m2c`` (millimetres, as BOP stores them)."""
-    v = _numbers(text, "--pose")
+    return _pose_value(_numbers(text, "--pose"), text)
+
+
+def _pose_value(v: list[float] | dict, text: str, flag: str = "--pose") -> torch.Tensor:
+    """:func:`_pose` of numbers already read (a flat list, or a dict with R and t); ``text`` names the source."""
     if isinstance(v, dict):
         if "cam_R_m2c" in v and "cam_t_m2c" in v:
             R, t, scale = v["cam_R_m2c"], v["cam_t_m2c"], 1e-3
         elif "R" in v and "t" in v:
             R, t, scale = v["R"], v["t"], 1.0
         else:
-            raise SystemExit(f"--pose: the JSON in {text!r} needs 'R' and 't' (metres) or BOP's 'cam_R_m2c' and "
+            raise SystemExit(f"{flag}: the JSON in {text!r} needs 'R' and 't' (metres) or BOP's 'cam_R_m2c' and "
                              f"'cam_t_m2c' (mm); keys: {sorted(v)}")
-        R, t = _flat(R, "--pose", text), [scale * x for x in _flat(t, "--pose", text)]
+        R, t = _flat(R, flag, text), [scale * x for x in _flat(t, flag, text)]
         if len(R) != 9 or len(t) != 3:
-            raise SystemExit(f"--pose: expected R with 9 and t with 3 numbers in {text!r}, got {len(R)} and "
+            raise SystemExit(f"{flag}: expected R with 9 and t with 3 numbers in {text!r}, got {len(R)} and "
                              f"{len(t)}")
         v = R[0:3] + t[0:1] + R[3:6] + t[1:2] + R[6:9] + t[2:3]  # the 3x4 [R | t], row-major
+    else:
+        v = _flat(v, flag, text)
     if len(v) not in (12, 16):
-        raise SystemExit(f"--pose: expected 16 (4x4) or 12 (3x4) numbers, row-major, metres, got {len(v)} in "
+        raise SystemExit(f"{flag}: expected 16 (4x4) or 12 (3x4) numbers, row-major, metres, got {len(v)} in "
                          f"{text!r}")
     if len(v) == 16 and any(abs(float(a) - b) > 1e-6 for a, b in zip(v[12:], (0, 0, 0, 1), strict=True)):
-        raise SystemExit(f"--pose: the last row of a 4x4 T_co must be 0 0 0 1 (row-major; a column-major matrix "
+        raise SystemExit(f"{flag}: the last row of a 4x4 T_co must be 0 0 0 1 (row-major; a column-major matrix "
                          f"holds the translation there), got {v[12:]} in {text!r}")
     T = torch.eye(4, dtype=torch.float64)
     T[:3] = torch.tensor(v[:12], dtype=torch.float64).view(3, 4)
@@ -369,7 +383,6 @@ def cmd_refine(args: argparse.Namespace) -> int:
 
     from deepim_warp.checks import trusted
     from deepim_warp.evaluate import GREEN, RED, pose_contours
-    from deepim_warp.mesh import load_mesh
     from deepim_warp.metrics import rotation_error, translation_error
     from deepim_warp.network import default_weights_path, load_model, trained_iterations
     from deepim_warp.refine import refine
@@ -385,12 +398,7 @@ def cmd_refine(args: argparse.Namespace) -> int:
     depth = _depth_file(args.depth, args.depth_scale, image.shape[:2]) if args.depth else None
     K = _intrinsics(" ".join(args.K))
     T0 = torch.stack([_pose(p) for p in args.pose])
-    meshes = []
-    for path in args.mesh:
-        try:
-            meshes.append(load_mesh(path, units=args.units))
-        except (FileNotFoundError, ValueError) as e:
-            raise SystemExit(f"--mesh: {path}: {e}") from None
+    meshes = _load_meshes(args.mesh, args.units)
     device = _device(args.device)
     iters = args.iters if args.iters is not None else (trained_iterations(weights) or 4)
     try:
@@ -432,6 +440,137 @@ def cmd_refine(args: argparse.Namespace) -> int:
         pixels = Image.fromarray((pic.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8))
         ov = atomic_write(args.overlay, lambda tmp: pixels.save(tmp, format="PNG"))
         print(f"wrote {ov} (initial contours red, refined green)")
+    return 0
+
+
+_IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+
+def _frame_files(paths: list[str]) -> list[Path]:
+    """``--frames``: one folder (its images, sorted by name) or image files in the order given."""
+    if len(paths) == 1 and Path(paths[0]).is_dir():
+        files = sorted(f for f in Path(paths[0]).iterdir() if f.suffix.lower() in _IMAGE_SUFFIXES)
+        if not files:
+            raise SystemExit(f"--frames: no images ({', '.join(_IMAGE_SUFFIXES)}) in the folder {paths[0]}")
+        return files
+    for f in paths:
+        if not Path(f).is_file():
+            raise SystemExit(f"--frames: no image file at {f}")
+    return [Path(f) for f in paths]
+
+
+def _reinit_source(path: str, frames: list[Path], n: int):
+    """``--reinit``: a JSON object mapping frame file names to a list of ``n`` poses (one per --mesh, as --pose
+    reads them, or null): the callable :class:`~deepim_warp.tracking.Tracker` re-initialises lost objects from."""
+    if not Path(path).is_file():
+        raise SystemExit(f"--reinit: no file at {path}")
+    try:
+        table = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"--reinit: {path} is not JSON: {e}") from None
+    if not isinstance(table, dict):
+        raise SystemExit(f"--reinit: expected a JSON object {{frame file name: [pose per --mesh or null]}} in {path}")
+    names = {f.name for f in frames}
+    unknown = sorted(set(table) - names)
+    if unknown:
+        raise SystemExit(f"--reinit: {len(unknown)} entries name no frame of --frames, e.g. {unknown[:3]}")
+    poses = {}
+    for name, rows in table.items():
+        if not isinstance(rows, list) or len(rows) != n:
+            raise SystemExit(f"--reinit: {name!r}: expected a list of {n} poses (one per --mesh, null for none)")
+        T = torch.full((n, 4, 4), float("nan"), dtype=torch.float64)
+        for i, v in enumerate(rows):
+            if v is not None:
+                T[i] = _pose_value(v, f"{path}: {name}[{i}]", "--reinit")
+        poses[name] = T
+
+    def source(frame: int, image, lost):
+        return poses.get(frames[frame].name)
+
+    return source
+
+
+def cmd_track(args: argparse.Namespace) -> int:
+    """Track objects through a sequence of frames: each frame refined from the last frame's refined pose (paper
+    4.5). An object is lost when its last iteration's update, averaged over the last --window frames, exceeds
+    --max-rot-deg or --max-trans-cm (or when it leaves the image); with --reinit, a lost object restarts at
+    the next frame that file gives a pose for (a detector's output), else it goes on from where it is.
+
+    --pose gives the first frame's initial poses (one per --mesh), in --pose's formats as for refine. Writes one
+    JSON line per frame (as it goes: a stopped run keeps its frames) and, with --overlay-dir, each frame with
+    the tracked contours (green; red while lost).
+    """
+    import numpy as np
+    from PIL import Image
+    from tqdm.auto import tqdm
+
+    from deepim_warp.evaluate import GREEN, RED, pose_contours
+    from deepim_warp.network import default_weights_path, load_model, trained_iterations
+    from deepim_warp.tracking import Tracker
+
+    frames = _frame_files(args.frames)
+    if len(args.pose) != len(args.mesh):
+        raise SystemExit(f"--pose: expected one pose per --mesh ({len(args.mesh)}), got {len(args.pose)}")
+    weights = Path(args.weights) if args.weights else default_weights_path()
+    if not weights.is_file():
+        raise SystemExit(f"--weights: no weights file at {weights}")
+    K = _intrinsics(" ".join(args.K))
+    T0 = torch.stack([_pose(p) for p in args.pose])
+    meshes = _load_meshes(args.mesh, args.units)
+    source = _reinit_source(args.reinit, frames, len(meshes)) if args.reinit else None
+    device = _device(args.device)
+    iters = args.iters if args.iters is not None else (trained_iterations(weights) or 4)
+    model = load_model(weights, device)
+    if model.config.use_depth:
+        raise SystemExit(f"--weights: {weights.name} is a depth variant; the track command takes RGB weights "
+                         "(deepim_warp.tracking.Tracker.step takes depth=)")
+    try:
+        tracker = Tracker(meshes, K, T0, model=model, iters=iters, device=device, reinit=source,
+                          window=args.window, max_rot_deg=args.max_rot_deg, max_trans_cm=args.max_trans_cm)
+    except (ValueError, TypeError) as e:
+        raise SystemExit(f"deepim-warp track: {e}") from None
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if args.overlay_dir:
+        Path(args.overlay_dir).mkdir(parents=True, exist_ok=True)
+    n = len(meshes)
+    lost_frames, reinits = [0] * n, [0] * n
+    t0 = time.perf_counter()
+    with out.open("w") as log:
+        for f, path in enumerate(tqdm(frames, desc="track", unit="frame", disable=args.no_progress)):
+            image = np.array(Image.open(path).convert("RGB"))
+            try:
+                step = tracker.step(image)
+            except (ValueError, TypeError) as e:  # refine and the tracker name the argument in their messages
+                raise SystemExit(f"deepim-warp track: frame {path.name}: {e}") from None
+            rows = []
+            for i in range(n):
+                lost_frames[i] += bool(step.lost[i])
+                reinits[i] += bool(step.reinitialised[i])
+                rows.append({"mesh": str(args.mesh[i]), "pose": step.T_co[i].tolist(), "lost": bool(step.lost[i]),
+                             "reinitialised": bool(step.reinitialised[i]), "outside": bool(step.outside[i]),
+                             "rot_update_deg": float(step.rot_update_deg[i]),
+                             "trans_update_cm": float(step.trans_update_cm[i])})
+            log.write(json.dumps({"frame": f, "image": path.name, "objects": rows}) + "\n")
+            log.flush()
+            if args.overlay_dir:
+                pic = torch.from_numpy(image).permute(2, 0, 1).float() / 255
+                edges = pose_contours(meshes, step.T_co.float(), K.float().expand(n, 3, 3), torch.arange(n),
+                                      image.shape[:2])[:, 0]
+                for i in range(n):
+                    pic[:, edges[i]] = torch.tensor(RED if bool(step.lost[i]) else GREEN)[:, None]
+                pixels = Image.fromarray((pic.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8))
+                atomic_write(Path(args.overlay_dir) / f"{path.stem}.png",
+                             lambda tmp, im=pixels: im.save(tmp, format="PNG"))
+    seconds = time.perf_counter() - t0
+    print(f"tracked {n} object(s) through {len(frames)} frames in {seconds:.1f} s "
+          f"({len(frames) / seconds:.1f} frames/s, {iters} iterations a frame, weights {weights.name})")
+    print(f"{'mesh':<28} {'frames lost':>11} {'re-inits':>8}   t last frame (m)")
+    for i, m in enumerate(meshes):
+        print(f"{m.name[:28]:<28} {lost_frames[i]:>11} {reinits[i]:>8}   "
+              + " ".join(f"{x:+.4f}" for x in tracker.pose[i, :3, 3].tolist()))
+    print(f"wrote {out} (one JSON line per frame; T_co in metres, row-major)"
+          + (f" and the overlays in {args.overlay_dir}" if args.overlay_dir else ""))
     return 0
 
 
@@ -558,6 +697,29 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--overlay", default="out/refine.png", help="PNG with the contours ('' for none)")
     f.add_argument("--device", default="auto", help="cpu, cuda or auto")
     f.set_defaults(func=cmd_refine)
+
+    k = sub.add_parser("track", help="track objects through a sequence of frames", description=cmd_track.__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    k.add_argument("--frames", nargs="+", required=True,
+                   help="a folder of frames (sorted by file name) or the frame files in order (RGB)")
+    k.add_argument("--K", required=True, nargs="+",
+                   help="intrinsics: fx fy cx cy (or fx,fy,cx,cy) or the 9 entries of K, or a file (BOP cam_K)")
+    k.add_argument("--mesh", nargs="+", required=True, help="mesh files (trimesh-readable), one per object")
+    k.add_argument("--units", default="auto", choices=["auto", "m", "mm", "cm"], help="units of the mesh files")
+    k.add_argument("--pose", nargs="+", required=True, help="the first frame's initial poses, one per --mesh")
+    k.add_argument("--reinit", default=None,
+                   help="JSON {frame file name: [pose per --mesh or null]}: where a lost object restarts")
+    k.add_argument("--window", type=int, default=10, help="frames averaged by the loss rule (paper: 10)")
+    k.add_argument("--max-rot-deg", type=float, default=10.0, help="lost above this mean last update (deg)")
+    k.add_argument("--max-trans-cm", type=float, default=1.0, help="lost above this mean last update (cm)")
+    k.add_argument("--iters", type=int, default=None,
+                   help="iterations a frame (default: as many as the weights were trained to unroll, else 4)")
+    k.add_argument("--weights", default=None, help="a .safetensors file (default: $DEEPIM_WARP_WEIGHTS or bundled)")
+    k.add_argument("--out", default="out/track.jsonl", help="one JSON line per frame with every object's pose")
+    k.add_argument("--overlay-dir", default="", help="write each frame with its contours into this folder")
+    k.add_argument("--device", default="auto", help="cpu, cuda or auto")
+    k.add_argument("--no-progress", action="store_true", help="no progress bar")
+    k.set_defaults(func=cmd_track)
 
     d = sub.add_parser("demo", help="refine a built-in scene with the bundled weights", description=cmd_demo.__doc__)
     d.add_argument("--weights", default=None, help="a .safetensors file (default: $DEEPIM_WARP_WEIGHTS or bundled)")

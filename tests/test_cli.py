@@ -250,3 +250,74 @@ def test_assets_pack_demo_keeps_an_explicit_zero_backgrounds(tmp_path, monkeypat
         with pytest.raises(SystemExit):
             main(["assets", "pack", "--demo", "--out", str(tmp_path / "b.npz"), *extra])
     assert seen == [8, 0, 3]
+
+
+def _track_inputs(tmp_path):
+    """A box moving 1 cm a frame through 4 frames (PNG files), its mesh file, K and the first initial pose."""
+    import torch
+    import trimesh
+
+    from deepim_warp.mesh import load_mesh
+    from deepim_warp.render import render
+
+    trimesh.creation.box(extents=(0.08, 0.06, 0.05)).export(tmp_path / "box.ply")
+    mesh = load_mesh(tmp_path / "box.ply")
+    K = torch.tensor([[150.0, 0, 79.5], [0, 150.0, 59.5], [0, 0, 1]])
+    T = torch.eye(4).repeat(4, 1, 1)
+    T[:, 0, 3] = torch.arange(4) * 0.01 - 0.02
+    T[:, 2, 3] = 0.5
+    rgb = render([mesh], T[:, None], K, (120, 160), mesh_ids=torch.zeros(4, 1, dtype=torch.long)).rgb
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for f in range(4):
+        Image.fromarray((rgb[f].permute(1, 2, 0).numpy() * 255).astype(np.uint8)).save(frames / f"{f:04d}.png")
+    (tmp_path / "pose.txt").write_text("\n".join(" ".join(f"{v:.9g}" for v in r) for r in T[0].tolist()))
+    return mesh, K, T, frames
+
+
+def test_track_command_matches_the_library_tracker(tmp_path, weights, capsys):
+    import torch
+
+    from deepim_warp.network import load_model
+    from deepim_warp.tracking import Tracker
+
+    mesh, K, T, frames = _track_inputs(tmp_path)
+    T_re = T.clone()
+    T_re[3, 1, 3] = 0.003
+    (tmp_path / "reinit.json").write_text(json.dumps({"0003.png": [T_re[3].flatten().tolist()]}))
+    args = ["track", "--frames", str(frames), "--K", "150,150,79.5,59.5", "--mesh", str(tmp_path / "box.ply"),
+            "--pose", str(tmp_path / "pose.txt"), "--iters", "1", "--weights", weights, "--out",
+            str(tmp_path / "t.jsonl"), "--overlay-dir", str(tmp_path / "ov"), "--device", "cpu", "--no-progress",
+            "--reinit", str(tmp_path / "reinit.json"), "--window", "1", "--max-trans-cm", "0"]
+    assert main(args) == 0
+    lines = [json.loads(x) for x in (tmp_path / "t.jsonl").read_text().splitlines()]
+    assert [x["image"] for x in lines] == ["0000.png", "0001.png", "0002.png", "0003.png"]
+    images = [np.asarray(Image.open(frames / f"{f:04d}.png").convert("RGB")) for f in range(4)]
+    source = lambda f, im, lost: T_re[3][None].double() if f == 3 else None
+    want = Tracker([mesh], K, T[:1].double(), model=load_model(weights), iters=1, reinit=source, window=1,
+                   max_trans_cm=0.0).track(images, progress=False)
+    for got, step in zip(lines, want, strict=True):
+        obj = got["objects"][0]
+        torch.testing.assert_close(torch.tensor(obj["pose"], dtype=torch.float64), step.T_co[0], atol=1e-6, rtol=0)
+        assert (obj["lost"], obj["reinitialised"]) == (bool(step.lost[0]), bool(step.reinitialised[0]))
+    assert [x["objects"][0]["reinitialised"] for x in lines] == [False, False, False, True]
+    assert sorted(p.name for p in (tmp_path / "ov").iterdir()) == [f"{f:04d}.png" for f in range(4)]
+    assert "re-inits" in capsys.readouterr().out
+
+
+def test_track_command_names_bad_inputs(tmp_path, weights):
+    _, _, _, frames = _track_inputs(tmp_path)
+    base = ["track", "--K", "150,150,79.5,59.5", "--mesh", str(tmp_path / "box.ply"), "--pose",
+            str(tmp_path / "pose.txt"), "--weights", weights, "--out", str(tmp_path / "t.jsonl"), "--device", "cpu",
+            "--no-progress"]
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "bad.json").write_text(json.dumps({"9999.png": [None]}))
+    (tmp_path / "short.json").write_text(json.dumps({"0001.png": []}))
+    for extra, message in ((["--frames", str(tmp_path / "empty")], "--frames: no images"),
+                           (["--frames", str(tmp_path / "missing.png")], "--frames: no image file"),
+                           (["--frames", str(frames), "--reinit", str(tmp_path / "bad.json")], "--reinit: 1 entries"),
+                           (["--frames", str(frames), "--reinit", str(tmp_path / "short.json")],
+                            "--reinit: '0001.png': expected a list of 1"),
+                           (["--frames", str(frames), "--window", "0"], "window:")):
+        with pytest.raises(SystemExit, match=message):
+            main(base + extra)
