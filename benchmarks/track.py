@@ -38,7 +38,7 @@ from deepim_warp.bench import machine
 from deepim_warp.evaluate import GREEN, RED, overlay_grid, pose_contours
 from deepim_warp.files import atomic_write
 from deepim_warp.geometry import quaternion_to_rotation_matrix
-from deepim_warp.metrics import Evaluator
+from deepim_warp.metrics import Evaluator, rotation_error, translation_error
 from deepim_warp.network import default_weights_path, load_model, trained_iterations
 from deepim_warp.refine import refine
 from deepim_warp.render import random_lights, render
@@ -155,7 +155,11 @@ def main() -> None:
         Kb = K.expand(args.frames, 3, 3)
         for m, T in (("tracked", tracked), ("per-frame", per_frame), ("held", held)):
             evals[m].add(obj, 0, T.double(), T_gt, Kb)
-        rows.append({"sequence": s, "object": assets.names[obj], "lost_frames": lost})
+        row = {"sequence": s, "object": assets.names[obj], "lost_frames": lost}
+        for m, T in (("tracked", tracked), ("per-frame", per_frame), ("held", held)):
+            row[f"{m} trans cm"] = float(translation_error(T.double(), T_gt).mean())
+            row[f"{m} rot deg"] = float(rotation_error(T.double(), T_gt).mean())
+        rows.append(row)
         if s == 0 and args.picture:
             picks = sorted({0, args.frames // 3, 2 * args.frames // 3, args.frames - 1})
             tiles = []
@@ -183,6 +187,10 @@ def main() -> None:
         fps = result["frames_per_s"].get(m)
         print(f"{m:<10} | " + " | ".join(f"{summ[k]:>12.2f}" for k, _ in COLUMNS) + " | "
               + (f"{fps:8.1f}" if fps else "       -"))
+    print("per sequence, mean translation / rotation error (cm / deg; not symmetry-aware) and lost frames:")
+    for r in rows:
+        print(f"  {r['object'][:36]:<36} " + "  ".join(f"{m} {r[m + ' trans cm']:5.2f} / {r[m + ' rot deg']:5.1f}"
+                                                   for m in METHODS) + f"  lost {r['lost_frames']}")
     print(f"tracked: {lost_frames} of {n} frames marked lost (the paper's rule: mean last update over 10 frames "
           "> 10 deg or 1 cm)")
     result["complete"] = True
