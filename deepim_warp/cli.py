@@ -588,6 +588,13 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--mesh", nargs="+", default=None, help="mesh files to use instead of the built-in objects")
         sp.add_argument("--units", default="auto", choices=["auto", "m", "mm", "cm"], help="units of --mesh files")
 
+    def objects(sp, pose_help):  # refine's and track's camera, meshes and poses
+        sp.add_argument("--K", required=True, nargs="+",
+                        help="intrinsics: fx fy cx cy (or fx,fy,cx,cy) or the 9 entries of K, or a file (BOP cam_K)")
+        sp.add_argument("--mesh", nargs="+", required=True, help="mesh files (trimesh-readable), one per object")
+        sp.add_argument("--units", default="auto", choices=["auto", "m", "mm", "cm"], help="units of the mesh files")
+        sp.add_argument("--pose", nargs="+", required=True, help=pose_help)
+
     r = sub.add_parser("render", help="render the built-in scene to a PNG", description=cmd_render.__doc__)
     common(r)
     r.add_argument("--views", type=int, default=2, help="how many views (rows of the PNG)")
@@ -679,11 +686,7 @@ def build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser("refine", help="refine your own initial poses in an image", description=cmd_refine.__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     f.add_argument("--image", required=True, help="the observed image (PNG, JPEG, ...; RGB)")
-    f.add_argument("--K", required=True, nargs="+",
-                   help="intrinsics: fx fy cx cy (or fx,fy,cx,cy) or the 9 entries of K, or a file (BOP cam_K)")
-    f.add_argument("--mesh", nargs="+", required=True, help="mesh files (trimesh-readable), one per object")
-    f.add_argument("--units", default="auto", choices=["auto", "m", "mm", "cm"], help="units of the mesh files")
-    f.add_argument("--pose", nargs="+", required=True, help="initial pose files, one per --mesh (see above)")
+    objects(f, "initial pose files, one per --mesh (see above)")
     f.add_argument("--depth", default=None,
                    help="observed depth for a depth-variant network: a 16-bit PNG (times --depth-scale) or a .npy "
                         "in metres, the size of --image, 0 where unknown")
@@ -702,11 +705,7 @@ def build_parser() -> argparse.ArgumentParser:
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     k.add_argument("--frames", nargs="+", required=True,
                    help="a folder of frames (sorted by file name) or the frame files in order (RGB)")
-    k.add_argument("--K", required=True, nargs="+",
-                   help="intrinsics: fx fy cx cy (or fx,fy,cx,cy) or the 9 entries of K, or a file (BOP cam_K)")
-    k.add_argument("--mesh", nargs="+", required=True, help="mesh files (trimesh-readable), one per object")
-    k.add_argument("--units", default="auto", choices=["auto", "m", "mm", "cm"], help="units of the mesh files")
-    k.add_argument("--pose", nargs="+", required=True, help="the first frame's initial poses, one per --mesh")
+    objects(k, "the first frame's initial poses, one per --mesh (as for refine)")
     k.add_argument("--reinit", default=None,
                    help="JSON {frame file name: [pose per --mesh or null]}: where a lost object restarts")
     k.add_argument("--window", type=int, default=10, help="frames averaged by the loss rule (paper: 10)")
