@@ -26,7 +26,6 @@ import json
 import math
 import time
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from deepim_warp.training.assets import load_assets
@@ -35,7 +34,7 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from tqdm import tqdm
 
 from deepim_warp.bench import machine
-from deepim_warp.evaluate import GREEN, RED, overlay_grid, pose_contours
+from deepim_warp.evaluate import GREEN, RED, draw_contours, overlay_grid
 from deepim_warp.files import atomic_write
 from deepim_warp.geometry import quaternion_to_rotation_matrix
 from deepim_warp.metrics import Evaluator, rotation_error, translation_error
@@ -115,9 +114,9 @@ def main() -> None:
     weights = args.weights or default_weights_path()
     model = load_model(weights, device)
     iters = args.iters or trained_iterations(weights) or 4
-    K = torch.tensor([[1066.8, 0, W / 2 - 0.5], [0, 1067.5, H / 2 - 0.5], [0, 0, 1]], dtype=torch.float64)
-    K[:2] *= W / 640  # YCB-Video's camera, scaled to the frame width
-    K[0, 2], K[1, 2] = (W - 1) / 2, (H - 1) / 2
+    scale = W / 640  # YCB-Video's focal lengths, scaled to the frame width; the principal point in the middle
+    K = torch.tensor([[1066.8 * scale, 0, (W - 1) / 2], [0, 1067.5 * scale, (H - 1) / 2], [0, 0, 1]],
+                     dtype=torch.float64)
     g = torch.Generator().manual_seed(args.seed)
     noise = SynthConfig()  # the paper's rendered-pose noise, as the training scenes draw it
     evals = {m: Evaluator() for m in METHODS}
@@ -162,13 +161,8 @@ def main() -> None:
         rows.append(row)
         if s == 0 and args.picture:
             picks = sorted({0, args.frames // 3, 2 * args.frames // 3, args.frames - 1})
-            tiles = []
-            for f in picks:
-                edge = pose_contours([assets.meshes[obj]], tracked[f][None].float(), K.float()[None],
-                                     torch.zeros(1, dtype=torch.long), (H, W))[0, 0].cpu()
-                pic = images[f].cpu().clone()
-                pic[:, edge] = torch.tensor(RED if bool(steps[f].lost) else GREEN)[:, None]
-                tiles.append(pic)
+            tiles = [draw_contours(images[f].cpu(), [assets.meshes[obj]], tracked[f][None], K,
+                                   [RED if bool(steps[f].lost) else GREEN]) for f in picks]
             grid = overlay_grid(torch.stack(tiles), ncols=len(tiles))
             from PIL import Image
 
@@ -202,5 +196,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    np.set_printoptions(precision=3)
     main()

@@ -382,7 +382,7 @@ def cmd_refine(args: argparse.Namespace) -> int:
     from PIL import Image
 
     from deepim_warp.checks import trusted
-    from deepim_warp.evaluate import GREEN, RED, pose_contours
+    from deepim_warp.evaluate import GREEN, RED, draw_contours
     from deepim_warp.metrics import rotation_error, translation_error
     from deepim_warp.network import default_weights_path, load_model, trained_iterations
     from deepim_warp.refine import refine
@@ -432,15 +432,20 @@ def cmd_refine(args: argparse.Namespace) -> int:
     out = atomic_write(args.out, lambda tmp: tmp.write_text(text))
     print(f"wrote {out} (T_co in metres, row-major)")
     if args.overlay:
-        n, size = len(meshes), image.shape[:2]
         pic = torch.from_numpy(image).permute(2, 0, 1).float() / 255
         for poses, colour in ((T0, RED), (T, GREEN)):  # every object's initial contour, then the refined on top
-            edge = pose_contours(meshes, poses, K.float().expand(n, 3, 3), torch.arange(n), size).any(dim=0)[0]
-            pic[:, edge] = torch.tensor(colour)[:, None]
-        pixels = Image.fromarray((pic.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8))
-        ov = atomic_write(args.overlay, lambda tmp: pixels.save(tmp, format="PNG"))
-        print(f"wrote {ov} (initial contours red, refined green)")
+            pic = draw_contours(pic, meshes, poses, K, [colour] * len(meshes))
+        print(f"wrote {_write_png(args.overlay, pic)} (initial contours red, refined green)")
     return 0
+
+
+def _write_png(path, pic: torch.Tensor) -> Path:
+    """Write ``pic`` ``(3, H, W)`` float in [0, 1] as an 8-bit PNG at ``path`` (atomically); returns the path."""
+    import numpy as np
+    from PIL import Image
+
+    pixels = Image.fromarray((pic.clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255 + 0.5).astype(np.uint8))
+    return atomic_write(path, lambda tmp: pixels.save(tmp, format="PNG"))
 
 
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -504,7 +509,7 @@ def cmd_track(args: argparse.Namespace) -> int:
     from PIL import Image
     from tqdm.auto import tqdm
 
-    from deepim_warp.evaluate import GREEN, RED, pose_contours
+    from deepim_warp.evaluate import GREEN, RED, draw_contours
     from deepim_warp.network import default_weights_path, load_model, trained_iterations
     from deepim_warp.tracking import Tracker
 
@@ -555,13 +560,9 @@ def cmd_track(args: argparse.Namespace) -> int:
             log.flush()
             if args.overlay_dir:
                 pic = torch.from_numpy(image).permute(2, 0, 1).float() / 255
-                edges = pose_contours(meshes, step.T_co.float(), K.float().expand(n, 3, 3), torch.arange(n),
-                                      image.shape[:2])[:, 0]
-                for i in range(n):
-                    pic[:, edges[i]] = torch.tensor(RED if bool(step.lost[i]) else GREEN)[:, None]
-                pixels = Image.fromarray((pic.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8))
-                atomic_write(Path(args.overlay_dir) / f"{path.stem}.png",
-                             lambda tmp, im=pixels: im.save(tmp, format="PNG"))
+                colours = [RED if bool(lost) else GREEN for lost in step.lost]
+                _write_png(Path(args.overlay_dir) / f"{path.stem}.png",
+                           draw_contours(pic, meshes, step.T_co, K, colours))
     seconds = time.perf_counter() - t0
     print(f"tracked {n} object(s) through {len(frames)} frames in {seconds:.1f} s "
           f"({len(frames) / seconds:.1f} frames/s, {iters} iterations a frame, weights {weights.name})")

@@ -50,6 +50,7 @@ __all__ = [
     "benchmark_config",
     "bop_source",
     "contours",
+    "draw_contours",
     "evaluate_source",
     "overlay_grid",
     "pose_contours",
@@ -369,6 +370,20 @@ def pose_contours(meshes: Sequence[Mesh] | MeshSet, T: torch.Tensor, K: torch.Te
         sil = rendered_masks(mesh_set, T[front], K.float()[front], ids[front, None], size)
         edge[front] = contours(sil, line_width)
     return edge
+
+
+def draw_contours(image: torch.Tensor, meshes: Sequence[Mesh] | MeshSet, T: torch.Tensor, K: torch.Tensor,
+                  colours: Sequence[Sequence[float]], line_width: int = 2) -> torch.Tensor:
+    """A copy of ``image`` ``(3, H, W)`` (float in [0, 1]) with object ``i``'s silhouette contour
+    (:func:`pose_contours`: ``meshes[i]`` at ``T[i]``, ``(n, 4, 4)``, seen by ``K`` ``(3, 3)``) drawn in
+    ``colours[i]`` (RGB in [0, 1]), later objects over earlier ones. On the image's device."""
+    n = T.shape[0]
+    edges = pose_contours(meshes, T, K.to(image.device).float().expand(n, 3, 3), torch.arange(n), image.shape[-2:],
+                          line_width)[:, 0]
+    out = image.clone()
+    for i in range(n):
+        out[:, edges[i]] = torch.tensor(colours[i], dtype=out.dtype, device=out.device)[:, None]
+    return out
 
 
 def overlay_grid(tiles: torch.Tensor, ncols: int = 4, pad: int = 4) -> np.ndarray:

@@ -140,3 +140,20 @@ def test_a_depth_variant_is_evaluated_on_a_bop_dataset_with_its_depth_maps(tmp_p
                  "--out-dir", str(out), "--no-progress"]) == 0
     doc = json.loads((out / "eval.json").read_text())
     assert doc["network"]["use_depth"] and next(iter(doc["sets"].values()))["n"] == len(BopDataset(root))
+
+
+def test_draw_contours_paints_each_objects_contour_in_its_colour():
+    from deepim_warp.evaluate import draw_contours, pose_contours
+
+    meshes = builtin_meshes()[:2]
+    K = torch.tensor([[120.0, 0, 47.5], [0, 120.0, 35.5], [0, 0, 1]])
+    T = torch.eye(4).repeat(2, 1, 1)
+    T[:, :3, 3] = torch.tensor([[-0.06, 0.0, 0.5], [0.05, 0.0, 0.5]])
+    image = torch.rand(3, 72, 96, generator=torch.Generator().manual_seed(0))
+    got = draw_contours(image, meshes, T, K, [(1.0, 0.0, 0.0), (0.0, 0.0, 1.0)])
+    edges = pose_contours(meshes, T, K.expand(2, 3, 3), torch.arange(2), (72, 96))[:, 0]
+    assert edges[0].sum() > 20 and edges[1].sum() > 20 and not (edges[0] & edges[1]).any()
+    assert (got[:, edges[0]] == torch.tensor([1.0, 0, 0])[:, None]).all()
+    assert (got[:, edges[1]] == torch.tensor([0, 0, 1.0])[:, None]).all()
+    off = ~(edges[0] | edges[1])
+    assert torch.equal(got[:, off], image[:, off]) and not torch.equal(got, image)
