@@ -53,6 +53,17 @@ def _load_meshes(paths: list[str] | None, units: str):
     return meshes
 
 
+def _weights_file(arg: str | None, hint: str = "") -> Path:
+    """``--weights``: the file given, else the default (``$DEEPIM_WARP_WEIGHTS`` or the bundled weights); a missing
+    file ends the command."""
+    from deepim_warp.network import default_weights_path
+
+    weights = Path(arg) if arg else default_weights_path()
+    if not weights.is_file():
+        raise SystemExit(f"--weights: no weights file at {weights}{hint}")
+    return weights
+
+
 def cmd_render(args: argparse.Namespace) -> int:
     """Render a scene and write a PNG strip (RGB, depth, instance ids) per view."""
     import numpy as np
@@ -222,14 +233,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
     Prints the paper's tables (metrics per iteration 0..iters, per-object rows), writes eval.json and one
     overlays_<set>.png per test set (initial pose contour red, refined green).
     """
-    from deepim_warp.demo import default_weights_path
     from deepim_warp.evaluate import SPLITS, bop_source, run_evaluation, synthetic_source
     from deepim_warp.training.config import TrainConfig, config_to_dict, overrides_from_args, replace_paths
     from deepim_warp.training.synth import SynthConfig
 
-    weights = Path(args.weights) if args.weights else default_weights_path()
-    if not weights.is_file():
-        raise SystemExit(f"--weights: no weights file at {weights} (train some with `deepim-warp train`)")
+    weights = _weights_file(args.weights, " (train some with `deepim-warp train`)")
     device = _device(args.device)
     synth = TrainConfig.from_json(args.train_config).synth if args.train_config else SynthConfig()
     synth = replace_paths(synth, overrides_from_args(args, SynthConfig, prefix="synth."))
@@ -384,16 +392,14 @@ def cmd_refine(args: argparse.Namespace) -> int:
     from deepim_warp.checks import trusted
     from deepim_warp.evaluate import GREEN, RED, draw_contours
     from deepim_warp.metrics import rotation_error, translation_error
-    from deepim_warp.network import default_weights_path, load_model, trained_iterations
+    from deepim_warp.network import load_model, trained_iterations
     from deepim_warp.refine import refine
 
     if not Path(args.image).is_file():
         raise SystemExit(f"--image: no image file at {args.image}")
     if len(args.pose) != len(args.mesh):
         raise SystemExit(f"--pose: expected one pose per --mesh ({len(args.mesh)}), got {len(args.pose)}")
-    weights = Path(args.weights) if args.weights else default_weights_path()
-    if not weights.is_file():
-        raise SystemExit(f"--weights: no weights file at {weights}")
+    weights = _weights_file(args.weights)
     image = np.array(Image.open(args.image).convert("RGB"))
     depth = _depth_file(args.depth, args.depth_scale, image.shape[:2]) if args.depth else None
     K = _intrinsics(" ".join(args.K))
@@ -510,15 +516,13 @@ def cmd_track(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
     from deepim_warp.evaluate import GREEN, RED, draw_contours
-    from deepim_warp.network import default_weights_path, load_model, trained_iterations
+    from deepim_warp.network import load_model, trained_iterations
     from deepim_warp.tracking import Tracker
 
     frames = _frame_files(args.frames)
     if len(args.pose) != len(args.mesh):
         raise SystemExit(f"--pose: expected one pose per --mesh ({len(args.mesh)}), got {len(args.pose)}")
-    weights = Path(args.weights) if args.weights else default_weights_path()
-    if not weights.is_file():
-        raise SystemExit(f"--weights: no weights file at {weights}")
+    weights = _weights_file(args.weights)
     K = _intrinsics(" ".join(args.K))
     T0 = torch.stack([_pose(p) for p in args.pose])
     meshes = _load_meshes(args.mesh, args.units)
