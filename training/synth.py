@@ -758,19 +758,20 @@ def _draw_and_render(
             # Remove whatever covers the target in the scenes that hide too much of it: one pass per occluder
             # slot, on the device, with no host read (a test of hidden.any() and a nonzero() would wait for it).
             cover = alone & hidden[:, None, None]
-            hit = torch.stack([(cover & (tri >= s * F_) & (tri < (s + 1) * F_)).any((1, 2)) for s in range(1, N)],
-                              1)  # (B, N - 1)
-            ids_d = torch.cat([ids_d[:, :1], torch.where(hit, -1, ids_d[:, 1:])], 1)
+
+            def remove_covering(tri, ids):  # the occluder slots showing over the target, and the ids without them
+                hit = torch.stack([(cover & (tri >= s * F_) & (tri < (s + 1) * F_)).any((1, 2))
+                                   for s in range(1, N)], 1)  # (B, N - 1)
+                return hit, torch.cat([ids[:, :1], torch.where(hit, -1, ids[:, 1:])], 1)
+
+            hit, ids_d = remove_covering(tri, ids_d)
             # An occluder hidden over the target behind a removed one shows there next: the scene is drawn
             # again without the removed ones (slot projections do not depend on the others) until no object in
             # front of the target is left; N - 1 occluders stacked need N - 2 more passes (fixed: no host read).
             for _ in range(N - 2):
                 if device.type == "cpu" and not bool(hit.any()):  # nothing removed: the rest change nothing
                     break
-                tri = zbuffer(mesh_set, vpix[:B], ids_d, (H, W)) & 0xFFFFFFFF
-                hit = torch.stack([(cover & (tri >= s * F_) & (tri < (s + 1) * F_)).any((1, 2))
-                                   for s in range(1, N)], 1)
-                ids_d = torch.cat([ids_d[:, :1], torch.where(hit, -1, ids_d[:, 1:])], 1)
+                hit, ids_d = remove_covering(zbuffer(mesh_set, vpix[:B], ids_d, (H, W)) & 0xFFFFFFFF, ids_d)
             # Two slots: a scene that lost its occluder is its target alone, already rasterized.
             final_keys = torch.where(hit[:, :1, None], keys[B:], keys[:B]) if N == 2 else None
         T = torch.where((ids_d < 0)[..., None, None], torch.eye(4, device=device), T)
