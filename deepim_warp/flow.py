@@ -19,6 +19,7 @@ import warp as wp
 from deepim_warp.checks import check_finite, check_float, check_intrinsics, check_shape
 from deepim_warp.geometry import check_pose
 from deepim_warp.kernels.flow import flow_target_kernel
+from deepim_warp.render import rotation_tolerance
 from deepim_warp.warp_runtime import warp_device, warp_stream
 
 __all__ = ["flow_target"]
@@ -72,10 +73,9 @@ def flow_target(
     for name, T in (("T_rend", T_rend), ("T_obs", T_obs)):
         check_shape(T, (B, 4, 4), name)
         check_float(T, name)
-        # Rigid transforms (T_rend is inverted as [R^T, -R^T t]), to render's tolerance (1e-4; 16-bit poses in
-        # float32, to 1e-2, their rounding).
-        wide = T.dtype in (torch.float32, torch.float64)
-        check_pose(T if wide else T.float(), name, atol=1e-4 if wide else 1e-2)
+        # Rigid transforms (T_rend is inverted as [R^T, -R^T t]), to the tolerance render() checks T_co to.
+        dtype, atol = rotation_tolerance(T.dtype)
+        check_pose(T.to(dtype), name, atol=atol)
     if depth_obs_crop is not None:
         check_shape(depth_obs_crop, (B, 1, h, w), "depth_obs_crop")
         check_float(depth_obs_crop, "depth_obs_crop")

@@ -235,10 +235,16 @@ def _check_rigid(T_co: torch.Tensor, mesh_ids: torch.Tensor | None) -> None:
     R = T_co[..., :3, :3]
     if mesh_ids is not None and not bool((mesh_ids >= 0).all()):
         R = R[mesh_ids >= 0]
-    atol = ROTATION_ATOL
-    if R.dtype not in (torch.float32, torch.float64):  # det and matmul in float32 for the 16-bit types
-        R, atol = R.float(), _ROTATION_ATOL_16BIT
-    check_rotation(R, "T_co", atol=atol)
+    dtype, atol = rotation_tolerance(R.dtype)
+    check_rotation(R.to(dtype), "T_co", atol=atol)
+
+
+def rotation_tolerance(dtype: torch.dtype) -> tuple[torch.dtype, float]:
+    """How poses of ``dtype`` are checked for rigidity: ``(dtype to check in, atol)``. float32 and float64 as they
+    are, to :data:`ROTATION_ATOL`; the 16-bit types in float32 (det and matmul), to 1e-2, their rounding."""
+    if dtype in (torch.float32, torch.float64):
+        return dtype, ROTATION_ATOL
+    return torch.float32, _ROTATION_ATOL_16BIT
 
 
 def _check_size(size) -> tuple[int, int]:
