@@ -633,6 +633,16 @@ def _wallpaper_source(root: Path, name: str) -> str:
     return root.name
 
 
+def _check_photo_format(size, quality, size_name: str, quality_name: str) -> None:
+    """The stored photos' ``(H, W)`` (ints >= 16) and JPEG quality (an int in [1, 95]), named as the caller
+    takes them."""
+    if not (isinstance(size, (tuple, list)) and len(size) == 2
+            and all(isinstance(x, int) and not isinstance(x, bool) and x >= 16 for x in size)):
+        raise ValueError(f"{size_name}: expected (H, W) ints >= 16, got {size!r}")
+    if not (isinstance(quality, int) and not isinstance(quality, bool) and 1 <= quality <= 95):
+        raise ValueError(f"{quality_name}: expected an int in [1, 95], got {quality!r}")
+
+
 def photo_backgrounds(
     sources: Sequence[Literal["skimage", "wallpapers"]] = ("skimage", "wallpapers"),
     size: tuple[int, int] = (480, 640),
@@ -658,10 +668,7 @@ def photo_backgrounds(
     for s in sources:
         if s not in ("skimage", "wallpapers"):
             raise ValueError(f"sources: expected 'skimage' and/or 'wallpapers', got {s!r}")
-    if not (isinstance(size, (tuple, list)) and len(size) == 2 and all(isinstance(x, int) and x >= 16 for x in size)):
-        raise ValueError(f"size: expected (H, W) ints >= 16, got {size!r}")
-    if not (isinstance(quality, int) and 1 <= quality <= 95):
-        raise ValueError(f"quality: expected an int in [1, 95], got {quality!r}")
+    _check_photo_format(size, quality, "size", "quality")
     files: list[tuple[Path, str, str]] = []
     if "skimage" in sources:
         try:
@@ -764,12 +771,8 @@ def pack_assets(
         raise ValueError(f"max_furniture: expected None or an int >= 0, got {max_furniture!r}")
     if max_backgrounds is not None and (not isinstance(max_backgrounds, int) or max_backgrounds < 0):
         raise ValueError(f"max_backgrounds: expected None or an int >= 0, got {max_backgrounds!r}")
-    # (photo_backgrounds checks these too, under its own names, but only after the objects took their minutes)
-    if not (isinstance(background_size, (tuple, list)) and len(background_size) == 2
-            and all(isinstance(x, int) and not isinstance(x, bool) and x >= 16 for x in background_size)):
-        raise ValueError(f"background_size: expected (H, W) ints >= 16, got {background_size!r}")
-    if not (isinstance(jpeg_quality, int) and not isinstance(jpeg_quality, bool) and 1 <= jpeg_quality <= 95):
-        raise ValueError(f"jpeg_quality: expected an int in [1, 95], got {jpeg_quality!r}")
+    # (photo_backgrounds checks them too, under its own names, but only after the objects took their minutes)
+    _check_photo_format(background_size, jpeg_quality, "background_size", "jpeg_quality")
     notes: list[str] = []
     records: list[ObjectRecord] = []
     if "ycb" in objects:
