@@ -414,8 +414,7 @@ def _step(state: _State, step: int, timer: _Timer) -> _StepLosses:
     syms = None if state.objects.symmetries is None else state.objects.symmetries[mesh_idx]
     T = batch.T_init.float()
 
-    with torch.no_grad():
-        pose_init = state.ctx.all_reduce_mean(point_matching_loss(T, T_gt, points, syms).reshape(1))
+    pose_init = None
     per_iter, flags = [], []
     for it in range(cfg.train_iter):
         with timer("zoom"), torch.no_grad():
@@ -437,6 +436,8 @@ def _step(state: _State, step: int, timer: _Timer) -> _StepLosses:
             # For a symmetric object, the target is the equivalent pose closest to the rendered one (paper 4.5,
             # p* = argmin_Q Theta(p, p_src)), for the flow (the motion the image shows) and the pose loss alike.
             T_tgt = T_gt if syms is None else closest_target(T, T_gt, points, syms)
+            if pose_init is None:  # the initial poses' loss, to the same target (point_matching_loss's own pick)
+                pose_init = state.ctx.all_reduce_mean(point_matching_loss(T, T_tgt, points).reshape(1))
             flow_tgt, flow_valid = flow_target(rend.depth, K_crop, T, T_tgt, depth_obs_crop=obs["depth"])
             mask_tgt = (obs["mask"] > 0.5).float()
             mask_in = rend.mask if cfg.observed_mask_input == "rendered" else obs["mask_dilated"]
