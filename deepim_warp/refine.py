@@ -93,7 +93,9 @@ class RefineResult:
             outside the image, or a non-finite update) and were returned at their last valid pose.
         iterations: ``(*)`` int64, the number of updates applied to each object (``iters`` unless flagged).
         boxes: ``(iters, *, 4)`` float32 zoom boxes ``(x0, y0, x1, y1)`` in full-image pixels (box edges,
-            pixel centres at integers; see :mod:`deepim_warp.zoom`), NaN where an object was not refined.
+            pixel centres at integers; see :mod:`deepim_warp.zoom`) each iteration zoomed on, NaN where an object
+            was not zoomed (flagged before that iteration, or out of view in it). The iteration that flags an
+            object for an unusable update keeps the box it used.
         image_layout: ``"CHW"`` or ``"HWC"``: how ``image`` was read.
     """
 

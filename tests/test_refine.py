@@ -225,6 +225,8 @@ def test_a_non_finite_update_keeps_the_last_pose_and_flags_it(gen, box, cuda_gra
     T, res = refine(_image(gen), _K(), box, T0, iters=2, model=net, return_history=True, cuda_graph=cuda_graph)
     assert bool(res.outside) and int(res.iterations) == 0
     assert torch.equal(T, T0) and bool(torch.isfinite(res.poses).all())
+    # the iteration whose update was refused keeps the box it zoomed on; the next one zoomed on nothing
+    assert bool(torch.isfinite(res.boxes[0]).all()) and bool(torch.isnan(res.boxes[1]).all())
 
 
 def test_a_nan_network_output_flags_instead_of_raising(gen, box):
