@@ -36,3 +36,18 @@ def test_permissions_follow_the_umask_not_mkstemp(tmp_path):
     finally:
         os.umask(old)
     assert stat.S_IMODE(path.stat().st_mode) == 0o644  # mkstemp alone would give 0o600
+
+
+def test_the_process_umask_is_never_loosened(tmp_path, monkeypatch):
+    # The umask is the whole process's: set to 0 for a moment (to read it), a file another thread created then
+    # came out world-writable (0o666 under umask 022; /tmp/review-io/umask_race.py found 3 in 20000 writes).
+    real = os.umask
+    set_to = []
+    monkeypatch.setattr(os, "umask", lambda mask: (set_to.append(mask), real(mask))[1])
+    old = real(0o022)
+    try:
+        path = atomic_write(tmp_path / "w.bin", lambda tmp: tmp.write_bytes(b"\0"))
+    finally:
+        real(old)
+    assert all(mask == 0o022 for mask in set_to), [oct(m) for m in set_to]
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644
