@@ -1,7 +1,8 @@
 """Writing a file atomically: the one helper every writer in the package goes through.
 
 A reader (a resumed run, a second process, a user opening the file mid-run) sees the old file or the new one,
-never a part of one, and a write that fails leaves the old file and no temporary one behind.
+never a part of one, and a write that fails leaves the old file and no temporary one behind. The new file's
+data reaches the disk before the rename (fsync), so a power cut leaves the old file or the whole new one too.
 """
 
 from __future__ import annotations
@@ -25,11 +26,25 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], object]) -> Pa
     tmp = _new_temporary(path)
     try:
         write(tmp)
+        _fsync(tmp, os.O_RDWR if os.name == "nt" else os.O_RDONLY)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
+    if os.name == "posix":  # the rename too (where a folder cannot be synced, a power cut may undo the rename)
+        try:
+            _fsync(path.parent, os.O_RDONLY)
+        except OSError:
+            pass
     return path
+
+
+def _fsync(path: Path, flags: int) -> None:
+    fd = os.open(path, flags)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def _new_temporary(path: Path) -> Path:

@@ -51,3 +51,21 @@ def test_the_process_umask_is_never_loosened(tmp_path, monkeypatch):
         real(old)
     assert all(mask == 0o022 for mask in set_to), [oct(m) for m in set_to]
     assert stat.S_IMODE(path.stat().st_mode) == 0o644
+
+
+def test_the_data_reaches_the_disk_before_the_rename(tmp_path, monkeypatch):
+    # Renamed over the old file before its data was flushed, a power cut could leave the new name on an empty or
+    # partial file, the old one gone: the temporary is fsync'ed first, the folder (the rename) after.
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+    monkeypatch.setattr(os, "fsync", lambda fd: (events.append(("fsync", os.fstat(fd).st_ino)), real_fsync(fd))[1])
+    monkeypatch.setattr(os, "replace", lambda a, b: (events.append(("replace", None)), real_replace(a, b))[1])
+    path = tmp_path / "ckpt.pt"
+    path.write_text("old")
+    atomic_write(path, lambda tmp: tmp.write_text("new"))
+    assert path.read_text() == "new"
+    file_ino, dir_ino = path.stat().st_ino, tmp_path.stat().st_ino  # a rename keeps the file's inode
+    assert ("fsync", file_ino) in events and ("replace", None) in events
+    assert events.index(("fsync", file_ino)) < events.index(("replace", None))
+    if os.name == "posix":
+        assert ("fsync", dir_ino) in events[events.index(("replace", None)):]
