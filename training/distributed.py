@@ -134,6 +134,25 @@ def _env_int(name: str) -> int | None:
         raise ValueError(f"{name}: expected an integer environment variable (set by torchrun), got {value!r}") from None
 
 
+def _check_ranks(world: int | None, rank: int | None, local: int | None) -> None:
+    """Refuse a WORLD_SIZE / RANK / LOCAL_RANK that no job has (one set by hand or by another launcher):
+    without RANK each process would train alone as rank 0 into the same folder, and a rank outside the world
+    waits for ranks that never come."""
+    if world is None:
+        return
+    if world < 1:
+        raise ValueError(f"WORLD_SIZE: expected an integer >= 1, got {world}")
+    if world == 1:
+        return
+    if rank is None:
+        raise ValueError(f"RANK: WORLD_SIZE is {world} but RANK is not set (torchrun sets both; without RANK every "
+                         "process would run alone as rank 0)")
+    if not 0 <= rank < world:
+        raise ValueError(f"RANK: expected 0 .. {world - 1} (WORLD_SIZE {world}), got {rank}")
+    if local is not None and local < 0:
+        raise ValueError(f"LOCAL_RANK: expected an integer >= 0, got {local}")
+
+
 def init_distributed(device: str | torch.device = "auto") -> DistContext:
     """Join the torchrun job described by the environment, or run as a single process.
 
@@ -146,7 +165,8 @@ def init_distributed(device: str | torch.device = "auto") -> DistContext:
         A :class:`DistContext`. Call :func:`shutdown_distributed` with it at the end.
 
     Raises:
-        ValueError: ``device`` names CUDA but none is available, or LOCAL_RANK exceeds the GPU count.
+        ValueError: ``device`` names CUDA but none is available, LOCAL_RANK exceeds the GPU count, or the
+            variables cannot describe a job (WORLD_SIZE > 1 without RANK, RANK outside 0 .. WORLD_SIZE - 1).
     """
     name = str(device)
     if name == "auto":
@@ -162,7 +182,8 @@ def init_distributed(device: str | torch.device = "auto") -> DistContext:
     world = _env_int("WORLD_SIZE")
     rank = _env_int("RANK")
     local = _env_int("LOCAL_RANK")
-    if world is None or world <= 1 or rank is None:
+    _check_ranks(world, rank, local)
+    if world is None or world == 1:
         if dev.type == "cuda" and dev.index is None:
             dev = torch.device("cuda", torch.cuda.current_device())
         return DistContext(device=dev)
