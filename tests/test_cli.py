@@ -39,6 +39,27 @@ def test_bench_render_hands_over_each_row_as_it_is_measured():
     assert [(i, r["op"], r["ms"]) for i, r in enumerate(rows)] == seen and [s[1] for s in seen] == ["raster", "render"]
 
 
+def test_bench_names_a_count_below_one():
+    # repeat=0 failed after the warm-up runs with statistics' "no median for empty data", batches=[0] with a
+    # ZeroDivisionError: neither named the argument
+    import torch
+
+    from deepim_warp.bench import bench_render, timeit
+
+    small = dict(meshes=["box12"], objects=[1], ops=["raster"], progress=False)
+    for kw, message in ((dict(repeat=0), r"repeat: expected an int >= 1, got 0"),
+                        (dict(repeat=-1), r"repeat: expected an int >= 1, got -1"),
+                        (dict(batches=[1, 0]), r"batches: expected ints >= 1, got \[1, 0\]")):
+        with pytest.raises(ValueError, match=message):
+            bench_render("cpu", **({"batches": [1], "repeat": 1, **small} | kw))
+    calls = []
+    with pytest.raises(ValueError, match=r"repeat: expected an int >= 1, got 0"):
+        timeit(lambda: calls.append(1), torch.device("cpu"), 0)
+    with pytest.raises(ValueError, match=r"warmup: expected an int >= 0, got -1"):
+        timeit(lambda: calls.append(1), torch.device("cpu"), 1, warmup=-1)
+    assert calls == []  # refused before running anything
+
+
 def test_bop_export(tmp_path):
     assert main(["bop-export", str(tmp_path / "bop"), "--device", "cpu", "--height", "48", "--width", "64",
                  "--images", "2"]) == 0
