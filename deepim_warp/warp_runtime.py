@@ -46,9 +46,17 @@ def init() -> None:
 @contextmanager
 def _dropping_stderr_lines(text: str) -> Iterator[None]:
     """Capture file descriptor 2 (where native libraries write, past ``sys.stderr``) for the block, then pass
-    on every captured line that does not contain ``text``."""
-    sys.stderr.flush()
-    saved = os.dup(2)
+    on every captured line that does not contain ``text``. A process without a stderr (``sys.stderr`` None:
+    descriptor 2 closed, or pythonw) runs the block as it is."""
+    if sys.stderr is not None:
+        sys.stderr.flush()
+    try:
+        saved = os.dup(2)
+    except OSError:  # no descriptor 2: nothing to filter, nowhere to pass lines on to
+        saved = None
+    if saved is None:
+        yield
+        return
     with tempfile.TemporaryFile() as tmp:
         os.dup2(tmp.fileno(), 2)
         try:
@@ -59,9 +67,11 @@ def _dropping_stderr_lines(text: str) -> Iterator[None]:
             tmp.seek(0)
             captured = tmp.read().decode(errors="replace")
             rest = "".join(line for line in captured.splitlines(keepends=True) if text not in line)
-            if rest:
+            if rest and sys.stderr is not None:
                 sys.stderr.write(rest)
                 sys.stderr.flush()
+            elif rest:
+                os.write(2, rest.encode())
 
 
 def warp_device(device: torch.device) -> wp.context.Device:

@@ -612,6 +612,19 @@ def test_warp_setup_drops_only_the_no_driver_line(capfd):
     assert run.returncode == 0 and "NVIDIA CUDA driver" not in run.stderr, run.stderr
 
 
+@pytest.mark.parametrize("setup", ["import os; os.close(2)", "import sys; sys.stderr = None"])
+def test_warp_setup_in_a_process_without_stderr(setup):
+    """With no stderr (descriptor 2 closed, or pythonw: ``sys.stderr`` None), warp still starts; the filter
+    failed with OSError (Bad file descriptor) or AttributeError ('NoneType' object has no attribute 'flush')
+    and with it every render on a CPU machine."""
+    import subprocess
+    import sys
+
+    code = f"{setup}\nfrom deepim_warp.warp_runtime import init\ninit()\nprint('started')"
+    run = subprocess.run([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, timeout=120)
+    assert run.returncode == 0 and run.stdout.strip() == "started", run.stdout
+
+
 @pytest.mark.parametrize("differentiable", [False, True])
 def test_replaced_mesh_geometry_is_what_renders(device, differentiable):
     # Assigning a mesh's faces (or its whole geometry) after it was rendered: the next render draws the new
