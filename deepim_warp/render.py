@@ -429,11 +429,12 @@ def _rasterize(mesh_set: MeshSet, verts_pix: torch.Tensor, mesh_ids: torch.Tenso
     slot = torch.empty(B, H, W, dtype=torch.int32, device=device)
     face = torch.empty(B, H, W, dtype=torch.int32, device=device)
     if B:  # (an empty batch: nothing to resolve, and warp cannot wrap the empty images)
+        wdev = warp_device(device)  # initialises warp, before any from_torch (no object drawn: the first call)
         wp.launch(
             _raster.resolve_kernel,
             dim=(B, H, W),
             inputs=[wp.from_torch(zbuf), mesh_set.max_faces, wp.from_torch(slot), wp.from_torch(face)],
-            device=warp_device(device),
+            device=wdev,
             stream=warp_stream(device),
         )
     slot, face = slot.long(), face.long()
@@ -572,6 +573,10 @@ def render(
     H, W = _check_size(size)
     wanted = _check_outputs(outputs)
     X_cam, verts_pix, ids = project_vertices(mesh_set, T_co, K, mesh_ids)
+    if ids.shape[1] == 0 and ids.shape[0]:  # no object in any view: one empty slot each, which draws nothing
+        # (warp cannot wrap a (B, 0) array; an empty slot's pose is never read)
+        T_co = torch.eye(4, dtype=T_co.dtype, device=T_co.device).expand(ids.shape[0], 1, 4, 4)
+        X_cam, verts_pix, ids = project_vertices(mesh_set, T_co, K, ids.new_full((ids.shape[0], 1), -1))
     T = T_co if T_co.dim() == 4 else T_co[:, None]
     B = ids.shape[0]
     device, dtype = T.device, T.dtype
@@ -751,6 +756,7 @@ def _render_fused(
         slot = torch.empty(B, H, W, dtype=torch.int32, device=device)
         face = torch.empty(B, H, W, dtype=torch.int32, device=device)
         coef = torch.stack([lt["ambient"], lt["diffuse"], lt["specular"]], -1).to(f32).contiguous()
+        wdev = warp_device(device)  # initialises warp, before any from_torch (no object drawn: the first call)
         wp.launch(
             _shade.shade_kernel,
             dim=(B, H, W),
@@ -776,7 +782,7 @@ def _render_fused(
             ],
             outputs=[wp.from_torch(rgb), wp.from_torch(depth), wp.from_torch(bary), wp.from_torch(slot),
                      wp.from_torch(face)],
-            device=warp_device(device),
+            device=wdev,
             stream=warp_stream(device),
         )
         mask = (slot >= 0)[:, None].to(f32)

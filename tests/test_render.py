@@ -625,6 +625,39 @@ def test_warp_setup_in_a_process_without_stderr(setup):
     assert run.returncode == 0 and run.stdout.strip() == "started", run.stdout
 
 
+def test_no_objects_as_the_first_warp_call():
+    """Views without objects, as a fresh process's first use of warp: rasterize and render draw nothing (rasterize
+    wrapped tensors before starting warp, AttributeError on None.cpu_device; render with (B, 0) poses could not
+    wrap its empty pose array)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import torch\n"
+        "from deepim_warp.mesh import as_mesh_set, make_box\n"
+        "from deepim_warp.render import rasterize, render\n"
+        "mset = as_mesh_set([make_box((0.1, 0.1, 0.1))])\n"
+        "import sys\n"
+        "if sys.argv[1] == 'rasterize':\n"
+        "    r = rasterize(mset, torch.zeros(2, 0, 8, 3), torch.zeros(2, 0, dtype=torch.long), (6, 8))\n"
+        "    print(tuple(r.slot.shape), int((r.slot >= 0).sum()), int((r.mesh >= 0).sum()))\n"
+        "else:\n"
+        "    K = torch.tensor([[10.0, 0, 4], [0, 10.0, 3], [0, 0, 1]])\n"
+        "    for d in (False, True):\n"
+        "        o = render(mset, torch.zeros(2, 0, 4, 4), K, (6, 8), mesh_ids=torch.zeros(2, 0, dtype=torch.long),\n"
+        "                   differentiable=d, background=torch.ones(3, 6, 8))\n"
+        "        print(tuple(o.rgb.shape), float(o.mask.sum()), float(o.depth.sum()), float(o.rgb.mean()),\n"
+        "              int((o.mesh_id >= 0).sum()))\n"
+    )
+    got = {}
+    for what in ("rasterize", "render"):
+        run = subprocess.run([sys.executable, "-c", code, what], capture_output=True, text=True, timeout=300)
+        assert run.returncode == 0, run.stderr[-2000:]
+        got[what] = run.stdout.split("\n")[:-1]
+    assert got["rasterize"] == ["(2, 6, 8) 0 0"]
+    assert got["render"] == ["(2, 3, 6, 8) 0.0 0.0 1.0 0"] * 2
+
+
 @pytest.mark.parametrize("differentiable", [False, True])
 def test_replaced_mesh_geometry_is_what_renders(device, differentiable):
     # Assigning a mesh's faces (or its whole geometry) after it was rendered: the next render draws the new
