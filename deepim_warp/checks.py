@@ -17,12 +17,15 @@ import math
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 
+import numpy as np
 import torch
 
 __all__ = [
+    "IntTypeError",
     "ShapeError",
     "check_finite",
     "check_float",
+    "check_int",
     "check_intrinsics",
     "check_number",
     "check_rotation",
@@ -36,6 +39,15 @@ __all__ = [
 
 class ShapeError(ValueError):
     """A tensor argument has the wrong shape (number of dimensions or size of one)."""
+
+
+class IntTypeError(TypeError, ValueError):
+    """An integer argument is not an integer (a bool, a float even if whole, a string, None).
+
+    Both a ``TypeError`` and a ``ValueError``: the library's integer checks raised one or the other for it
+    before :func:`check_int` (most ``ValueError``, ``refine``'s ``iters`` ``TypeError``), so either
+    ``except`` still catches it.
+    """
 
 
 _TRUSTED = contextvars.ContextVar("deepim_warp_trusted", default=False)
@@ -65,6 +77,24 @@ def check_number(v: object, name: str, lower: float = 0.0, strict: bool = True) 
     if (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
             or not (v > lower if strict else v >= lower)):
         raise ValueError(f"{name}: expected a finite number {'>' if strict else '>='} {lower:g}, got {v!r}")
+
+
+def check_int(v: object, name: str, lower: int = 0, upper: int | None = None) -> int:
+    """Check an integer setting (a count, a size, a seed, a step) and return it as a Python ``int``.
+
+    ``v`` must be an ``int`` or a numpy integer (a bool is not, nor is a float such as ``3.0``) with
+    ``lower <= v`` and, if ``upper`` is given, ``v <= upper``.
+
+    Raises:
+        IntTypeError: ``v`` is not an integer (a ``TypeError`` and a ``ValueError``).
+        ValueError: ``v`` is out of range. Both messages name ``name``, the range and ``v``.
+    """
+    want = f"an int >= {lower}" if upper is None else f"an int in [{lower}, {upper}]"
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+        raise IntTypeError(f"{name}: expected {want}, got {v!r}")
+    if v < lower or (upper is not None and v > upper):
+        raise ValueError(f"{name}: expected {want}, got {int(v)}")
+    return int(v)
 
 
 def check_shape(x: torch.Tensor, spec: Sequence[str | int], name: str) -> dict[str, int]:

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
 from deepim_warp.checks import (
+    IntTypeError,
     ShapeError,
     check_finite,
+    check_int,
     check_intrinsics,
     check_number,
     check_rotation,
@@ -58,6 +61,36 @@ def test_check_number():
             check_number(bad, "lr")
     with pytest.raises(ValueError, match=r"beta: expected a finite number >= 0, got -0.1"):
         check_number(-0.1, "beta", strict=False)
+
+
+def test_check_int_accepts_python_and_numpy_ints_and_returns_an_int():
+    for v in (3, np.int64(3), np.int32(3), np.uint8(3)):
+        out = check_int(v, "n", 1)
+        assert out == 3 and type(out) is int
+    assert check_int(0, "seed") == 0  # lower defaults to 0
+    assert check_int(95, "quality", 1, 95) == 95 and check_int(1, "quality", 1, 95) == 1
+
+
+@pytest.mark.parametrize("bad", [True, False, np.bool_(True), 3.0, np.float64(3.0), "3", None, torch.tensor(3)])
+def test_check_int_rejects_non_ints_as_type_and_value_error(bad):
+    with pytest.raises(IntTypeError, match=r"^n_points: expected an int >= 1, got ") as info:
+        check_int(bad, "n_points", 1)
+    # both, so that callers (and tests) expecting either keep working
+    assert isinstance(info.value, TypeError) and isinstance(info.value, ValueError)
+
+
+def test_check_int_range_errors_name_the_argument_and_the_range():
+    with pytest.raises(ValueError, match=r"^n_points: expected an int >= 1, got 0$") as info:
+        check_int(0, "n_points", 1)
+    assert not isinstance(info.value, TypeError)
+    with pytest.raises(ValueError, match=r"^seed: expected an int >= 0, got -1$"):
+        check_int(-1, "seed")
+    with pytest.raises(ValueError, match=r"^seed: expected an int >= 0, got -1$"):
+        check_int(np.int64(-1), "seed")  # the value, not np.int64(-1)
+    with pytest.raises(ValueError, match=r"^jpeg_quality: expected an int in \[1, 95\], got 96$"):
+        check_int(96, "jpeg_quality", 1, 95)
+    with pytest.raises(ValueError, match=r"^jpeg_quality: expected an int in \[1, 95\], got 0$"):
+        check_int(0, "jpeg_quality", 1, 95)
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32, torch.float64])
