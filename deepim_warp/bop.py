@@ -36,7 +36,7 @@ import torch
 from PIL import Image
 from torch.utils.data import Dataset
 
-from deepim_warp.checks import check_finite, check_shape
+from deepim_warp.checks import check_finite, check_int, check_shape
 from deepim_warp.files import atomic_write
 
 if TYPE_CHECKING:
@@ -570,23 +570,22 @@ def export_synthetic_bop(
     from deepim_warp.render import random_lights, render
 
     out = Path(out_dir)
-    H, W = int(size[0]), int(size[1])
-    if H < 1 or W < 1:
+    if not isinstance(size, (tuple, list)) or len(size) != 2:
         raise ValueError(f"size: expected (H, W), two positive ints, got {size!r}")
+    H, W = (check_int(s, "size", 1) for s in size)
     if not meshes:
         raise ValueError("meshes: expected at least one (obj_id, Mesh) pair, got none")
     ids = [int(o) for o, _ in meshes]
     if len(set(ids)) != len(ids) or min(ids) < 1:
         raise ValueError(f"meshes: expected distinct positive obj ids, got {ids}")
     lo, hi = objects_per_image
-    if not 1 <= lo <= hi:
+    lo, hi = check_int(lo, "objects_per_image", 1), check_int(hi, "objects_per_image", 1)
+    if lo > hi:
         raise ValueError(f"objects_per_image: expected (min, max) with 1 <= min <= max, got {objects_per_image!r}")
     if not 0 < depth_range[0] <= depth_range[1]:
         raise ValueError(f"depth_range: expected (min, max) with 0 < min <= max metres, got {depth_range!r}")
-    if n_scenes < 1 or n_images_per_scene < 1:
-        raise ValueError(
-            f"n_scenes, n_images_per_scene: expected positive ints, got {n_scenes!r}, {n_images_per_scene!r}"
-        )
+    n_scenes = check_int(n_scenes, "n_scenes", 1)
+    n_images_per_scene = check_int(n_images_per_scene, "n_images_per_scene", 1)
     if not depth_scale > 0:
         raise ValueError(f"depth_scale: expected a number > 0 (mm per unit), got {depth_scale!r}")
     f = float(focal) if focal is not None else 1.1 * W

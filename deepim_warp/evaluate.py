@@ -36,6 +36,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from deepim_warp.checks import check_int
 from deepim_warp.files import atomic_write
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.metrics import Evaluator
@@ -166,8 +167,7 @@ def synthetic_source(
 
     if split not in SPLITS:
         raise ValueError(f"split: expected one of {SPLITS}, got {split!r}")
-    if not isinstance(n, int) or n < 1:
-        raise ValueError(f"n: expected an int >= 1, got {n!r}")
+    n = check_int(n, "n", 1)
     base = synth_config if synth_config is not None else SynthConfig()
     cfg = benchmark_config(base, split)
     dev = torch.device(device)

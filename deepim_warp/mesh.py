@@ -21,6 +21,8 @@ import numpy as np
 import torch
 import trimesh
 
+from deepim_warp.checks import check_int
+
 __all__ = [
     "MILLIMETRE_DIAMETER_M", "Mesh", "MeshSet", "corner_normals", "load_mesh", "make_box", "make_sphere",
     "surface_barycentrics",
@@ -150,10 +152,8 @@ def load_mesh(
     scales = {"m": 1.0, "mm": 1e-3, "cm": 1e-2, "auto": 1.0}
     if units not in scales:
         raise ValueError(f"units: expected one of {sorted(scales)}, got {units!r}")
-    if not isinstance(n_points, int) or isinstance(n_points, bool) or n_points < 1:
-        raise ValueError(f"n_points: expected a positive int, got {n_points!r}")
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise ValueError(f"seed: expected an int >= 0, got {seed!r}")
+    n_points = check_int(n_points, "n_points", 1)
+    seed = check_int(seed, "seed")
     try:
         color_t = torch.as_tensor(color, dtype=torch.float32)
     except (TypeError, ValueError, RuntimeError):

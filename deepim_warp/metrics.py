@@ -27,6 +27,7 @@ import torch
 from deepim_warp.checks import (
     ShapeError,
     check_finite,
+    check_int,
     check_intrinsics,
     check_number,
     check_same_device,
@@ -223,9 +224,7 @@ def adds(
     """
     _check_pose_pair(T_est, T_gt)
     X = _check_model_points(points, T_est)
-    if isinstance(max_elements, bool) or not isinstance(max_elements, int) or max_elements < 1:
-        raise ValueError(f"max_elements: expected a positive int, got {max_elements!r}")
-    return _adds(T_est, T_gt, X, max_elements)
+    return _adds(T_est, T_gt, X, check_int(max_elements, "max_elements", 1))
 
 
 def _adds(T_est: torch.Tensor, T_gt: torch.Tensor, X: torch.Tensor, max_elements: int) -> torch.Tensor:
@@ -655,8 +654,7 @@ class Evaluator:
         """
         if obj_id not in self._objects:
             raise KeyError(f"obj_id: object {obj_id!r} is not registered (call register_object first)")
-        if isinstance(iteration, bool) or not isinstance(iteration, int) or iteration < 0:
-            raise ValueError(f"iteration: expected an int >= 0 (0 = initial pose), got {iteration!r}")
+        iteration = check_int(iteration, "iteration")  # 0: the initial pose
         obj = self._objects[obj_id]
         _check_pose_pair(T_est, T_gt)
         T_est, T_gt = T_est.detach(), T_gt.detach()

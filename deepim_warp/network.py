@@ -96,7 +96,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from deepim_warp.checks import ShapeError, check_float, check_number, check_shape, checking_values
+from deepim_warp.checks import ShapeError, check_float, check_int, check_number, check_shape, checking_values
 from deepim_warp.files import atomic_write
 from deepim_warp.fused import (
     bilinear_resize,
@@ -217,23 +217,18 @@ class NetworkConfig:
                 raise TypeError(f"{name}: expected a bool, got {getattr(self, name)!r}")
         check_number(self.width_mult, "width_mult")
         size = self.input_size
-        if (
-            not isinstance(size, (tuple, list))
-            or len(size) != 2
-            or not all(isinstance(s, int) and not isinstance(s, bool) for s in size)
-        ):
+        if not isinstance(size, (tuple, list)) or len(size) != 2:
             raise ValueError(f"input_size: expected a pair of ints (H, W), got {size!r}")
-        if any(s <= 0 or s % 32 for s in size):
-            raise ValueError(f"input_size: expected H and W positive multiples of 32, got {tuple(size)}")
-        object.__setattr__(self, "input_size", (int(size[0]), int(size[1])))
-        if not _is_int(self.num_objects) or self.num_objects < 1:
-            raise ValueError(f"num_objects: expected an int >= 1, got {self.num_objects!r}")
+        size = tuple(check_int(s, "input_size", 1) for s in size)
+        if any(s % 32 for s in size):
+            raise ValueError(f"input_size: expected H and W positive multiples of 32, got {size}")
+        object.__setattr__(self, "input_size", size)
+        object.__setattr__(self, "num_objects", check_int(self.num_objects, "num_objects", 1))
         if self.regressor not in ("shared", "separate"):
             raise ValueError(f"regressor: expected 'shared' or 'separate', got {self.regressor!r}")
-        if not _is_int(self.fc_dim) or self.fc_dim < 1:
-            raise ValueError(f"fc_dim: expected an int >= 1, got {self.fc_dim!r}")
-        if self.reduce_channels is not None and (not _is_int(self.reduce_channels) or self.reduce_channels < 1):
-            raise ValueError(f"reduce_channels: expected None or an int >= 1, got {self.reduce_channels!r}")
+        object.__setattr__(self, "fc_dim", check_int(self.fc_dim, "fc_dim", 1))
+        if self.reduce_channels is not None:
+            object.__setattr__(self, "reduce_channels", check_int(self.reduce_channels, "reduce_channels", 1))
 
     @property
     def in_channels(self) -> int:
@@ -621,8 +616,8 @@ def save_model(model: DeepIMNet, path: str | os.PathLike, dtype: torch.dtype | N
         raise ValueError(f"path: the weights file must not end in .json (the config goes there), got {path}")
     if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
         raise ValueError(f"dtype: expected a floating-point torch.dtype or None, got {dtype!r}")
-    if train_iter is not None and (not _is_int(train_iter) or train_iter < 1):
-        raise ValueError(f"train_iter: expected None or an int >= 1, got {train_iter!r}")
+    if train_iter is not None:
+        train_iter = check_int(train_iter, "train_iter", 1)
     tensors = {}
     for k, v in model.state_dict().items():
         v = v.detach()
@@ -722,7 +717,3 @@ def load_model(path: str | os.PathLike, device: torch.device | str | None = None
     if device is not None:
         model = model.to(device)
     return model.eval()
-
-
-def _is_int(v: object) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)

@@ -57,7 +57,7 @@ from typing import Literal, get_args
 import numpy as np
 import torch
 
-from deepim_warp.checks import ShapeError, check_finite, check_intrinsics, check_shape, finite, trusted
+from deepim_warp.checks import ShapeError, check_finite, check_int, check_intrinsics, check_shape, finite, trusted
 from deepim_warp.geometry import DeltaMode, check_pose, delta_to_pose, sanitize_delta
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.network import WEIGHTS_ENV, DeepIMNet, default_weights_path, depth_parts, load_model
@@ -206,9 +206,9 @@ def refine(
         TypeError: an argument has the wrong type or dtype.
     """
     t_start = time.perf_counter()
-    iters = _check_iters(iters)
-    if batch_size is not None and (not _is_int(batch_size) or batch_size < 1):
-        raise ValueError(f"batch_size: expected None or an int >= 1, got {batch_size!r}")
+    iters = check_int(iters, "iters", 1)
+    if batch_size is not None:
+        batch_size = check_int(batch_size, "batch_size", 1)
     if layout not in ("auto", "CHW", "HWC"):
         raise ValueError(f"layout: expected 'auto', 'CHW' or 'HWC', got {layout!r}")
     if K_per not in ("auto", "image", "object"):
@@ -753,18 +753,6 @@ def _load_cached(path, dev: torch.device) -> DeepIMNet:
             _loaded.popitem(last=False)
     _loaded.move_to_end(key)
     return net
-
-
-def _is_int(v: object) -> bool:
-    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
-
-
-def _check_iters(iters) -> int:
-    if not _is_int(iters):
-        raise TypeError(f"iters: expected an int >= 1, got {iters!r} ({type(iters).__name__})")
-    if iters < 1:
-        raise ValueError(f"iters: expected an int >= 1, got {iters}")
-    return int(iters)
 
 
 def _to_tensor(x, name: str) -> torch.Tensor:

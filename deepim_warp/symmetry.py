@@ -19,7 +19,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import torch
 
-from deepim_warp.checks import ShapeError, check_rotation, check_same_device, check_shape
+from deepim_warp.checks import ShapeError, check_int, check_rotation, check_same_device, check_shape
 from deepim_warp.geometry import check_pose
 from deepim_warp.mesh import Mesh, surface_barycentrics
 
@@ -92,10 +92,7 @@ def symmetries_from_bop(
     """
     if not isinstance(info, Mapping):
         raise TypeError(f"info: expected a dict (one models_info.json entry), got {type(info).__name__}")
-    if isinstance(n_continuous, bool) or not isinstance(n_continuous, int):
-        raise TypeError(f"n_continuous: expected an int, got {type(n_continuous).__name__}")
-    if n_continuous < 1:
-        raise ValueError(f"n_continuous: expected at least 1, got {n_continuous}")
+    n_continuous = check_int(n_continuous, "n_continuous", 1)
 
     discrete = [torch.eye(4, dtype=torch.float64)]
     entries = info.get("symmetries_discrete", []) or []
@@ -229,10 +226,10 @@ def find_symmetries(
                     ("color_outlier_tol", color_outlier_tol), ("normal_tol", normal_tol)):
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < math.inf:
             raise ValueError(f"{name}: expected a number > 0, got {v!r}")
-    for name, v in (("continuous_steps", continuous_steps), ("samples", samples), ("reference", reference),
-                    ("max_transforms", max_transforms)):
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ValueError(f"{name}: expected an int >= 1, got {v!r}")
+    continuous_steps = check_int(continuous_steps, "continuous_steps", 1)
+    samples = check_int(samples, "samples", 1)
+    reference = check_int(reference, "reference", 1)
+    max_transforms = check_int(max_transforms, "max_transforms", 1)
 
     V = mesh.vertices.detach().double().cpu().numpy()
     F = mesh.faces.detach().long().cpu().numpy()

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from deepim_warp.checks import ShapeError, check_shape
+from deepim_warp.checks import ShapeError, check_int, check_shape
 from deepim_warp.geometry import check_pose
 from deepim_warp.refine import refine
 
@@ -102,8 +102,7 @@ class Tracker:
         for name in ("return_history", "image_ids", "depth", "batch_size"):
             if name in refine_kwargs:
                 raise TypeError(f"{name}: not a Tracker argument (each step refines one frame; depth goes to step)")
-        if not isinstance(window, int) or isinstance(window, bool) or window < 1:
-            raise ValueError(f"window: expected an int >= 1, got {window!r}")
+        window = check_int(window, "window", 1)
         for name, v in (("max_rot_deg", max_rot_deg), ("max_trans_cm", max_trans_cm)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v) or v < 0:
                 raise ValueError(f"{name}: expected a number >= 0 (inf: never lost), got {v!r}")

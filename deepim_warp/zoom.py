@@ -32,6 +32,7 @@ from deepim_warp.checks import (
     ShapeError,
     check_finite,
     check_float,
+    check_int,
     check_intrinsics,
     check_number,
     check_same_device,
@@ -416,10 +417,6 @@ def _check_boxes(boxes: torch.Tensor) -> int:
 
 
 def _check_size(out_size: tuple[int, int]) -> tuple[int, int]:
-    if (
-        not isinstance(out_size, (tuple, list))
-        or len(out_size) != 2
-        or not all(isinstance(s, int) and s > 0 for s in out_size)
-    ):
+    if not isinstance(out_size, (tuple, list)) or len(out_size) != 2:
         raise ValueError(f"out_size: expected (h, w), two positive ints, got {out_size!r}")
-    return int(out_size[0]), int(out_size[1])
+    return check_int(out_size[0], "out_size", 1), check_int(out_size[1], "out_size", 1)

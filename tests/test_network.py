@@ -6,6 +6,7 @@ import dataclasses
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix, quaternion_to_rotation_matrix
@@ -220,6 +221,11 @@ def test_config_validation_and_round_trip():
         NetworkConfig(reduce_channels=0)
     with pytest.raises(ValueError, match="fc_dim"):
         NetworkConfig(fc_dim=0)
+    with pytest.raises(ValueError, match="input_size"):
+        NetworkConfig(input_size=(True, 64))
+    numpy_ints = NetworkConfig(num_objects=np.int64(2), fc_dim=np.int32(64), input_size=(np.int64(64), 64))
+    assert numpy_ints == NetworkConfig(num_objects=2, fc_dim=64, input_size=(64, 64))
+    json.dumps(numpy_ints.to_dict())  # stored as Python ints
     with pytest.raises(TypeError, match="use_depth"):
         NetworkConfig(use_depth=1)
     cfg = NetworkConfig(use_depth=True, width_mult=0.5, input_size=(96, 128), num_objects=4,
@@ -263,9 +269,11 @@ def test_trained_iterations_are_recorded(tmp_path):
     assert trained_iterations(plain) is None and "train_iter" not in json.loads(plain.with_suffix(".json").read_text())
     two = save_model(net, tmp_path / "two.safetensors", train_iter=2)
     assert trained_iterations(two) == 2 and json.loads(two.with_suffix(".json").read_text())["train_iter"] == 2
-    for bad in (0, 2.0, "2"):
+    for bad in (0, 2.0, "2", True):
         with pytest.raises(ValueError, match="train_iter"):
             save_model(net, tmp_path / "bad.safetensors", train_iter=bad)
+    # a numpy integer is taken and written to the JSON as a plain int
+    assert trained_iterations(save_model(net, tmp_path / "np.safetensors", train_iter=np.int64(3))) == 3
     with pytest.raises(FileNotFoundError, match="path"):
         trained_iterations(tmp_path / "missing.safetensors")
 

@@ -378,6 +378,7 @@ def test_direct_barycentrics_op_gradcheck():
         (dict(K=torch.eye(3).repeat(2, 1, 1)), "K", ShapeError),
         (dict(size=(0, 10)), "size", ValueError),
         (dict(size=(10.5, 10)), "size", ValueError),
+        (dict(size=(True, 10)), "size", ValueError),  # a bool passed for 1 and rendered one row
         (dict(mesh_ids=torch.tensor([[3]])), "mesh_ids", ValueError),
         (dict(meshes=[]), "meshes", ValueError),
         (dict(meshes="box.ply"), "meshes", TypeError),

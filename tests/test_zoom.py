@@ -334,6 +334,8 @@ def test_zoom_bad_inputs(device):
         zoom(img, box, modes={"image": "cubic"})
     with pytest.raises(ValueError, match="out_size"):
         zoom(img, box, out_size=(0, 10))
+    with pytest.raises(ValueError, match="out_size"):
+        zoom(img, box, out_size=(True, 10))  # a bool passed for 1
 
 
 def test_zoom_gradcheck():
