@@ -267,6 +267,19 @@ def test_bad_arguments_name_themselves(assets):
         synthesize([], cfg, 2, torch.Generator())
 
 
+def test_integer_settings_refuse_bools_and_take_numpy_ints():
+    # a bool passed these checks (True is an int): draw_euler_noise then failed inside torch.randn with a
+    # TypeError that named no argument, and the config kept (True, 3) as its object count
+    with pytest.raises(ValueError, match="^n:"):
+        draw_euler_noise(True, 15.0, torch.Generator())
+    with pytest.raises(ValueError, match="^num_objects"):
+        SynthConfig(num_objects=(True, 3))
+    # numpy integers are taken, stored as Python ints
+    cfg = SynthConfig(num_objects=(np.int64(1), np.int64(3)), image_size=(np.int64(64), 96))
+    assert cfg.num_objects == (1, 3) and all(type(v) is int for v in cfg.num_objects + cfg.image_size)
+    assert draw_euler_noise(np.int64(2), 15.0, torch.Generator()).shape == (2, 3)
+
+
 # --------------------------------------------------------------------------------------------------------------
 # pose noise (paper 4.1)
 

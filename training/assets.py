@@ -50,6 +50,7 @@ import torch
 import trimesh
 from PIL import Image
 
+from deepim_warp.checks import check_int
 from deepim_warp.files import atomic_write
 from deepim_warp.mesh import Mesh, MeshSet, corner_normals, mesh_from_trimesh
 from deepim_warp.symmetry import find_symmetries
@@ -188,8 +189,7 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tupl
         vertices (V', 3) float64 and faces (F', 3) int64, F' <= target_faces (within 5 % for the quadric
         path, whose face count is approximate).
     """
-    if not isinstance(target_faces, int) or target_faces < 4:
-        raise ValueError(f"target_faces: expected an int >= 4, got {target_faces!r}")
+    target_faces = check_int(target_faces, "target_faces", 4)
     tm = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=True)
     tm.update_faces(tm.nondegenerate_faces())
     tm.remove_unreferenced_vertices()
@@ -633,14 +633,13 @@ def _wallpaper_source(root: Path, name: str) -> str:
     return root.name
 
 
-def _check_photo_format(size, quality, size_name: str, quality_name: str) -> None:
+def _check_photo_format(size, quality, size_name: str, quality_name: str) -> tuple[tuple[int, int], int]:
     """The stored photos' ``(H, W)`` (ints >= 16) and JPEG quality (an int in [1, 95]), named as the caller
-    takes them."""
-    if not (isinstance(size, (tuple, list)) and len(size) == 2
-            and all(isinstance(x, int) and not isinstance(x, bool) and x >= 16 for x in size)):
+    takes them; returned as Python ints."""
+    if not (isinstance(size, (tuple, list)) and len(size) == 2):
         raise ValueError(f"{size_name}: expected (H, W) ints >= 16, got {size!r}")
-    if not (isinstance(quality, int) and not isinstance(quality, bool) and 1 <= quality <= 95):
-        raise ValueError(f"{quality_name}: expected an int in [1, 95], got {quality!r}")
+    size = (check_int(size[0], size_name, 16), check_int(size[1], size_name, 16))
+    return size, check_int(quality, quality_name, 1, 95)
 
 
 def photo_backgrounds(
@@ -668,7 +667,7 @@ def photo_backgrounds(
     for s in sources:
         if s not in ("skimage", "wallpapers"):
             raise ValueError(f"sources: expected 'skimage' and/or 'wallpapers', got {s!r}")
-    _check_photo_format(size, quality, "size", "quality")
+    size, quality = _check_photo_format(size, quality, "size", "quality")
     files: list[tuple[Path, str, str]] = []
     if "skimage" in sources:
         try:
@@ -762,17 +761,15 @@ def pack_assets(
     for s in objects:
         if s not in ("ycb", "sh3d"):
             raise ValueError(f"objects: expected 'ycb' and/or 'sh3d', got {s!r}")
-    if not isinstance(n_points, int) or n_points < 1:
-        raise ValueError(f"n_points: expected a positive int, got {n_points!r}")
-    if not isinstance(faces, int) or isinstance(faces, bool) or faces < 4:
-        raise ValueError(f"faces: expected an int >= 4, got {faces!r}")
-    if max_furniture is not None and (not isinstance(max_furniture, int) or isinstance(max_furniture, bool)
-                                      or max_furniture < 0):
-        raise ValueError(f"max_furniture: expected None or an int >= 0, got {max_furniture!r}")
-    if max_backgrounds is not None and (not isinstance(max_backgrounds, int) or max_backgrounds < 0):
-        raise ValueError(f"max_backgrounds: expected None or an int >= 0, got {max_backgrounds!r}")
+    n_points = check_int(n_points, "n_points", 1)
+    faces = check_int(faces, "faces", 4)
+    if max_furniture is not None:
+        max_furniture = check_int(max_furniture, "max_furniture")
+    if max_backgrounds is not None:
+        max_backgrounds = check_int(max_backgrounds, "max_backgrounds")
     # (photo_backgrounds checks them too, under its own names, but only after the objects took their minutes)
-    _check_photo_format(background_size, jpeg_quality, "background_size", "jpeg_quality")
+    background_size, jpeg_quality = _check_photo_format(background_size, jpeg_quality, "background_size",
+                                                        "jpeg_quality")
     notes: list[str] = []
     records: list[ObjectRecord] = []
     if "ycb" in objects:

@@ -30,7 +30,7 @@ from typing import Any, Literal
 
 from deepim_warp.training.synth import SynthConfig
 
-from deepim_warp.checks import check_number
+from deepim_warp.checks import check_int, check_number
 from deepim_warp.files import atomic_write
 from deepim_warp.geometry import DeltaMode
 from deepim_warp.losses import LossConfig
@@ -157,10 +157,9 @@ class TrainConfig:
         for name, typ in (("network", NetworkConfig), ("loss", LossConfig), ("synth", SynthConfig)):
             if not isinstance(getattr(self, name), typ):
                 raise TypeError(f"{name}: expected a {typ.__name__}, got {type(getattr(self, name)).__name__}")
-        for name in ("batch_size", "train_iter", "total_steps", "log_interval", "checkpoint_interval"):
-            _check_int(getattr(self, name), name, 1)
-        _check_int(self.warmup_steps, "warmup_steps", 0)
-        _check_int(self.seed, "seed", 0)
+        for name, lower in (("batch_size", 1), ("train_iter", 1), ("total_steps", 1), ("log_interval", 1),
+                            ("checkpoint_interval", 1), ("warmup_steps", 0), ("seed", 0)):
+            object.__setattr__(self, name, check_int(getattr(self, name), name, lower))
         for name in ("lr", "lr_gamma", "zoom_lambda", "max_export_mb"):
             check_number(getattr(self, name), name)
         ms = self.lr_milestones
@@ -621,11 +620,6 @@ def overrides_from_args(args, cls, prefix: str = "") -> dict[str, Any]:
         if path in hints:
             out[path] = parse_value(text, hints[path], path)
     return out
-
-
-def _check_int(v, name: str, minimum: int) -> None:
-    if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
-        raise ValueError(f"{name}: expected an int >= {minimum}, got {v!r}")
 
 
 def _check_choice(v, name: str, choices) -> None:

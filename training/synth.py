@@ -47,7 +47,7 @@ from deepim_warp.kernels.raster import EMPTY_KEY
 from deepim_warp.training.assets import Assets
 from torch.profiler import record_function
 
-from deepim_warp.checks import check_float, check_shape, trusted
+from deepim_warp.checks import check_float, check_int, check_shape, trusted
 from deepim_warp.geometry import angular_distance, euler_to_rotation_matrix, rotation_matrix_to_euler
 from deepim_warp.render import Light, project_vertices, random_lights, render, zbuffer
 from deepim_warp.transfer import to_device
@@ -192,8 +192,10 @@ class SynthConfig:
         if not isinstance(self.target_names, tuple) or not all(isinstance(n, str) for n in self.target_names):
             raise ValueError(f"target_names: expected a tuple of str, got {self.target_names!r}")
         s = self.image_size
-        if not (isinstance(s, tuple) and len(s) == 2 and all(isinstance(v, int) and v >= 16 for v in s)):
+        if not (isinstance(s, tuple) and len(s) == 2):
             raise ValueError(f"image_size: expected (H, W) ints >= 16, got {s!r}")
+        s = (check_int(s[0], "image_size", 16), check_int(s[1], "image_size", 16))
+        object.__setattr__(self, "image_size", s)
         _pair(self.focal_px, "focal_px", lo=1e-6, ordered=False)
         _pair(self.principal_px, "principal_px", ordered=False)
         _unit(self.focal_jitter, "focal_jitter", hi=0.5)
@@ -206,8 +208,12 @@ class SynthConfig:
         _pair(self.occluder_overlap, "occluder_overlap", lo=0.0, hi=1.0)
         _pair(self.occluder_gap, "occluder_gap", lo=0.0)
         n = self.num_objects
-        if not (isinstance(n, tuple) and len(n) == 2 and all(isinstance(v, int) for v in n) and 1 <= n[0] <= n[1]):
+        if not (isinstance(n, tuple) and len(n) == 2):
             raise ValueError(f"num_objects: expected (low, high) ints with 1 <= low <= high, got {n!r}")
+        n = (check_int(n[0], "num_objects", 1), check_int(n[1], "num_objects", 1))
+        if n[0] > n[1]:
+            raise ValueError(f"num_objects: expected (low, high) ints with 1 <= low <= high, got {n!r}")
+        object.__setattr__(self, "num_objects", n)
         _triple(self.cluster_std, "cluster_std", nonneg=True)
         _unit(self.min_visible_fraction, "min_visible_fraction")
         if not isinstance(self.random_light, bool):
@@ -220,9 +226,8 @@ class SynthConfig:
         _unit(self.blur_prob, "blur_prob")
         _pair(self.blur_sigma, "blur_sigma", lo=1e-3, hi=10.0)
         _unit(self.noise_std, "noise_std")
-        m = self.mask_dilation_max_px
-        if not isinstance(m, int) or isinstance(m, bool) or not (0 <= m <= 10):
-            raise ValueError(f"mask_dilation_max_px: expected an int in [0, 10], got {m!r}")
+        m = check_int(self.mask_dilation_max_px, "mask_dilation_max_px", 0, 10)
+        object.__setattr__(self, "mask_dilation_max_px", m)
         if not isinstance(self.rotation_noise_deg, (int, float)) or not (0 <= self.rotation_noise_deg < math.inf):
             raise ValueError(f"rotation_noise_deg: expected a finite number >= 0, got {self.rotation_noise_deg!r}")
         if not isinstance(self.max_rotation_deg, (int, float)) or not (0 < self.max_rotation_deg <= 180):
@@ -310,8 +315,7 @@ def _check_generator(generator, name: str = "generator") -> torch.Generator:
 
 def draw_euler_noise(n: int, std_deg: float, generator: torch.Generator) -> torch.Tensor:
     """(n, 3) float64 Gaussian noise for the three Euler angles, radians, std ``std_deg`` degrees (no rejection)."""
-    if not isinstance(n, int) or n < 0:
-        raise ValueError(f"n: expected an int >= 0, got {n!r}")
+    n = check_int(n, "n")
     _check_generator(generator)
     return torch.randn(n, 3, generator=generator, dtype=torch.float64) * math.radians(std_deg)
 
@@ -714,8 +718,7 @@ def synthesize(
         raise TypeError(f"assets: expected an Assets (load_assets), got {type(assets).__name__}")
     if not isinstance(config, SynthConfig):
         raise TypeError(f"config: expected a SynthConfig, got {type(config).__name__}")
-    if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
-        raise ValueError(f"batch_size: expected an int >= 1, got {batch_size!r}")
+    batch_size = check_int(batch_size, "batch_size", 1)
     g = _check_generator(generator)
     device = torch.device(device)
     # Every pose, intrinsic and image inside is made here, finite by construction: the renderer's value checks

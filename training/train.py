@@ -107,7 +107,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.profiler import record_function
 from tqdm import tqdm
 
-from deepim_warp.checks import trusted
+from deepim_warp.checks import check_int, trusted
 from deepim_warp.files import atomic_write
 from deepim_warp.flow import flow_target
 from deepim_warp.geometry import delta_to_pose, sanitize_delta
@@ -891,8 +891,8 @@ def train(
         raise TypeError(f"config: expected a TrainConfig, got {type(config).__name__}")
     if max_minutes is not None and not (isinstance(max_minutes, (int, float)) and max_minutes > 0):
         raise ValueError(f"max_minutes: expected None or a number > 0, got {max_minutes!r}")
-    if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 0):
-        raise ValueError(f"max_steps: expected None or an int >= 0, got {max_steps!r}")
+    if max_steps is not None:
+        max_steps = check_int(max_steps, "max_steps")
     t_start = time.perf_counter()
     out_dir = Path(config.out_dir)
     ckpt_path = out_dir / CHECKPOINT_NAME
