@@ -16,6 +16,7 @@ import torch
 import trimesh
 from tqdm import tqdm
 
+from deepim_warp.checks import check_int
 from deepim_warp.mesh import as_mesh_set, make_box, mesh_from_trimesh
 from deepim_warp.raycast import MeshBVH, raycast
 from deepim_warp.render import project_vertices, rasterize, render
@@ -70,8 +71,8 @@ def poses(name: str, batch: int, n_obj: int, seed: int = 0) -> torch.Tensor:
 
 def timeit(fn: Callable[[], object], device: torch.device, repeat: int, warmup: int = 2) -> float:
     """Median seconds of ``fn`` over ``repeat`` runs, after ``warmup`` runs (events on CUDA)."""
-    _check_count(repeat, "repeat", 1)
-    _check_count(warmup, "warmup", 0)
+    check_int(repeat, "repeat", 1)
+    check_int(warmup, "warmup", 0)
     for _ in range(warmup):
         fn()
     times = []
@@ -88,11 +89,6 @@ def timeit(fn: Callable[[], object], device: torch.device, repeat: int, warmup: 
             fn()
             times.append(time.perf_counter() - t0)
     return statistics.median(times)
-
-
-def _check_count(value: object, name: str, least: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < least:
-        raise ValueError(f"{name}: expected an int >= {least}, got {value!r}")
 
 
 def machine(device: torch.device) -> str:
@@ -139,9 +135,11 @@ def bench_render(
     fg_pixels_per_view, device, machine. ``on_row`` is called with each row as soon as it is measured (so
     a caller can keep what a run that is cut short had measured).
     """
-    _check_count(repeat, "repeat", 1)
-    if not batches or any(isinstance(b, bool) or not isinstance(b, int) or b < 1 for b in batches):
-        raise ValueError(f"batches: expected ints >= 1, got {list(batches)!r}")
+    check_int(repeat, "repeat", 1)
+    if not batches:
+        raise ValueError("batches: expected at least one batch size, got none")
+    for b in batches:
+        check_int(b, "batches", 1)
     device = torch.device(device)
     Kd = K.to(device)
     rows = []

@@ -49,7 +49,8 @@ def test_bench_names_a_count_below_one():
     small = dict(meshes=["box12"], objects=[1], ops=["raster"], progress=False)
     for kw, message in ((dict(repeat=0), r"repeat: expected an int >= 1, got 0"),
                         (dict(repeat=-1), r"repeat: expected an int >= 1, got -1"),
-                        (dict(batches=[1, 0]), r"batches: expected ints >= 1, got \[1, 0\]")):
+                        (dict(batches=[1, 0]), r"batches: expected an int >= 1, got 0"),
+                        (dict(batches=[]), r"batches: expected at least one batch size, got none")):
         with pytest.raises(ValueError, match=message):
             bench_render("cpu", **({"batches": [1], "repeat": 1, **small} | kw))
     calls = []
