@@ -40,7 +40,10 @@ def _batch(assets, seed=0, B=6, device="cpu", **kw) -> SynthBatch:
     [("style", "linemod"), ("split", "test"), ("image_size", (8, 8)), ("mask_dilation_max_px", 11),
      ("elevation_deg", (40.0, 10.0)), ("elevation_deg", (-100.0, 10.0)), ("translation_std", (0.1, -0.1, 0.1)),
      ("num_objects", (0, 3)), ("min_visible_fraction", 1.5), ("max_rotation_deg", 0.0),
-     ("translation_noise", (0.01, 0.01)), ("blur_sigma", (2.0, 1.0)), ("target_names", ["ycb/025_mug"])],
+     ("translation_noise", (0.01, 0.01)), ("blur_sigma", (2.0, 1.0)), ("target_names", ["ycb/025_mug"]),
+     # a bool is no number (True passed for 1, False for 0)
+     ("blur_prob", True), ("hue", False), ("elevation_deg", (False, 10.0)), ("translation_noise", (0.01, True, 0.05)),
+     ("rotation_noise_deg", True), ("max_rotation_deg", True)],
 )
 def test_config_rejects_bad_fields_by_name(field, value):
     with pytest.raises(ValueError, match=field):

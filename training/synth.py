@@ -57,8 +57,13 @@ __all__ = ["SynthBatch", "SynthConfig", "draw_euler_noise", "sample_pose_noise",
 _REF_SIZE = (480, 640)
 
 
+def _finite(v) -> bool:
+    """A finite real number (not a bool: ``True`` would pass for 1)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def _pair(x, name: str, lo: float | None = None, hi: float | None = None, ordered: bool = True) -> None:
-    if not (isinstance(x, tuple) and len(x) == 2 and all(isinstance(v, (int, float)) and math.isfinite(v) for v in x)):
+    if not (isinstance(x, tuple) and len(x) == 2 and all(_finite(v) for v in x)):
         raise ValueError(f"{name}: expected a tuple of 2 finite numbers, got {x!r}")
     if ordered and x[0] > x[1]:
         raise ValueError(f"{name}: expected (low, high) with low <= high, got {x!r}")
@@ -67,14 +72,14 @@ def _pair(x, name: str, lo: float | None = None, hi: float | None = None, ordere
 
 
 def _triple(x, name: str, nonneg: bool = False) -> None:
-    if not (isinstance(x, tuple) and len(x) == 3 and all(isinstance(v, (int, float)) and math.isfinite(v) for v in x)):
+    if not (isinstance(x, tuple) and len(x) == 3 and all(_finite(v) for v in x)):
         raise ValueError(f"{name}: expected a tuple of 3 finite numbers, got {x!r}")
     if nonneg and min(x) < 0:
         raise ValueError(f"{name}: expected non-negative values, got {x!r}")
 
 
 def _unit(x, name: str, hi: float = 1.0) -> None:
-    if not isinstance(x, (int, float)) or not (0.0 <= x <= hi):
+    if not _finite(x) or not (0.0 <= x <= hi):
         raise ValueError(f"{name}: expected a number in [0, {hi}], got {x!r}")
 
 
@@ -228,9 +233,9 @@ class SynthConfig:
         _unit(self.noise_std, "noise_std")
         m = check_int(self.mask_dilation_max_px, "mask_dilation_max_px", 0, 10)
         object.__setattr__(self, "mask_dilation_max_px", m)
-        if not isinstance(self.rotation_noise_deg, (int, float)) or not (0 <= self.rotation_noise_deg < math.inf):
+        if not _finite(self.rotation_noise_deg) or not self.rotation_noise_deg >= 0:
             raise ValueError(f"rotation_noise_deg: expected a finite number >= 0, got {self.rotation_noise_deg!r}")
-        if not isinstance(self.max_rotation_deg, (int, float)) or not (0 < self.max_rotation_deg <= 180):
+        if not _finite(self.max_rotation_deg) or not (0 < self.max_rotation_deg <= 180):
             raise ValueError(f"max_rotation_deg: expected a number in (0, 180], got {self.max_rotation_deg!r}")
         _triple(self.translation_noise, "translation_noise", nonneg=True)
 
