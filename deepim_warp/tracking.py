@@ -8,7 +8,9 @@ follows the object only needs small corrections by its last iteration. An object
 
 A lost object is re-initialised at the next frame from ``reinit`` where one is given (the paper re-initialises
 from PoseCNN's prediction; here any callable ``reinit(frame, image, lost)`` that returns poses, e.g. a
-detector's), else it goes on from its last pose. Either way its window starts afresh.
+detector's), else it goes on from its last pose. Either way its window starts afresh. An object ``reinit`` has
+no pose for goes on from its last pose but stays lost, and ``reinit`` is asked again at the following frame
+(a detector that runs on some frames only restarts it at the next of those).
 
 ::
 
@@ -89,7 +91,8 @@ class Tracker:
         device: where to compute (as :func:`refine`).
         reinit: None, or a callable ``reinit(frame, image, lost)`` (``lost``: ``(*)`` bool) returning ``(B, 4,
             4)`` (or, for one object, ``(4, 4)``) poses for that frame, numpy or torch; the rows of the lost
-            objects are used. A row of NaN, or None for the whole frame: no pose (the object goes on as it is).
+            objects are used. A row of NaN, or None for the whole frame: no pose (the object goes on from its
+            pose, still lost: ``reinit`` is asked again at the next frame).
         window: frames in the loss rule's mean (paper: 10).
         max_rot_deg, max_trans_cm: the loss rule's limits on the mean last update (paper: 10 deg, 1 cm).
         **refine_kwargs: passed to every :func:`refine` call (``cuda_graph=True`` for a fast loop on CUDA,
@@ -182,6 +185,8 @@ class Tracker:
         self._trans = torch.cat([self._trans[:, 1:], trans[:, None]], 1)
         self._count += 1
         lost = outside | lost_objects(self._rot, self._trans, self._count, self.max_rot_deg, self.max_trans_cm)
+        if self.reinit is not None:  # lost, and reinit had no pose for it: still lost, asked again next frame
+            lost |= fresh & ~again
         self._lost = lost
         self.pose = T
         out = TrackFrame(index=self.frame, T_co=self._shape(T), pose_init=self._shape(start),

@@ -159,3 +159,22 @@ def test_a_source_without_a_pose_leaves_the_object_as_it_is(video, weights):
     torch.testing.assert_close(steps[1].pose_init[1], T_gt[1, 1])
     torch.testing.assert_close(steps[1].pose_init[0], steps[0].T_co[0])
     torch.testing.assert_close(steps[2].pose_init, steps[1].T_co)
+
+
+def test_a_lost_object_stays_lost_until_the_source_has_a_pose(video, weights):
+    meshes, frames, T_gt = video
+    calls = []
+
+    def source(frame, image, lost):  # a detector that runs on frame 3 only
+        calls.append(frame)
+        return T_gt[frame] if frame == 3 else None
+
+    # Lost after frame 1 (a full window of 2, updates above 0 cm); frame 2 has no pose: still lost, the source is
+    # asked again at frame 3 and restarts the objects there (their window afresh: not judged at frame 3).
+    steps = Tracker(meshes, K, T_gt[0], model=weights, iters=1, reinit=source, window=2,
+                    max_trans_cm=0.0).track(frames, progress=False)
+    assert [bool(s.lost[0]) for s in steps] == [False, True, True, False, True]
+    assert [s.reinitialised.tolist() for s in steps] == [[False] * 2] * 3 + [[True] * 2, [False] * 2]
+    assert calls == [2, 3]
+    torch.testing.assert_close(steps[2].pose_init, steps[1].T_co)
+    torch.testing.assert_close(steps[3].pose_init, T_gt[3])
