@@ -55,12 +55,16 @@ def _load_meshes(paths: list[str] | None, units: str):
 
 def _weights_file(arg: str | None, hint: str = "") -> Path:
     """``--weights``: the file given, else the default (``$DEEPIM_WARP_WEIGHTS`` or the bundled weights); a missing
-    file ends the command."""
-    from deepim_warp.network import default_weights_path
+    file, or one that is not a deepim-warp weights file (its header read), ends the command."""
+    from deepim_warp.network import default_weights_path, weights_config
 
     weights = Path(arg) if arg else default_weights_path()
     if not weights.is_file():
         raise SystemExit(f"--weights: no weights file at {weights}{hint}")
+    try:
+        weights_config(weights)
+    except (ValueError, TypeError) as e:  # "path: ... is not a safetensors file (...)" and the like
+        raise SystemExit(f"--weights: {str(e).removeprefix('path: ')}") from None
     return weights
 
 

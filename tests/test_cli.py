@@ -343,3 +343,8 @@ def test_track_command_names_bad_inputs(tmp_path, weights):
                            (["--frames", str(frames), "--window", "0"], "window:")):
         with pytest.raises(SystemExit, match=message):
             main(base + extra)
+    # a --weights file that is not a weights file: named, not a traceback (with --iters too: load_model read it)
+    (tmp_path / "junk.safetensors").write_text("not a weights file")
+    for extra in ([], ["--iters", "1"]):
+        with pytest.raises(SystemExit, match="^--weights: .*junk.safetensors is not a safetensors file"):
+            main([*base, "--frames", str(frames), "--weights", str(tmp_path / "junk.safetensors"), *extra])
