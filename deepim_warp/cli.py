@@ -551,7 +551,12 @@ def cmd_track(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     with out.open("w") as log:
         for f, path in enumerate(tqdm(frames, desc="track", unit="frame", disable=args.no_progress)):
-            image = np.array(Image.open(path).convert("RGB"))
+            try:
+                with Image.open(path) as im:
+                    image = np.array(im.convert("RGB"))
+            except OSError as e:  # not an image (PIL's UnidentifiedImageError), a truncated one, unreadable
+                raise SystemExit(f"--frames: {path}: expected an image file PIL reads (PNG, JPEG, ...), got "
+                                 f"{type(e).__name__}: {e}") from None
             try:
                 step = tracker.step(image)
             except (ValueError, TypeError) as e:  # refine and the tracker name the argument in their messages

@@ -348,3 +348,14 @@ def test_track_command_names_bad_inputs(tmp_path, weights):
     for extra in ([], ["--iters", "1"]):
         with pytest.raises(SystemExit, match="^--weights: .*junk.safetensors is not a safetensors file"):
             main([*base, "--frames", str(frames), "--weights", str(tmp_path / "junk.safetensors"), *extra])
+
+
+def test_track_command_names_an_unreadable_frame_and_keeps_the_frames_before(tmp_path, weights):
+    _, _, _, frames = _track_inputs(tmp_path)
+    (frames / "0002.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    with pytest.raises(SystemExit, match=r"^--frames: .*0002\.png: expected an image"):
+        main(["track", "--frames", str(frames), "--K", "150,150,79.5,59.5", "--mesh", str(tmp_path / "box.ply"),
+              "--pose", str(tmp_path / "pose.txt"), "--iters", "1", "--weights", weights, "--out",
+              str(tmp_path / "t.jsonl"), "--device", "cpu", "--no-progress"])
+    lines = [json.loads(x) for x in (tmp_path / "t.jsonl").read_text().splitlines()]
+    assert [x["image"] for x in lines] == ["0000.png", "0001.png"]
