@@ -474,6 +474,17 @@ def _frame_files(paths: list[str]) -> list[Path]:
     return [Path(f) for f in paths]
 
 
+def _json_kind(v) -> str:
+    """What a parsed JSON value is, for a message: "a list of 3", "an object", "a string", "null", ..."""
+    if isinstance(v, list):
+        return f"a list of {len(v)}"
+    if isinstance(v, dict):
+        return "an object"
+    if v is None or isinstance(v, bool):
+        return json.dumps(v)
+    return "a string" if isinstance(v, str) else "a number"
+
+
 def _reinit_source(path: str, frames: list[Path], n: int):
     """``--reinit``: a JSON object mapping frame file names to a list of ``n`` poses (one per --mesh, as --pose
     reads them, or null): the callable :class:`~deepim_warp.tracking.Tracker` re-initialises lost objects from."""
@@ -484,7 +495,8 @@ def _reinit_source(path: str, frames: list[Path], n: int):
     except json.JSONDecodeError as e:
         raise SystemExit(f"--reinit: {path} is not JSON: {e}") from None
     if not isinstance(table, dict):
-        raise SystemExit(f"--reinit: expected a JSON object {{frame file name: [pose per --mesh or null]}} in {path}")
+        raise SystemExit(f"--reinit: expected a JSON object {{frame file name: [pose per --mesh or null]}} in {path}, "
+                         f"got {_json_kind(table)}")
     names = {f.name for f in frames}
     unknown = sorted(set(table) - names)
     if unknown:
@@ -492,7 +504,8 @@ def _reinit_source(path: str, frames: list[Path], n: int):
     poses = {}
     for name, rows in table.items():
         if not isinstance(rows, list) or len(rows) != n:
-            raise SystemExit(f"--reinit: {name!r}: expected a list of {n} poses (one per --mesh, null for none)")
+            raise SystemExit(f"--reinit: {name!r}: expected a list of {n} poses (one per --mesh, null for none), got "
+                             f"{_json_kind(rows)}")
         T = torch.full((n, 4, 4), float("nan"), dtype=torch.float64)
         for i, v in enumerate(rows):
             if v is not None:

@@ -335,11 +335,17 @@ def test_track_command_names_bad_inputs(tmp_path, weights):
     (tmp_path / "empty").mkdir()
     (tmp_path / "bad.json").write_text(json.dumps({"9999.png": [None]}))
     (tmp_path / "short.json").write_text(json.dumps({"0001.png": []}))
+    (tmp_path / "one.json").write_text(json.dumps({"0001.png": {"R": [1, 0, 0, 0, 1, 0, 0, 0, 1], "t": [0, 0, 0.5]}}))
+    (tmp_path / "list.json").write_text(json.dumps([[None]]))
     for extra, message in ((["--frames", str(tmp_path / "empty")], "--frames: no images"),
                            (["--frames", str(tmp_path / "missing.png")], "--frames: no image file"),
                            (["--frames", str(frames), "--reinit", str(tmp_path / "bad.json")], "--reinit: 1 entries"),
                            (["--frames", str(frames), "--reinit", str(tmp_path / "short.json")],
-                            "--reinit: '0001.png': expected a list of 1"),
+                            "--reinit: '0001.png': expected a list of 1 .*, got a list of 0$"),
+                           (["--frames", str(frames), "--reinit", str(tmp_path / "one.json")],
+                            "--reinit: '0001.png': expected a list of 1 .*, got an object$"),
+                           (["--frames", str(frames), "--reinit", str(tmp_path / "list.json")],
+                            r"--reinit: expected a JSON object .*list\.json, got a list of 1$"),
                            (["--frames", str(frames), "--window", "0"], "window:")):
         with pytest.raises(SystemExit, match=message):
             main(base + extra)
