@@ -105,6 +105,8 @@ def main() -> None:
     ap.add_argument("--json", default=None)
     ap.add_argument("--picture", default=None, help="PNG of the first sequence's tracked contours")
     args = ap.parse_args()
+    if args.iters is not None and args.iters < 1:
+        raise SystemExit(f"--iters: expected an int >= 1 (or none: as the weights were trained), got {args.iters}")
     H, W = (int(x) for x in args.size.lower().split("x"))
     device = torch.device(args.device)
     assets = load_assets(args.assets)
@@ -113,7 +115,7 @@ def main() -> None:
         raise SystemExit(f"--split: the bundle has no {args.split!r} objects")
     weights = args.weights or default_weights_path()
     model = load_model(weights, device)
-    iters = args.iters or trained_iterations(weights) or 4
+    iters = args.iters if args.iters is not None else (trained_iterations(weights) or 4)
     scale = W / 640  # YCB-Video's focal lengths, scaled to the frame width; the principal point in the middle
     K = torch.tensor([[1066.8 * scale, 0, (W - 1) / 2], [0, 1067.5 * scale, (H - 1) / 2], [0, 0, 1]],
                      dtype=torch.float64)

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import importlib.util
 import math
+import re
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -178,3 +182,26 @@ def test_a_lost_object_stays_lost_until_the_source_has_a_pose(video, weights):
     assert calls == [2, 3]
     torch.testing.assert_close(steps[2].pose_init, steps[1].T_co)
     torch.testing.assert_close(steps[3].pose_init, T_gt[3])
+
+
+def _track_benchmark():
+    spec = importlib.util.spec_from_file_location("track_benchmark",
+                                                  Path(__file__).parents[1] / "benchmarks" / "track.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--iters", "0"], "--iters: expected an int >= 1 (or none: as the weights were trained), got 0"),
+])
+def test_the_tracking_benchmark_names_a_bad_argument_before_it_runs(monkeypatch, extra, message):
+    bench = _track_benchmark()
+
+    def run(*args, **kwargs):
+        raise AssertionError("the benchmark started with a bad argument")
+
+    monkeypatch.setattr(bench, "load_assets", run)
+    monkeypatch.setattr(sys, "argv", ["track.py", "--device", "cpu", *extra])
+    with pytest.raises(SystemExit, match=f"^{re.escape(message)}$"):
+        bench.main()
