@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import time
 
 import torch
@@ -107,7 +108,13 @@ def main() -> None:
     args = ap.parse_args()
     if args.iters is not None and args.iters < 1:
         raise SystemExit(f"--iters: expected an int >= 1 (or none: as the weights were trained), got {args.iters}")
-    H, W = (int(x) for x in args.size.lower().split("x"))
+    for name in ("sequences", "frames"):
+        if getattr(args, name) < 1:
+            raise SystemExit(f"--{name}: expected an int >= 1, got {getattr(args, name)}")
+    size = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", args.size)
+    if size is None or min(int(size[1]), int(size[2])) < 1:
+        raise SystemExit(f"--size: expected HxW, two ints >= 1 (480x640), got {args.size!r}")
+    H, W = int(size[1]), int(size[2])
     device = torch.device(args.device)
     assets = load_assets(args.assets)
     pool = [i for i, s in enumerate(assets.splits) if s == args.split]

@@ -194,6 +194,10 @@ def _track_benchmark():
 
 @pytest.mark.parametrize("extra, message", [
     (["--iters", "0"], "--iters: expected an int >= 1 (or none: as the weights were trained), got 0"),
+    (["--sequences", "0"], "--sequences: expected an int >= 1, got 0"),
+    (["--frames", "0"], "--frames: expected an int >= 1, got 0"),
+    (["--size", "480,640"], "--size: expected HxW, two ints >= 1 (480x640), got '480,640'"),
+    (["--size", "0x64"], "--size: expected HxW, two ints >= 1 (480x640), got '0x64'"),
 ])
 def test_the_tracking_benchmark_names_a_bad_argument_before_it_runs(monkeypatch, extra, message):
     bench = _track_benchmark()
