@@ -169,8 +169,9 @@ class Tracker:
                                      f"for one, got shape {tuple(new.shape)}")
                 new = new.reshape(B, 4, 4)
                 again &= ~torch.isnan(new).flatten(1).any(1)  # a NaN pose: none for that object
-                if bool(again.any()):
-                    check_pose(new[again], "reinit", atol=1e-4)
+                if bool(again.any()):  # the rows used, checked in place: a message's index is the object's
+                    check_pose(torch.where(again[:, None, None], new, torch.eye(4, dtype=new.dtype)), "reinit",
+                               atol=1e-4)
                 start[again] = new[again]
         T, res = refine(image, self.K if K is None else K, self.mesh, start, iters=self.iters, model=self.model,
                         device=self.device, return_history=True, depth=depth, **self.refine_kwargs)

@@ -112,6 +112,22 @@ def test_an_object_outside_the_image_is_lost_at_once(video, weights):
     torch.testing.assert_close(step.T_co[1], pose0[1])
 
 
+def test_a_bad_reinit_pose_is_named_by_its_object(video, weights):
+    meshes, frames, T_gt = video
+    pose0 = T_gt[0].clone()
+    pose0[1, :3, 3] = torch.tensor([3.0, 0.0, 0.5], dtype=torch.float64)  # object 1 outside: lost at once
+    bad = T_gt[1].clone()
+    bad[1, 3, 3] = 2.0
+    bad[1, 0, 3] = float("inf")
+    tracker = Tracker(meshes, K, pose0, model=weights, iters=1, reinit=lambda f, im, lost: bad)
+    tracker.step(frames[0])
+    with pytest.raises(ValueError, match=r"^reinit: .*at index \(1, 0, 3\)"):  # object 1's row, not row 0 of those
+        tracker.step(frames[1])
+    bad[1, 0, 3] = 0.0
+    with pytest.raises(ValueError, match=r"^reinit: .*at batch index \(1,\)"):
+        tracker.step(frames[1])
+
+
 def test_one_object_keeps_the_shape_of_its_pose(video, weights):
     meshes, frames, T_gt = video
     tracker = Tracker(meshes[0], K, T_gt[0, 0].numpy(), model=weights, iters=1,
