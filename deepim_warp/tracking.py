@@ -131,7 +131,7 @@ class Tracker:
         T = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x)
         if not T.is_floating_point():
             raise TypeError(f"{name}: expected float poses, got {T.dtype}")
-        T = T.detach().to("cpu", torch.float64)
+        T = T.detach().to("cpu", torch.float64, copy=True)  # the tracker's own (a float64 CPU pose0 was shared)
         if T.ndim not in (2, 3):
             raise ShapeError(f"{name}: expected shape (4, 4) or (B, 4, 4), got {tuple(T.shape)}")
         check_shape(T, ("...", 4, 4), name)
@@ -190,7 +190,7 @@ class Tracker:
             lost |= fresh & ~again
         self._lost = lost
         self.pose = T
-        out = TrackFrame(index=self.frame, T_co=self._shape(T), pose_init=self._shape(start),
+        out = TrackFrame(index=self.frame, T_co=self._shape(T.clone()), pose_init=self._shape(start),
                          rot_update_deg=self._shape(rot), trans_update_cm=self._shape(trans),
                          outside=self._shape(outside), lost=self._shape(lost.clone()),
                          reinitialised=self._shape(again))

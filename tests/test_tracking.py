@@ -66,6 +66,20 @@ def test_tracker_refines_each_frame_from_the_last(video, weights):
     assert tracker.frame == len(frames) and tracker.pose.shape == (2, 4, 4)
 
 
+def test_editing_a_result_or_pose0_leaves_the_tracker_alone(video, weights):
+    # TrackFrame.T_co was the tracker's own pose (editing it moved the next frame's start), and a float64 pose0
+    # was shared with the caller
+    meshes, frames, T_gt = video
+    pose0 = T_gt[0].clone()
+    tracker = Tracker(meshes, K, pose0, model=weights, iters=1)
+    pose0[:, 2, 3] = 9.0
+    first = tracker.step(frames[0])
+    torch.testing.assert_close(first.pose_init, T_gt[0], atol=0, rtol=0)
+    want = first.T_co.clone()
+    first.T_co[:, 2, 3] = 500.0
+    torch.testing.assert_close(tracker.step(frames[1]).pose_init, want, atol=0, rtol=0)
+
+
 def test_the_bundled_weights_follow_a_moving_object(video):
     meshes, frames, T_gt = video
     pose0 = T_gt[0].clone()
