@@ -357,6 +357,19 @@ def _pose_value(v: list[float] | dict, text: str, flag: str = "--pose") -> torch
     return T
 
 
+def _read_rgb(path, flag: str):
+    """An image file as an (H, W, 3) uint8 array; one PIL cannot read ends the command naming ``flag``."""
+    import numpy as np
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            return np.array(im.convert("RGB"))
+    except OSError as e:  # not an image (PIL's UnidentifiedImageError), a truncated one, unreadable
+        raise SystemExit(f"{flag}: {path}: expected an image file PIL reads (PNG, JPEG, ...), got "
+                         f"{type(e).__name__}: {e}") from None
+
+
 def _depth_file(path: str, scale: float, size: tuple[int, int]) -> torch.Tensor:
     """``--depth``: a depth image (16-bit PNG and the like, times ``scale`` metres per unit) or a ``.npy``
     array already in metres, as an (H, W) float tensor; 0 where unknown."""
@@ -367,14 +380,18 @@ def _depth_file(path: str, scale: float, size: tuple[int, int]) -> torch.Tensor:
         raise SystemExit(f"--depth: no depth file at {path}")
     if not scale > 0:
         raise SystemExit(f"--depth-scale: expected metres per depth unit > 0 (0.001 for millimetres), got {scale}")
-    if path.endswith(".npy"):
-        d = np.load(path, allow_pickle=False).astype(np.float32)
-    else:
-        with Image.open(path) as im:
-            if im.mode not in ("I", "I;16", "I;16B", "F", "L"):
-                raise SystemExit(f"--depth: expected a one-channel depth image (16-bit PNG), got mode {im.mode} "
-                                 f"in {path}")
-            d = np.asarray(im).astype(np.float32) * scale
+    try:
+        if path.endswith(".npy"):
+            d = np.load(path, allow_pickle=False).astype(np.float32)
+        else:
+            with Image.open(path) as im:
+                if im.mode not in ("I", "I;16", "I;16B", "F", "L"):
+                    raise SystemExit(f"--depth: expected a one-channel depth image (16-bit PNG), got mode "
+                                     f"{im.mode} in {path}")
+                d = np.asarray(im).astype(np.float32) * scale
+    except (OSError, ValueError) as e:  # not an image / .npy file, truncated, an object array
+        raise SystemExit(f"--depth: {path}: expected a depth image PIL reads or a numeric .npy, got "
+                         f"{type(e).__name__}: {e}") from None
     if d.shape != tuple(size):
         raise SystemExit(f"--depth: expected the size of --image, {size[0]}x{size[1]} (HxW), got "
                          f"{'x'.join(map(str, d.shape))} in {path}")
@@ -390,8 +407,6 @@ def cmd_refine(args: argparse.Namespace) -> int:
     Poses are T_co (object to camera, OpenCV camera, metres): 16 or 12 numbers row-major in a text or JSON
     file, or JSON with R and t (metres), or BOP's cam_R_m2c / cam_t_m2c (mm). One --pose per --mesh.
     """
-    import numpy as np
-    from PIL import Image
 
     from deepim_warp.checks import trusted
     from deepim_warp.evaluate import GREEN, RED, draw_contours
@@ -404,7 +419,7 @@ def cmd_refine(args: argparse.Namespace) -> int:
     if len(args.pose) != len(args.mesh):
         raise SystemExit(f"--pose: expected one pose per --mesh ({len(args.mesh)}), got {len(args.pose)}")
     weights = _weights_file(args.weights)
-    image = np.array(Image.open(args.image).convert("RGB"))
+    image = _read_rgb(args.image, "--image")
     depth = _depth_file(args.depth, args.depth_scale, image.shape[:2]) if args.depth else None
     K = _intrinsics(" ".join(args.K))
     T0 = torch.stack([_pose(p) for p in args.pose])
@@ -528,8 +543,6 @@ def cmd_track(args: argparse.Namespace) -> int:
     JSON line per frame (as it goes: a stopped run keeps its frames) and, with --overlay-dir, each frame with
     the tracked contours (green; red while lost).
     """
-    import numpy as np
-    from PIL import Image
     from tqdm.auto import tqdm
 
     from deepim_warp.evaluate import GREEN, RED, draw_contours
@@ -564,12 +577,7 @@ def cmd_track(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     with out.open("w") as log:
         for f, path in enumerate(tqdm(frames, desc="track", unit="frame", disable=args.no_progress)):
-            try:
-                with Image.open(path) as im:
-                    image = np.array(im.convert("RGB"))
-            except OSError as e:  # not an image (PIL's UnidentifiedImageError), a truncated one, unreadable
-                raise SystemExit(f"--frames: {path}: expected an image file PIL reads (PNG, JPEG, ...), got "
-                                 f"{type(e).__name__}: {e}") from None
+            image = _read_rgb(path, "--frames")
             try:
                 step = tracker.step(image)
             except (ValueError, TypeError) as e:  # refine and the tracker name the argument in their messages

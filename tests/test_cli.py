@@ -217,11 +217,15 @@ def test_refine_command_names_bad_inputs(tmp_path, weights):
         return main(argv)
 
     (tmp_path / "bad.json").write_text(json.dumps({"rotation": [1, 0, 0]}))
+    (tmp_path / "not.npy").write_text("not numpy")
     T = [float(x) for x in (tmp_path / "box_pose.txt").read_text().split()]
     (tmp_path / "colmajor.txt").write_text(" ".join(map(str, [T[4 * c + r] for r in range(4) for c in range(4)])))
     cases = [({"--K": "150,150,79.5,59.5,3"}, "--K: expected 4 numbers"),
              ({"--pose": [str(tmp_path / "box_pose.txt")] * 2}, "--pose: expected one pose per --mesh"),
              ({"--image": str(tmp_path / "none.png")}, "--image: no image file"),
+             ({"--image": str(tmp_path / "box_pose.txt")}, "--image: .*box_pose.txt: expected an image file PIL"),
+             ({"--depth": str(tmp_path / "box_pose.txt")}, "--depth: .*box_pose.txt: expected a depth image"),
+             ({"--depth": str(tmp_path / "not.npy")}, "--depth: .*not.npy: expected a depth image"),
              ({"--pose": [str(tmp_path / "bad.json")]}, "--pose: the JSON"),
              ({"--pose": [str(tmp_path / "missing.txt")]}, "--pose: no file"),
              ({"--pose": [str(tmp_path / "colmajor.txt")]}, "--pose: the last row of a 4x4 T_co must be 0 0 0 1"),
