@@ -476,10 +476,17 @@ def _write_png(path, pic: torch.Tensor) -> Path:
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
 
+def _natural_key(name: str) -> list:
+    """Sort key of a file name with its runs of digits compared as numbers: frame_2 before frame_10."""
+    return [(0, int(part), part) if part.isdigit() else (1, 0, part) for part in re.split(r"(\d+)", name) if part]
+
+
 def _frame_files(paths: list[str]) -> list[Path]:
-    """``--frames``: one folder (its images, sorted by name) or image files in the order given."""
+    """``--frames``: one folder (its images in name order, numbers by value: frame_2 before frame_10) or image
+    files in the order given."""
     if len(paths) == 1 and Path(paths[0]).is_dir():
-        files = sorted(f for f in Path(paths[0]).iterdir() if f.suffix.lower() in _IMAGE_SUFFIXES)
+        files = sorted((f for f in Path(paths[0]).iterdir() if f.suffix.lower() in _IMAGE_SUFFIXES),
+                       key=lambda f: _natural_key(f.name))
         if not files:
             raise SystemExit(f"--frames: no images ({', '.join(_IMAGE_SUFFIXES)}) in the folder {paths[0]}")
         return files
@@ -487,6 +494,31 @@ def _frame_files(paths: list[str]) -> list[Path]:
         if not Path(f).is_file():
             raise SystemExit(f"--frames: no image file at {f}")
     return [Path(f) for f in paths]
+
+
+_DEPTH_SUFFIXES = (".png", ".npy", ".tif", ".tiff")
+
+
+def _depth_files(folder: str, frames: list[Path], scale: float) -> list[Path]:
+    """``--depth`` for track: a folder holding each frame's depth image, named by the frame's stem (``0001.png``
+    or ``0001.npy`` for ``0001.jpg``); all are looked up before the first frame runs."""
+    if not scale > 0:
+        raise SystemExit(f"--depth-scale: expected metres per depth unit > 0 (0.001 for millimetres), got {scale}")
+    if not Path(folder).is_dir():
+        raise SystemExit(f"--depth: expected a folder of depth images, one per frame, got {folder}")
+    found, missing = [], []
+    for f in frames:
+        hits = [Path(folder) / (f.stem + x) for x in _DEPTH_SUFFIXES if (Path(folder) / (f.stem + x)).is_file()]
+        if len(hits) > 1:
+            raise SystemExit(f"--depth: frame {f.name} has {len(hits)} depth files: {', '.join(h.name for h in hits)}")
+        if not hits:
+            missing.append(f.name)
+        else:
+            found.append(hits[0])
+    if missing:
+        raise SystemExit(f"--depth: no depth image ({', '.join(_DEPTH_SUFFIXES)}) in {folder} for {len(missing)} "
+                         f"frame(s), e.g. {missing[:3]}")
+    return found
 
 
 def _json_kind(v) -> str:
@@ -541,7 +573,9 @@ def cmd_track(args: argparse.Namespace) -> int:
 
     --pose gives the first frame's initial poses (one per --mesh), in --pose's formats as for refine. Writes one
     JSON line per frame (as it goes: a stopped run keeps its frames) and, with --overlay-dir, each frame with
-    the tracked contours (green; red while lost).
+    the tracked contours (green; red while lost). A folder of --frames runs in name order, numbers by value
+    (frame_2 before frame_10). Depth-variant weights read each frame's depth from the --depth folder, under the
+    frame's name.
     """
     from tqdm.auto import tqdm
 
@@ -552,6 +586,17 @@ def cmd_track(args: argparse.Namespace) -> int:
     frames = _frame_files(args.frames)
     if len(args.pose) != len(args.mesh):
         raise SystemExit(f"--pose: expected one pose per --mesh ({len(args.mesh)}), got {len(args.pose)}")
+    # frames are named by their file: --reinit by name, the overlays and --depth files by stem
+    for flag, key in (("--reinit", lambda f: f.name), ("--overlay-dir", lambda f: f.stem),
+                      ("--depth", lambda f: f.stem)):
+        if getattr(args, flag[2:].replace("-", "_")):
+            seen = {}
+            for f in frames:
+                if key(f) in seen:
+                    raise SystemExit(f"{flag}: frames are named by their file, and two share {key(f)!r}: "
+                                     f"{seen[key(f)]} and {f}")
+                seen[key(f)] = f
+    depth_files = _depth_files(args.depth, frames, args.depth_scale) if args.depth else None
     weights = _weights_file(args.weights)
     K = _intrinsics(" ".join(args.K))
     T0 = torch.stack([_pose(p) for p in args.pose])
@@ -560,9 +605,11 @@ def cmd_track(args: argparse.Namespace) -> int:
     device = _device(args.device)
     iters = args.iters if args.iters is not None else (trained_iterations(weights) or 4)
     model = load_model(weights, device)
-    if model.config.use_depth:
-        raise SystemExit(f"--weights: {weights.name} is a depth variant; the track command takes RGB weights "
-                         "(deepim_warp.tracking.Tracker.step takes depth=)")
+    if model.config.use_depth and depth_files is None:
+        raise SystemExit(f"--depth: {weights.name} is a depth variant and needs a folder of depth images, one per "
+                         "frame")
+    if depth_files is not None and not model.config.use_depth:
+        raise SystemExit(f"--depth: given, but {weights.name} uses no depth; leave --depth out")
     try:
         tracker = Tracker(meshes, K, T0, model=model, iters=iters, device=device, reinit=source,
                           window=args.window, max_rot_deg=args.max_rot_deg, max_trans_cm=args.max_trans_cm)
@@ -578,8 +625,9 @@ def cmd_track(args: argparse.Namespace) -> int:
     with out.open("w") as log:
         for f, path in enumerate(tqdm(frames, desc="track", unit="frame", disable=args.no_progress)):
             image = _read_rgb(path, "--frames")
+            depth = None if depth_files is None else _depth_file(str(depth_files[f]), args.depth_scale, image.shape[:2])
             try:
-                step = tracker.step(image)
+                step = tracker.step(image, depth=depth)
             except (ValueError, TypeError) as e:  # refine and the tracker name the argument in their messages
                 raise SystemExit(f"deepim-warp track: frame {path.name}: {e}") from None
             rows = []
@@ -743,6 +791,11 @@ def build_parser() -> argparse.ArgumentParser:
     objects(k, "the first frame's initial poses, one per --mesh (as for refine)")
     k.add_argument("--reinit", default=None,
                    help="JSON {frame file name: [pose per --mesh or null]}: where a lost object restarts")
+    k.add_argument("--depth", default=None,
+                   help="for depth-variant weights: a folder with each frame's depth image under the frame's name "
+                        "(0001.png or 0001.npy for frame 0001.jpg; 16-bit PNG times --depth-scale, or .npy in metres)")
+    k.add_argument("--depth-scale", type=float, default=0.001,
+                   help="metres per unit of the --depth images (default 0.001: millimetres)")
     k.add_argument("--window", type=int, default=10, help="frames averaged by the loss rule (paper: 10)")
     k.add_argument("--max-rot-deg", type=float, default=10.0, help="lost above this mean last update (deg)")
     k.add_argument("--max-trans-cm", type=float, default=1.0, help="lost above this mean last update (cm)")

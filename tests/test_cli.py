@@ -166,18 +166,29 @@ def test_refine_command_takes_a_rotation_written_to_six_decimals(tmp_path, weigh
     assert [float(x) for x in line.split()[2:4]] == pytest.approx([moved, turned], abs=0.011)
 
 
-def test_refine_command_with_a_depth_variant_reads_the_depth_image(tmp_path):
+def _depth_weights(tmp_path) -> str:
+    """A small untrained depth variant whose output moves with the pose and with the depth images."""
     import torch
 
-    from deepim_warp.network import DeepIMNet, NetworkConfig, load_model, save_model
-    from deepim_warp.refine import refine
+    from deepim_warp.network import DeepIMNet, NetworkConfig, save_model
 
-    meshes, K, T0, _ = _refine_inputs(tmp_path)
     torch.manual_seed(0)
     net = DeepIMNet(NetworkConfig(use_depth=True, width_mult=0.125, input_size=(64, 64), aux_heads=False))
     with torch.no_grad():
-        net.trans_head.weight.normal_(0, 1e-3)  # so the pose moves, and the depth reaches it
-    weights = str(save_model(net, tmp_path / "depth.safetensors"))
+        net.trans_head.weight.normal_(0, 1e-3)  # so the pose moves
+        w = net.encoder["conv1"].weight  # the depth channels' conv1 weights start at zero: make them count
+        w[:, 8:] = torch.randn(w[:, 8:].shape) * 0.1
+    return str(save_model(net, tmp_path / "depth.safetensors"))
+
+
+def test_refine_command_with_a_depth_variant_reads_the_depth_image(tmp_path):
+    import torch
+
+    from deepim_warp.network import load_model
+    from deepim_warp.refine import refine
+
+    meshes, K, T0, _ = _refine_inputs(tmp_path)
+    weights = _depth_weights(tmp_path)
     args = ["refine", "--image", str(tmp_path / "image.png"), "--K", str(tmp_path / "K.json"),
             "--mesh", str(tmp_path / "box.ply"), "--pose", str(tmp_path / "box_pose.txt"), "--iters", "1",
             "--weights", weights, "--out", str(tmp_path / "r.json"), "--overlay", "", "--device", "cpu"]
@@ -191,7 +202,8 @@ def test_refine_command_with_a_depth_variant_reads_the_depth_image(tmp_path):
     torch.testing.assert_close(torch.tensor(got, dtype=torch.float64)[None], want.double(), atol=1e-5, rtol=0)
     np.save(tmp_path / "depth.npy", depth.numpy())  # metres already: the same
     assert main([*args, "--depth", str(tmp_path / "depth.npy")]) == 0
-    assert json.loads((tmp_path / "r.json").read_text())["objects"][0]["pose_refined"] == got
+    again = json.loads((tmp_path / "r.json").read_text())["objects"][0]["pose_refined"]
+    torch.testing.assert_close(torch.tensor(again), torch.tensor(got), atol=1e-6, rtol=0)
 
     Image.fromarray(np.zeros((60, 80), np.uint16)).save(tmp_path / "small.png")
     for extra, message in ((["--depth", str(tmp_path / "small.png")], "--depth: expected the size of --image"),
@@ -358,6 +370,78 @@ def test_track_command_names_bad_inputs(tmp_path, weights):
     for extra in ([], ["--iters", "1"]):
         with pytest.raises(SystemExit, match="^--weights: .*junk.safetensors is not a safetensors file"):
             main([*base, "--frames", str(frames), "--weights", str(tmp_path / "junk.safetensors"), *extra])
+
+
+def test_track_command_orders_numbered_frames_by_value_and_refuses_clashing_names(tmp_path, weights):
+    # a folder of frame_1 ... frame_10 ran frame_1, frame_10, frame_2, ... (plain name order)
+    _, _, _, frames = _track_inputs(tmp_path)
+    numbered = tmp_path / "numbered"
+    numbered.mkdir()
+    for f, n in enumerate((1, 2, 10, 11)):
+        (numbered / f"frame_{n}.png").write_bytes((frames / f"{f:04d}.png").read_bytes())
+    base = ["track", "--K", "150,150,79.5,59.5", "--mesh", str(tmp_path / "box.ply"), "--pose",
+            str(tmp_path / "pose.txt"), "--iters", "1", "--weights", weights, "--device", "cpu", "--no-progress"]
+    assert main([*base, "--frames", str(numbered), "--out", str(tmp_path / "n.jsonl")]) == 0
+    assert main([*base, "--frames", str(frames), "--out", str(tmp_path / "f.jsonl")]) == 0
+    got = [json.loads(x) for x in (tmp_path / "n.jsonl").read_text().splitlines()]
+    want = [json.loads(x) for x in (tmp_path / "f.jsonl").read_text().splitlines()]
+    assert [x["image"] for x in got] == ["frame_1.png", "frame_2.png", "frame_10.png", "frame_11.png"]
+    assert [x["objects"] for x in got] == [x["objects"] for x in want]
+    # two frames of one stem would write one overlay over the other
+    (numbered / "frame_2.jpg").write_bytes((frames / "0001.png").read_bytes())
+    with pytest.raises(SystemExit, match="^--overlay-dir: frames are named by their file, and two share 'frame_2'"):
+        main([*base, "--frames", str(numbered), "--out", str(tmp_path / "n.jsonl"), "--overlay-dir",
+              str(tmp_path / "ov")])
+    assert not (tmp_path / "ov").exists()
+
+
+def test_track_command_with_a_depth_variant_reads_each_frames_depth(tmp_path, weights):
+    import torch
+
+    from deepim_warp.network import load_model
+    from deepim_warp.render import render
+    from deepim_warp.tracking import Tracker
+
+    mesh, K, T, frames = _track_inputs(tmp_path)
+    rgb = weights
+    weights = _depth_weights(tmp_path)
+    depth = render([mesh], T[:, None], K, (120, 160), mesh_ids=torch.zeros(4, 1, dtype=torch.long)).depth[:, 0]
+    (tmp_path / "depth").mkdir()
+    mm = (depth * 1000).round().to(torch.int32).numpy().astype(np.uint16)
+    for f in range(3):
+        Image.fromarray(mm[f]).save(tmp_path / "depth" / f"{f:04d}.png")
+    np.save(tmp_path / "depth" / "0003.npy", mm[3].astype(np.float32) / 1000)  # metres already
+    args = ["track", "--frames", str(frames), "--K", "150,150,79.5,59.5", "--mesh", str(tmp_path / "box.ply"),
+            "--pose", str(tmp_path / "pose.txt"), "--iters", "1", "--weights", weights, "--out",
+            str(tmp_path / "t.jsonl"), "--device", "cpu", "--no-progress"]
+    with pytest.raises(SystemExit, match="^--depth: depth.safetensors is a depth variant"):
+        main(args)
+    assert main([*args, "--depth", str(tmp_path / "depth")]) == 0
+    lines = [json.loads(x) for x in (tmp_path / "t.jsonl").read_text().splitlines()]
+    images = [np.asarray(Image.open(frames / f"{f:04d}.png").convert("RGB")) for f in range(4)]
+    tracker = Tracker([mesh], K, T[:1].double(), model=load_model(weights), iters=1)
+    for f, line in enumerate(lines):
+        step = tracker.step(images[f], depth=torch.from_numpy(mm[f].astype(np.float32) / 1000))
+        torch.testing.assert_close(torch.tensor(line["objects"][0]["pose"], dtype=torch.float64), step.T_co[0],
+                                   atol=1e-6, rtol=0)
+    # and the depth matters: read at the wrong scale, the poses move
+    assert main([*args, "--depth", str(tmp_path / "depth"), "--depth-scale", "0.002",
+                 "--out", str(tmp_path / "scaled.jsonl")]) == 0
+    scaled = [json.loads(x) for x in (tmp_path / "scaled.jsonl").read_text().splitlines()]
+    moved = [np.abs(np.subtract(a["objects"][0]["pose"], b["objects"][0]["pose"])).max() for a, b in zip(scaled, lines)]
+    assert min(moved) > 1e-5
+    np.save(tmp_path / "depth" / "0002.npy", mm[2].astype(np.float32) / 1000)
+    (tmp_path / "gap").mkdir()
+    for extra, message in ((["--depth", str(tmp_path / "depth")], "--depth: frame 0002.png has 2 depth files"),
+                           (["--depth", str(tmp_path / "gap")], r"--depth: no depth image .* for 4 frame\(s\)"),
+                           (["--depth", str(tmp_path / "none")], "--depth: expected a folder"),
+                           (["--depth", str(tmp_path / "gap"), "--depth-scale", "0"], "--depth-scale: expected")):
+        with pytest.raises(SystemExit, match=message):
+            main([*args, *extra])
+    rgb_weights = [*args[:args.index("--weights") + 1], rgb, *args[args.index("--weights") + 2:]]
+    (tmp_path / "depth" / "0002.npy").unlink()
+    with pytest.raises(SystemExit, match="^--depth: given, but .* uses no depth"):
+        main([*rgb_weights, "--depth", str(tmp_path / "depth")])
 
 
 def test_track_command_names_an_unreadable_frame_and_keeps_the_frames_before(tmp_path, weights):
