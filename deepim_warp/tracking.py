@@ -30,7 +30,7 @@ import torch
 
 from deepim_warp.checks import ShapeError, check_int, check_shape
 from deepim_warp.geometry import check_pose
-from deepim_warp.refine import refine
+from deepim_warp.refine import _prepare_K, refine
 
 __all__ = ["TrackFrame", "Tracker", "lost_objects"]
 
@@ -112,14 +112,17 @@ class Tracker:
         if reinit is not None and not callable(reinit):
             raise TypeError(f"reinit: expected None or a callable (frame, image, lost) -> poses, got "
                             f"{type(reinit).__name__}")
+        iters = check_int(iters, "iters", 1)
         T = self._poses(pose0, "pose0")
         self._single = T.ndim == 2
         self.pose = T.reshape(-1, 4, 4)
+        B = self.pose.shape[0]
+        # refine's own checks of K, here rather than at the first frame
+        _prepare_K(K, 1, B, torch.zeros(B, dtype=torch.long), torch.device("cpu"), refine_kwargs.get("K_per", "auto"))
         self.mesh, self.K, self.model, self.iters, self.device = mesh, K, model, iters, device
         self.reinit, self.window = reinit, window
         self.max_rot_deg, self.max_trans_cm = float(max_rot_deg), float(max_trans_cm)
         self.refine_kwargs = refine_kwargs
-        B = self.pose.shape[0]
         self._rot = torch.zeros(B, window)
         self._trans = torch.zeros(B, window)
         self._count = torch.zeros(B, dtype=torch.long)

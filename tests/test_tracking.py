@@ -161,6 +161,12 @@ def test_bad_arguments_name_themselves(video, weights):
             Tracker(meshes, K, T_gt[0], **ok, **kw)
     with pytest.raises(TypeError, match="^reinit:"):
         Tracker(meshes, K, T_gt[0], reinit=T_gt[1], **ok)
+    # iters and K are refine's, checked when the tracker is made (they failed only at the first frame)
+    with pytest.raises(ValueError, match="^iters:"):
+        Tracker(meshes, K, T_gt[0], model=weights, iters=0)
+    for bad_K in (K[:2], -K, K.repeat(3, 1, 1)):
+        with pytest.raises(ValueError, match="^K:"):
+            Tracker(meshes, bad_K, T_gt[0], **ok)
     with pytest.raises(TypeError, match="^depth:"):
         Tracker(meshes, K, T_gt[0], depth=np.zeros((H, W)), **ok)
     with pytest.raises(ShapeError, match="^pose0:"):
