@@ -22,7 +22,7 @@ no pose for goes on from its last pose but stays lost, and ``reinit`` is asked a
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,6 +77,9 @@ def lost_objects(rot_deg: torch.Tensor, trans_cm: torch.Tensor, count: torch.Ten
     window = rot_deg.shape[1]
     full = count >= window
     return full & ((rot_deg.mean(1) > max_rot_deg) | (trans_cm.mean(1) > max_trans_cm))
+
+
+_END = object()  # the end of a per-frame sequence
 
 
 class Tracker:
@@ -200,10 +203,26 @@ class Tracker:
         self.frame += 1
         return out
 
-    def track(self, frames: Iterable, progress: bool = True) -> list[TrackFrame]:
-        """:meth:`step` over every image of ``frames`` (an iterable of images), with a progress bar."""
+    def track(self, frames: Iterable, progress: bool = True, *, K: Sequence | None = None,
+              depth: Sequence | None = None) -> list[TrackFrame]:
+        """:meth:`step` over every image of ``frames`` (an iterable of images), with a progress bar.
+
+        ``K`` and ``depth``: None, or one entry per frame (each as :meth:`step` takes it: a frame's intrinsics,
+        its observed depth), taken in step with ``frames``.
+        """
         from tqdm.auto import tqdm
 
         total = len(frames) if hasattr(frames, "__len__") else None
-        return [self.step(image) for image in tqdm(frames, total=total, desc="track", unit="frame",
-                                                   disable=not progress)]
+        for name, per in (("K", K), ("depth", depth)):
+            if per is not None and total is not None and len(per) != total:
+                raise ShapeError(f"{name}: expected one entry per frame ({total}), got {len(per)}")
+        per_frame = {name: iter(v) for name, v in (("K", K), ("depth", depth)) if v is not None}
+        out = []
+        for image in tqdm(frames, total=total, desc="track", unit="frame", disable=not progress):
+            given = {}
+            for name, it in per_frame.items():
+                given[name] = next(it, _END)
+                if given[name] is _END:
+                    raise ShapeError(f"{name}: expected one entry per frame, ran out at frame {self.frame}")
+            out.append(self.step(image, **given))
+        return out

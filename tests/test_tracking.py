@@ -80,6 +80,30 @@ def test_editing_a_result_or_pose0_leaves_the_tracker_alone(video, weights):
     torch.testing.assert_close(tracker.step(frames[1]).pose_init, want, atol=0, rtol=0)
 
 
+def test_track_takes_each_frames_K_and_depth(video):
+    meshes, frames, T_gt = video
+    from deepim_warp.network import DeepIMNet, NetworkConfig
+
+    torch.manual_seed(0)
+    net = DeepIMNet(NetworkConfig(use_depth=True, width_mult=0.125, input_size=(64, 64), aux_heads=False))
+    with torch.no_grad():
+        net.trans_head.weight.normal_(0, 1e-3)
+        net.encoder["conv1"].weight[:, 8:].normal_(0, 0.1)  # (zero at the start: depth would not count)
+    depth = render(meshes, T_gt.float(), K.float(), (H, W), mesh_ids=torch.tensor([[0, 1]] * len(frames))).depth
+    Ks = [K * torch.tensor([[1 + 0.01 * f], [1 + 0.01 * f], [1.0]], dtype=torch.float64) for f in range(len(frames))]
+    got = Tracker(meshes, K, T_gt[0], model=net, iters=1).track(frames, progress=False, K=Ks, depth=depth[:, 0])
+    by_hand = Tracker(meshes, K, T_gt[0], model=net, iters=1)
+    for f, step in enumerate(got):
+        torch.testing.assert_close(step.T_co, by_hand.step(frames[f], K=Ks[f], depth=depth[f, 0]).T_co, atol=0, rtol=0)
+    plain = Tracker(meshes, K, T_gt[0], model=net, iters=1).track(frames, progress=False, depth=depth[:, 0])
+    assert float((plain[-1].T_co - got[-1].T_co).abs().max()) > 1e-6  # the K's were used
+    with pytest.raises(ShapeError, match="^depth: expected one entry per frame"):
+        Tracker(meshes, K, T_gt[0], model=net, iters=1).track(frames, progress=False, depth=depth[:2, 0])
+    with pytest.raises(ShapeError, match="^K: expected one entry per frame, ran out at frame 2"):
+        Tracker(meshes, K, T_gt[0], model=net, iters=1).track(iter(frames), progress=False, K=Ks[:2],
+                                                               depth=depth[:, 0])
+
+
 def test_the_bundled_weights_follow_a_moving_object(video):
     meshes, frames, T_gt = video
     pose0 = T_gt[0].clone()
