@@ -67,8 +67,11 @@ def sequence(assets, obj: int, frames: int, K: torch.Tensor, size: tuple[int, in
     z0 = 0.6 + 0.3 * float(torch.rand(1, generator=g))
     t0 = torch.tensor([0.0, 0.0, z0], dtype=torch.float64)
     t0[:2] = (torch.rand(2, generator=g, dtype=torch.float64) - 0.5) * 0.1
-    # The centre swings about where it starts (one period in 40 frames, random phases per axis, half as far in
-    # depth): 4.2 cm across at 1 cm a frame, so it stays in view; the speed never exceeds speed_cm a frame.
+    # The centre starts at t0 and swings on a sine per axis (one period in 40 frames, random phases, half as far
+    # in depth), about a point up to 6.4 cm from t0: at 1 cm a frame 8.5 cm peak to peak in x and y, 4.2 cm in z.
+    # The speed never exceeds speed_cm a frame. At 1 cm a frame the object's centre stayed in the 480x640 image in
+    # 40 of 40 sequences per split (parts of large objects left it in 4 to 8 of 40; at 2 cm the centre left in 9
+    # of 20).
     amp = torch.tensor([1.0, 1.0, 0.5], dtype=torch.float64) / 1.5 * (speed_cm / 100) * 40 / (2 * math.pi)
     phase = torch.rand(3, generator=g, dtype=torch.float64) * 2 * math.pi
     axis = _unit(g)
