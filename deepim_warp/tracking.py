@@ -214,7 +214,7 @@ class Tracker:
 
         total = len(frames) if hasattr(frames, "__len__") else None
         for name, per in (("K", K), ("depth", depth)):
-            if per is not None and total is not None and len(per) != total:
+            if per is not None and total is not None and hasattr(per, "__len__") and len(per) != total:
                 raise ShapeError(f"{name}: expected one entry per frame ({total}), got {len(per)}")
         per_frame = {name: iter(v) for name, v in (("K", K), ("depth", depth)) if v is not None}
         out = []
