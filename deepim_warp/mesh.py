@@ -24,12 +24,15 @@ import trimesh
 from deepim_warp.checks import check_int
 
 __all__ = [
-    "MILLIMETRE_DIAMETER_M", "Mesh", "MeshSet", "corner_normals", "load_mesh", "make_box", "make_sphere",
-    "surface_barycentrics",
+    "MILLIMETRE_DIAMETER_M", "Mesh", "MeshSet", "check_metric_size", "corner_normals", "load_mesh", "make_box",
+    "make_sphere", "surface_barycentrics", "unit_scale",
 ]
 
 MILLIMETRE_DIAMETER_M = 5.0
 """A hand-held object's diameter is under this many metres; a larger one suggests millimetres."""
+
+_UNIT_SCALES = {"m": 1.0, "mm": 1e-3, "cm": 1e-2, "auto": 1.0}
+"""Metres per file unit of each ``units`` that :func:`load_mesh` takes (``"auto"``: metres, size-checked)."""
 
 _uid = itertools.count()
 _edits = [0]  # bumped by every assignment to a Mesh attribute (MeshSet's caches recheck their sources then)
@@ -149,9 +152,7 @@ def load_mesh(
         FileNotFoundError: the path does not exist. ValueError: empty mesh, non-finite vertices, faces out of
         range, a millimetre-looking mesh with ``units="auto"``, or a bad ``units``/``n_points``/``color``.
     """
-    scales = {"m": 1.0, "mm": 1e-3, "cm": 1e-2, "auto": 1.0}
-    if units not in scales:
-        raise ValueError(f"units: expected one of {sorted(scales)}, got {units!r}")
+    scale = unit_scale(units)
     n_points = check_int(n_points, "n_points", 1)
     seed = check_int(seed, "seed")
     try:
@@ -178,7 +179,35 @@ def load_mesh(
     if not isinstance(tm, trimesh.Trimesh):
         raise ValueError(f"source: expected a triangle mesh, trimesh loaded a {type(tm).__name__}")
     return mesh_from_trimesh(tm, units=units, n_points=n_points, color=color_t, name=label, seed=seed,
-                             _scale=scales[units])
+                             _scale=scale)
+
+
+def unit_scale(units: str, name: str = "units") -> float:
+    """Metres per file unit for ``units``, one of ``"auto"``, ``"m"``, ``"cm"``, ``"mm"`` (as :func:`load_mesh`
+    takes them; ``"auto"`` is metres, then checked by :func:`check_metric_size`).
+
+    Raises:
+        ValueError: another value, naming ``name`` (the caller's argument).
+    """
+    if not isinstance(units, str) or units not in _UNIT_SCALES:
+        raise ValueError(f"{name}: expected one of {sorted(_UNIT_SCALES)}, got {units!r}")
+    return _UNIT_SCALES[units]
+
+
+def check_metric_size(diameter: float, units: str, label: str, name: str = "source") -> None:
+    """With ``units="auto"``, refuse a mesh whose diameter (in file units, read as metres) is larger than a
+    hand-held object (:data:`MILLIMETRE_DIAMETER_M`): it looks like millimetres and is never rescaled
+    silently. Other units are the caller's word and pass.
+
+    Raises:
+        ValueError: naming ``name`` and the mesh ``label``.
+    """
+    if units == "auto" and diameter > MILLIMETRE_DIAMETER_M:
+        raise ValueError(
+            f"{name}: mesh {label} has a diameter of {diameter:.4g} (in file units), which as metres is "
+            f"larger than a hand-held object ({MILLIMETRE_DIAMETER_M} m): it looks like millimetres. "
+            f"Pass units='mm' to convert it, or units='m' if it really is that large."
+        )
 
 
 def _resolver(path: str) -> trimesh.resolvers.FilePathResolver:
@@ -211,12 +240,7 @@ def mesh_from_trimesh(
         raise ValueError(f"source: mesh {name!r} has face indices outside [0, {len(vertices)})")
 
     diameter = _diameter(vertices)
-    if units == "auto" and diameter > MILLIMETRE_DIAMETER_M:
-        raise ValueError(
-            f"source: mesh {name!r} has a diameter of {diameter:.4g} (in file units), which as metres is "
-            f"larger than a hand-held object ({MILLIMETRE_DIAMETER_M} m): it looks like millimetres. "
-            f"Pass units='mm' to convert it, or units='m' if it really is that large."
-        )
+    check_metric_size(diameter, units, repr(name))
 
     vertex_colors = uvs = texture = None
     visual = tm.visual
