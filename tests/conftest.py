@@ -77,6 +77,27 @@ def sym_bundle(bundle, tmp_path_factory) -> tuple[str, int, torch.Tensor]:
     return str(path), 1, torch.from_numpy(turns).float()
 
 
+@pytest.fixture
+def user_mesh_files(tmp_path) -> list[str]:
+    """Two mesh files of "your own" objects, in millimetres and away from their files' origins: ``bracket.ply``, a
+    40 x 20 x 10 mm box centred at (100, 0, 30) mm with red vertex colours (12 faces), and ``knob.obj``, an
+    ellipsoid of 60 x 45 x 30 mm centred at (0, 0, -20) mm with no colours at all (5120 faces; not a sphere,
+    whose every axis the packer's symmetry finder would try)."""
+    import numpy as np
+    import trimesh
+
+    box = trimesh.creation.box(extents=(40.0, 20.0, 10.0))
+    box.apply_translation((100.0, 0.0, 30.0))
+    box.visual.vertex_colors = np.tile([255, 0, 0, 255], (len(box.vertices), 1)).astype(np.uint8)
+    knob = trimesh.creation.icosphere(subdivisions=4, radius=30.0)
+    knob.apply_scale((1.0, 0.75, 0.5))
+    knob.apply_translation((0.0, 0.0, -20.0))
+    paths = [str(tmp_path / "bracket.ply"), str(tmp_path / "knob.obj")]
+    box.export(paths[0])
+    knob.export(paths[1])
+    return paths
+
+
 @pytest.fixture(scope="session")
 def weights(tmp_path_factory) -> str:
     """A tiny randomly initialised network file whose pose heads are perturbed, so refinement moves the

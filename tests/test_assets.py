@@ -26,6 +26,7 @@ from deepim_warp.training.assets import (
     photo_backgrounds,
     procedural_vertex_colors,
     sh3d_objects,
+    user_objects,
     ycb_objects,
 )
 from PIL import Image
@@ -214,6 +215,74 @@ def test_real_sweet_home_catalogue_when_installed():
         np.testing.assert_allclose(r.vertices.max(0) - r.vertices.min(0), size, rtol=0.02 if quadric else 0.15,
                                    atol=2e-3)
         assert len(np.unique(r.colors, axis=0)) > 1
+
+
+@pytest.mark.filterwarnings("ignore:no background photos in the bundle")  # objects only, by design
+def test_your_own_meshes_pack_in_their_own_frame_in_metres(tmp_path, user_mesh_files):
+    out = tmp_path / "mine.npz"
+    with pytest.warns(AssetSourceWarning, match="knob.obj has no colours"):
+        manifest = pack_assets(out, objects=(), meshes=user_mesh_files, mesh_units="mm", faces=500, backgrounds=(),
+                               progress=False)
+    a = load_assets(out)
+    assert a.names == ["user/bracket", "user/knob"] and a.splits == ["train", "train"]
+    assert a.sources == ["user", "user"] and manifest["counts"]["by_source"] == {"user": 2}
+    assert any("knob.obj" in n for n in manifest["notes"])
+    for path, mesh, obj, n_faces in zip(user_mesh_files, a.meshes, manifest["objects"], (12, 5120), strict=True):
+        assert obj["meta"] == {"path": path, "units": "mm", "faces_original": n_faces}
+        assert mesh.num_faces <= 500 * 1.05 and obj["num_faces"] == mesh.num_faces
+        ref = trimesh.load(path).bounds * 0.001  # trimesh's own reading of the file, millimetres to metres
+        bounds = np.stack([mesh.vertices.min(0).values.numpy(), mesh.vertices.max(0).values.numpy()])
+        # the file's frame: neither recentred nor turned (the bracket's centre stays at (0.1, 0, 0.03) m)
+        np.testing.assert_allclose(bounds, ref, atol=1e-6 if n_faces == 12 else 1e-3)  # decimated: within 1 mm
+    bracket, knob = a.meshes
+    assert bracket.num_faces == 12
+    assert torch.equal(bracket.vertex_colors, torch.tensor([1.0, 0.0, 0.0]).expand(bracket.num_vertices, 3))
+    assert len(torch.unique(knob.vertex_colors, dim=0)) > 2  # no colour of its own: a procedural pattern
+
+
+def test_your_own_meshes_keep_their_textures(tmp_path):
+    # A sphere whose texture is green on the left half of the image and blue on the right, mapped by x.
+    s = trimesh.creation.icosphere(subdivisions=3, radius=0.04)
+    uv = np.stack([np.where(s.vertices[:, 0] < 0, 0.25, 0.75), np.full(len(s.vertices), 0.5)], 1)
+    img = np.zeros((8, 16, 3), np.uint8)
+    img[:, :8, 1], img[:, 8:, 2] = 255, 255
+    visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(img))
+    trimesh.Trimesh(s.vertices, s.faces, visual=visual, process=False).export(tmp_path / "ball.glb")
+    (r,) = user_objects([tmp_path / "ball.glb"], faces=300)
+    assert r.name == "user/ball" and r.source == "user" and r.split == "train" and len(r.faces) <= 315
+    left, right = r.vertices[:, 0] < -0.01, r.vertices[:, 0] > 0.01
+    assert left.sum() > 10 and right.sum() > 10
+    assert (r.colors[left] == [0, 255, 0]).all() and (r.colors[right] == [0, 0, 255]).all()
+    (held_out,) = user_objects([tmp_path / "ball.glb"], faces=300, split="unseen")
+    assert held_out.split == "unseen"
+
+
+def test_your_own_meshes_that_cannot_be_packed_name_the_file(tmp_path, user_mesh_files):
+    bracket, knob = user_mesh_files
+    (tmp_path / "garbage.ply").write_bytes(b"not a mesh at all")
+    trimesh.PointCloud(np.random.default_rng(0).random((20, 3))).export(tmp_path / "cloud.ply")
+    (tmp_path / "other").mkdir()
+    trimesh.creation.box().export(tmp_path / "other" / "bracket.obj")
+    out = tmp_path / "x.npz"
+    for paths, message in (([bracket, tmp_path / "garbage.ply"], "garbage.ply"),
+                           ([tmp_path / "cloud.ply"], r"cloud\.ply holds no triangles"),
+                           ([tmp_path / "missing.stl"], r"missing\.stl"),
+                           ([bracket, knob, tmp_path / "other" / "bracket.obj"], r"bracket\.ply.*other/bracket\.obj"),
+                           ([knob], r"knob\.obj .*looks like millimetres")):
+        units = "auto" if message.startswith("knob") else "mm"
+        with pytest.raises(ValueError, match=rf"^paths: .*{message}"):
+            user_objects([str(p) for p in paths], units=units)
+        with pytest.raises(ValueError, match=rf"^paths: .*{message}"):
+            pack_assets(out, objects=(), meshes=paths, mesh_units=units, backgrounds=(), progress=False)
+        assert not out.exists()
+    # pack_assets's own arguments, checked up front by its names
+    for kw, name in ((dict(meshes=()), "objects"), (dict(meshes=[bracket], mesh_units="inch"), "mesh_units"),
+                     (dict(meshes=[bracket], mesh_split="test"), "mesh_split")):
+        with pytest.raises(ValueError, match=rf"^{name}:"):
+            pack_assets(out, objects=(), backgrounds=(), progress=False, **kw)
+    with pytest.raises(TypeError, match="meshes"):
+        pack_assets(out, objects=(), meshes=bracket, backgrounds=(), progress=False)
+    assert not out.exists()
 
 
 def test_photo_backgrounds_from_scikit_image(tmp_path):

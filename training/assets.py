@@ -10,9 +10,14 @@ has the packages, and written into ONE compact file (``deepim-warp assets pack``
   out as a second unseen split. Sweet Home 3D models come in arbitrary units: each is sized to the width,
   depth and height its ``PluginFurnitureCatalog.properties`` entry gives (centimetres), exactly as Sweet
   Home 3D itself does, and turned from y-up to z-up so that every object in the bundle is z-up.
+- Your own objects. Any mesh files trimesh reads (:func:`user_objects`: CAD models, BOP models, scans),
+  scaled to metres by their ``units`` but otherwise kept in their own frame (the frame your poses and
+  :func:`~deepim_warp.refine.refine`'s results are in), in the split you choose. Unlike the optional
+  sources, a file given that cannot be packed is an error.
 - Appearance. Every mesh is decimated (quadric, ``fast-simplification`` when installed, else vertex
   clustering) to about ``faces`` triangles and carries per-vertex colours: the furniture's textures and
-  material colours are baked onto the decimated vertices; the untextured YCB scans get a procedural
+  material colours (and your meshes' vertex colours, textures and material colours) are baked onto the
+  decimated vertices; the untextured YCB scans (and any of your meshes without colours) get a procedural
   pattern (bands, checks, spots, smooth noise) seeded by the object's name, so it is the same every time.
   Per-vertex colours keep rendering a plain interpolation (no per-mesh texture lookups in the step).
 - Backgrounds. Real photos from scikit-image's wheel (the sample images it ships, never its downloads),
@@ -21,8 +26,9 @@ has the packages, and written into ONE compact file (``deepim-warp assets pack``
   stored as JPEG. Procedural
   backgrounds are generated on the fly by :mod:`deepim_warp.training.synth` and are not stored.
 
-Every source is optional: a missing one is reported (an :class:`AssetSourceWarning` and a line in the
-manifest's ``notes``), never a crash; packing fails only when no object at all could be gathered. The
+Every package source is optional: a missing one is reported (an :class:`AssetSourceWarning` and a line in
+the manifest's ``notes``), never a crash; packing fails only when no object at all could be gathered, or
+when one of your own mesh files cannot be packed. The
 bundle is a compressed ``.npz`` without pickles (see :func:`pack_assets` for its keys); :func:`load_assets`
 reads it back into :class:`~deepim_warp.mesh.Mesh` objects and a background tensor. A small bundle ships
 inside the package (:func:`demo_assets_path`).
@@ -52,7 +58,16 @@ from PIL import Image
 
 from deepim_warp.checks import check_int
 from deepim_warp.files import atomic_write
-from deepim_warp.mesh import Mesh, MeshSet, corner_normals, mesh_from_trimesh
+from deepim_warp.mesh import (
+    Mesh,
+    MeshSet,
+    _diameter,
+    _resolver,
+    check_metric_size,
+    corner_normals,
+    mesh_from_trimesh,
+    unit_scale,
+)
 from deepim_warp.symmetry import find_symmetries
 
 __all__ = [
@@ -76,6 +91,7 @@ __all__ = [
     "photo_backgrounds",
     "procedural_vertex_colors",
     "sh3d_objects",
+    "user_objects",
     "ycb_objects",
 ]
 
@@ -123,12 +139,14 @@ class AssetSourceWarning(UserWarning):
 
 @dataclass
 class ObjectRecord:
-    """One decimated, coloured object ready to pack (object frame, metres, z up).
+    """One decimated, coloured object ready to pack (object frame, metres; z up but for your own meshes, which
+    keep their file's frame).
 
     Attributes:
-        name: unique name within the bundle (``"ycb/003_cracker_box"``, ``"sh3d/<catalogue id>"``).
+        name: unique name within the bundle (``"ycb/003_cracker_box"``, ``"sh3d/<catalogue id>"``,
+            ``"user/<file stem>"``).
         split: ``"train"`` or ``"unseen"``.
-        source: ``"ycb"`` or ``"sh3d"``.
+        source: ``"ycb"``, ``"sh3d"`` or ``"user"``.
         vertices: (V, 3) float32 metres.
         faces: (F, 3) int32 vertex indices.
         colors: (V, 3) uint8 per-vertex albedo.
@@ -392,14 +410,17 @@ def _read_catalog(text: str) -> list[dict[str, str]]:
     return [entries[i] for i in sorted(entries)]
 
 
-def _colour_samples(tm_scene: trimesh.Scene, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """``n`` surface points of a loaded model (model frame) and their colours in [0, 1] (textures baked)."""
+def _colour_samples(tm_scene: trimesh.Scene, n: int,
+                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, bool]:
+    """``n`` surface points of a loaded model (model frame), their colours in [0, 1] (textures baked; a part
+    with no appearance of its own is grey 0.7) and whether any part had an appearance of its own (a texture,
+    vertex or face colours, a material colour)."""
     geoms = [g for g in tm_scene.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
     areas = np.array([g.area for g in geoms], np.float64)
     if not geoms or areas.sum() <= 0:
-        return np.zeros((0, 3)), np.zeros((0, 3))
+        return np.zeros((0, 3)), np.zeros((0, 3)), False
     counts = np.maximum(rng.multinomial(n, areas / areas.sum()), 1)
-    pts, cols = [], []
+    pts, cols, coloured = [], [], False
     for g, c in zip(geoms, counts, strict=True):
         fa = np.asarray(g.area_faces, np.float64)
         fi = rng.choice(len(g.faces), size=c, p=fa / fa.sum()) if fa.sum() > 0 else rng.integers(0, len(g.faces), c)
@@ -408,12 +429,15 @@ def _colour_samples(tm_scene: trimesh.Scene, n: int, rng: np.random.Generator) -
         w = np.stack([1 - s, s * (1 - r2), s * r2], 1)
         tri = g.faces[fi]
         pts.append((g.vertices[tri] * w[:, :, None]).sum(1))
-        cols.append(_surface_colour(g, tri, w))
-    return np.concatenate(pts), np.concatenate(cols)
+        col = _surface_colour(g, tri, w)
+        coloured |= col is not None
+        cols.append(np.full((len(tri), 3), 0.7) if col is None else col)
+    return np.concatenate(pts), np.concatenate(cols), coloured
 
 
-def _surface_colour(g: trimesh.Trimesh, tri: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Albedo at barycentric points ``w`` of faces ``tri`` of one part: texture, vertex colour or material."""
+def _surface_colour(g: trimesh.Trimesh, tri: np.ndarray, w: np.ndarray) -> np.ndarray | None:
+    """Albedo at barycentric points ``w`` of faces ``tri`` of one part: texture, vertex colour or material; None
+    for a part with none of them."""
     visual = g.visual
     if isinstance(visual, trimesh.visual.TextureVisuals):
         mat = visual.material
@@ -434,7 +458,18 @@ def _surface_colour(g: trimesh.Trimesh, tri: np.ndarray, w: np.ndarray) -> np.nd
     elif isinstance(visual, trimesh.visual.ColorVisuals) and visual.kind in ("vertex", "face"):
         vc = np.asarray(visual.vertex_colors, np.float64)[:, :3] / 255.0
         return (vc[tri] * w[:, :, None]).sum(1)
-    return np.full((len(tri), 3), 0.7)
+    return None
+
+
+def _transfer_colours(vertices: np.ndarray, points: np.ndarray, colours: np.ndarray) -> np.ndarray:
+    """(V, 3) uint8 colours of (decimated) ``vertices``: the mean of the colours (in [0, 1]) of their 6 nearest
+    ``points`` sampled on the original surface, in the same frame."""
+    from scipy.spatial import cKDTree
+
+    k = min(6, len(points))
+    _, i = cKDTree(points).query(vertices, k=k)
+    mean = colours[i.reshape(len(vertices), k)].mean(1)
+    return np.round(np.clip(mean, 0, 1) * 255).astype(np.uint8)
 
 
 def _sh3d_model(zf: zipfile.ZipFile, entry: dict[str, str], faces: int, tmp: str, seed: int):
@@ -449,7 +484,7 @@ def _sh3d_model(zf: zipfile.ZipFile, entry: dict[str, str], faces: int, tmp: str
         raise ValueError("no triangles")
     whole = trimesh.util.concatenate([trimesh.Trimesh(g.vertices, g.faces, process=False) for g in geoms])
     rng = np.random.default_rng(seed)
-    pts, cols = _colour_samples(scene, 60_000, rng)
+    pts, cols, _ = _colour_samples(scene, 60_000, rng)
 
     def placed(x: np.ndarray) -> np.ndarray:
         """Model frame -> catalogue frame (modelRotation), sized to width x height x depth, then z up."""
@@ -470,16 +505,8 @@ def _sh3d_model(zf: zipfile.ZipFile, entry: dict[str, str], faces: int, tmp: str
 
     v, f = decimate(to_object(np.asarray(whole.vertices, np.float64)), np.asarray(whole.faces), faces)
     if len(pts) == 0:
-        colours = np.full((len(v), 3), 0.7)
-    else:
-        from scipy.spatial import cKDTree
-
-        tree = cKDTree(to_object(pts))
-        k = min(6, len(pts))
-        _, i = tree.query(v, k=k)
-        i = i.reshape(len(v), k)
-        colours = cols[i].mean(1)
-    return v, f, np.round(np.clip(colours, 0, 1) * 255).astype(np.uint8)
+        return v, f, np.full((len(v), 3), round(0.7 * 255), np.uint8)
+    return v, f, _transfer_colours(v, to_object(pts), cols)
 
 
 def sh3d_objects(
@@ -576,6 +603,99 @@ def sh3d_objects(
             seen[r.name] = k + 1
             if k:
                 r.name = f"{r.name}~{k}"
+    return records
+
+
+# --------------------------------------------------------------------------------------------------------------
+# your own meshes
+
+
+def user_objects(
+    paths: Sequence[str | os.PathLike],
+    units: Literal["m", "cm", "mm", "auto"] = "m",
+    faces: int = 3000,
+    split: Literal["train", "unseen"] = "train",
+    notes: list[str] | None = None,
+    progress: bool = False,
+) -> list[ObjectRecord]:
+    """Your own mesh files (CAD models, scans: anything trimesh reads), decimated and coloured, to train on.
+
+    Each mesh keeps its own frame: it is only scaled to metres (never recentred nor turned), so the poses
+    you have for it (BOP ground truth, say) and the poses :func:`~deepim_warp.refine.refine` returns for
+    it are in the file's frame. A scene file's parts are placed by its scene graph and merged. The
+    colours are the mesh's own (vertex colours, texture, material colour), baked onto the decimated
+    vertices exactly as the Sweet Home 3D models' are; a mesh with none of them gets a procedural pattern
+    like the YCB scans (and a note).
+
+    Args:
+        paths: the mesh files; each becomes ``"user/<file stem>"``, so two files may not share a stem.
+        units: the unit of the files' coordinates, as :func:`~deepim_warp.mesh.load_mesh` takes it (``"m"``,
+            ``"cm"``, ``"mm"``, or ``"auto"``: metres, refused when a mesh looks like millimetres).
+        faces: face budget per object after decimation.
+        split: ``"train"`` (synthesis draws them for training) or ``"unseen"`` (held out for the benchmark).
+        notes: receives a line for each mesh that had no colour of its own.
+        progress: show a tqdm bar.
+
+    Returns:
+        One :class:`ObjectRecord` per file, in the order given, source ``"user"``; ``meta`` holds the
+        ``path`` as given, the ``units`` and the file's face count (``faces_original``).
+
+    Raises:
+        ValueError: a bad argument; a file that cannot be read, holds no triangles, has non-finite
+            coordinates or looks like millimetres with ``units="auto"``; two files with the same stem. The
+            message names the file(s): the files were asked for, so none is skipped.
+    """
+    if isinstance(paths, (str, os.PathLike)):
+        raise TypeError(f"paths: expected a sequence of mesh files, got the single path {os.fspath(paths)!r}")
+    paths = list(paths)
+    scale = unit_scale(units)
+    faces = check_int(faces, "faces", 4)
+    if split not in ("train", "unseen"):
+        raise ValueError(f"split: expected 'train' or 'unseen', got {split!r}")
+    by_stem: dict[str, list[str]] = {}
+    for p in paths:
+        by_stem.setdefault(Path(p).stem, []).append(os.fspath(p))
+    clashes = {stem: ps for stem, ps in by_stem.items() if len(ps) > 1}
+    if clashes:
+        raise ValueError("paths: each mesh is named by its file stem, and these files share one: "
+                         + "; ".join(f"{stem!r}: {ps}" for stem, ps in clashes.items()))
+    records = []
+    for p in _progress(paths, "your meshes", progress):
+        path = os.fspath(p)
+        name = f"user/{Path(path).stem}"
+        if not os.path.isfile(path):
+            raise ValueError(f"paths: no mesh file at {path}")
+        try:
+            scene = trimesh.load(path, force="scene", process=False, resolver=_resolver(path))
+        except Exception as exc:  # trimesh raises whatever its loader for the format raises
+            raise ValueError(f"paths: trimesh cannot read {path}: {type(exc).__name__}: {exc}") from None
+        geoms = [g for g in scene.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+        if not geoms:
+            raise ValueError(f"paths: {path} holds no triangles")
+        whole = trimesh.util.concatenate([trimesh.Trimesh(g.vertices, g.faces, process=False) for g in geoms])
+        v0 = np.asarray(whole.vertices, np.float64) * scale
+        if not np.isfinite(v0).all():
+            raise ValueError(f"paths: {path} has {int((~np.isfinite(v0)).sum())} non-finite coordinates")
+        v, f = decimate(v0, np.asarray(whole.faces), faces)
+        if len(f) == 0:
+            raise ValueError(f"paths: {path} holds no triangles with an area")
+        check_metric_size(_diameter(v), units, path, "paths")  # "auto" is metres: v is in file units then
+        seed = zlib.crc32(name.encode())
+        pts, cols, coloured = _colour_samples(scene, 60_000, np.random.default_rng(seed))
+        if coloured:
+            colors = _transfer_colours(v, pts * scale, cols)
+        else:
+            _note(notes, f"{path} has no colours, texture or material colour: it gets a procedural pattern")
+            colors = procedural_vertex_colors(v, seed)
+        records.append(ObjectRecord(
+            name=name,
+            split=split,
+            source="user",
+            vertices=v.astype(np.float32),
+            faces=f.astype(np.int32),
+            colors=colors,
+            meta={"path": path, "units": units, "faces_original": len(whole.faces)},
+        ))
     return records
 
 
@@ -708,6 +828,9 @@ def pack_assets(
     *,
     objects: Sequence[Literal["ycb", "sh3d"]] = ("ycb", "sh3d"),
     ycb_names: Iterable[str] | None = None,
+    meshes: Sequence[str | os.PathLike] = (),
+    mesh_units: Literal["m", "cm", "mm", "auto"] = "m",
+    mesh_split: Literal["train", "unseen"] = "train",
     faces: int = 3000,
     n_points: int = 3000,
     max_furniture: int | None = None,
@@ -738,8 +861,12 @@ def pack_assets(
 
     Args:
         out_path: the file to write (parent folders are created; written to a temporary name, then renamed).
-        objects: which object sources to use.
+        objects: which object sources to use (``()``: none, with ``meshes`` only your own).
         ycb_names: YCB scans to include (default all 78).
+        meshes: your own mesh files (:func:`user_objects`), first in the bundle, each kept in its own frame.
+        mesh_units: the unit of their coordinates (``"m"``, ``"cm"``, ``"mm"``; ``"auto"`` as
+            :func:`~deepim_warp.mesh.load_mesh` takes it).
+        mesh_split: their split, ``"train"`` or ``"unseen"``.
         faces: face budget per object after decimation (the renderer pads every mesh to the largest).
         n_points: surface points stored per object (the point matching loss uses 3000).
         max_furniture: at most this many Sweet Home 3D models (None = all that qualify).
@@ -756,11 +883,21 @@ def pack_assets(
         The manifest (as written).
 
     Raises:
-        ValueError: bad arguments, or no object at all could be gathered.
+        ValueError: bad arguments, one of ``meshes`` that cannot be packed (see :func:`user_objects`), or no
+        object at all could be gathered.
     """
     for s in objects:
         if s not in ("ycb", "sh3d"):
             raise ValueError(f"objects: expected 'ycb' and/or 'sh3d', got {s!r}")
+    if isinstance(meshes, (str, os.PathLike)):
+        raise TypeError(f"meshes: expected a sequence of mesh files, got the single path {os.fspath(meshes)!r}")
+    meshes = list(meshes)
+    if not objects and not meshes:
+        raise ValueError("objects: expected 'ycb' and/or 'sh3d' (or some meshes), got none of either")
+    if meshes:  # checked here under pack_assets's names (user_objects checks them too, under its own)
+        unit_scale(mesh_units, "mesh_units")
+        if mesh_split not in ("train", "unseen"):
+            raise ValueError(f"mesh_split: expected 'train' or 'unseen', got {mesh_split!r}")
     n_points = check_int(n_points, "n_points", 1)
     faces = check_int(faces, "faces", 4)
     if max_furniture is not None:
@@ -772,6 +909,9 @@ def pack_assets(
                                                         "jpeg_quality")
     notes: list[str] = []
     records: list[ObjectRecord] = []
+    if meshes:  # first: a file that cannot be packed ends it before the other sources take their minutes
+        records += user_objects(meshes, units=mesh_units, faces=faces, split=mesh_split, notes=notes,
+                                progress=progress)
     if "ycb" in objects:
         records += ycb_objects(ycb_names, faces=faces, notes=notes, progress=progress)
     if "sh3d" in objects:
@@ -941,10 +1081,11 @@ class Assets:
     """A loaded bundle: meshes with their split and source, background photos, and the manifest.
 
     Attributes:
-        meshes: M :class:`~deepim_warp.mesh.Mesh` (metres, z up, vertex colours), in bundle order.
-        names: M unique names (``"ycb/003_cracker_box"``, ``"sh3d/<catalogue>/<id>"``).
+        meshes: M :class:`~deepim_warp.mesh.Mesh` (metres, vertex colours; z up but for your own meshes, in
+            their file's frame), in bundle order.
+        names: M unique names (``"ycb/003_cracker_box"``, ``"sh3d/<catalogue>/<id>"``, ``"user/<file stem>"``).
         splits: M of ``"train"`` / ``"unseen"``.
-        sources: M of ``"ycb"`` / ``"sh3d"``.
+        sources: M of ``"ycb"`` / ``"sh3d"`` / ``"user"``.
         diameters: (M,) float32 tensor, metres (CPU).
         backgrounds: (NB, 3, Hb, Wb) uint8 photos on the load device (NB may be 0).
         background_names, background_sources: NB strings each.
