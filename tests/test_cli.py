@@ -290,6 +290,59 @@ def test_assets_pack_demo_keeps_an_explicit_zero_backgrounds(tmp_path, monkeypat
     assert seen == [8, 0, 3]
 
 
+@pytest.mark.filterwarnings("ignore::deepim_warp.training.assets.AssetSourceWarning")  # no photos, no colours
+def test_assets_pack_meshes_packs_your_own_meshes_as_pack_assets_does(tmp_path, user_mesh_files, capsys):
+    import torch
+    from deepim_warp.training.assets import load_assets, pack_assets
+
+    out = tmp_path / "cli.npz"
+    assert main(["assets", "pack", "--out", str(out), "--meshes", *user_mesh_files, "--units", "mm", "--faces", "500",
+                 "--max-backgrounds", "0", "--quiet"]) == 0
+    assert "2 train and 0 unseen objects {'user': 2}" in capsys.readouterr().out
+    pack_assets(tmp_path / "api.npz", objects=(), meshes=user_mesh_files, mesh_units="mm", faces=500,
+                backgrounds=(), progress=False)
+    cli, api = load_assets(out), load_assets(tmp_path / "api.npz")
+    assert cli.names == api.names == ["user/bracket", "user/knob"] and cli.sources == ["user", "user"]
+    for a, b in zip(cli.meshes, api.meshes, strict=True):
+        assert torch.equal(a.vertices, b.vertices) and torch.equal(a.faces, b.faces)
+        assert torch.equal(a.vertex_colors, b.vertex_colors)
+    assert main(["assets", "pack", "--out", str(out), "--meshes", user_mesh_files[0], "--units", "mm",
+                 "--mesh-split", "unseen", "--max-backgrounds", "0", "--quiet"]) == 0
+    assert load_assets(out).splits == ["unseen"]
+
+
+def test_assets_pack_meshes_takes_other_sources_only_when_asked(tmp_path, user_mesh_files, monkeypatch):
+    import deepim_warp.training.assets as assets_mod
+
+    seen = []
+
+    def fake_pack(out, **kw):
+        seen.append((list(kw["objects"]), kw.get("meshes"), kw.get("mesh_units"), kw.get("mesh_split")))
+        raise SystemExit(0)  # stop before anything is written or printed
+
+    monkeypatch.setattr(assets_mod, "pack_assets", fake_pack)
+    bracket = user_mesh_files[0]
+    for extra in (["--meshes", bracket], ["--meshes", bracket, "--objects", "ycb", "--units", "cm"], [],
+                  ["--objects", "sh3d"]):
+        with pytest.raises(SystemExit):
+            main(["assets", "pack", "--out", str(tmp_path / "b.npz"), *extra])
+    assert seen == [([], [bracket], "auto", "train"), (["ycb"], [bracket], "cm", "train"),
+                    (["ycb", "sh3d"], None, None, None), (["sh3d"], None, None, None)]
+    with pytest.raises(SystemExit, match="--demo"):
+        main(["assets", "pack", "--demo", "--meshes", bracket, "--out", str(tmp_path / "b.npz")])
+
+
+def test_assets_pack_meshes_that_cannot_be_packed_end_the_command_naming_them(tmp_path, user_mesh_files):
+    (tmp_path / "garbage.ply").write_bytes(b"not a mesh at all")
+    out = tmp_path / "b.npz"
+    with pytest.raises(SystemExit, match=r"^--meshes: trimesh cannot read .*garbage\.ply"):
+        main(["assets", "pack", "--out", str(out), "--meshes", user_mesh_files[0], str(tmp_path / "garbage.ply"),
+              "--units", "mm", "--quiet"])
+    with pytest.raises(SystemExit, match=r"^--meshes: mesh .*bracket\.ply .*millimetres\. Pass --units mm"):
+        main(["assets", "pack", "--out", str(out), "--meshes", user_mesh_files[0], "--quiet"])  # --units auto
+    assert not out.exists()
+
+
 def _track_inputs(tmp_path):
     """A box moving 1 cm a frame through 4 frames (PNG files), its mesh file, K and the first initial pose."""
     import torch
