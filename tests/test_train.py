@@ -153,6 +153,21 @@ def test_symmetric_objects_train_against_the_target_closest_to_the_rendered_pose
             assert any(torch.allclose(chosen[b].double(), cand[k], atol=1e-5) for k in near.nonzero()[:, 0]), b
 
 
+@pytest.mark.filterwarnings("ignore::deepim_warp.training.assets.AssetSourceWarning")  # no photos, no colours
+def test_two_steps_on_a_bundle_of_your_own_meshes_only(tmp_path, cpu_warp, user_mesh_files):
+    from deepim_warp.training.assets import pack_assets
+
+    bundle = tmp_path / "mine.npz"
+    pack_assets(bundle, objects=(), meshes=user_mesh_files, mesh_units="mm", faces=500, backgrounds=(), progress=False)
+    cfg = _cfg(tmp_path, "run", total_steps=2)
+    res = train(cfg, device="cpu", assets_path=bundle, progress=False)
+    assert res.finished and res.step == 2
+    assert load_checkpoint(tmp_path / "run" / CHECKPOINT_NAME)["step"] == 2
+    rows = _rows(tmp_path / "run" / LOG_NAME)
+    assert [int(r["step"]) for r in rows] == [1, 2]
+    assert all(math.isfinite(float(r[k])) for r in rows for k in LOSS_KEYS) and float(rows[0]["pose"]) > 0
+
+
 def test_separate_regressor_is_rejected_by_name():
     with pytest.raises(ValueError, match="network.regressor"):
         replace_path(replace_path(tiny(), "network.num_objects", 3), "network.regressor", "separate")
