@@ -204,6 +204,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from deepim_warp.network import DeepIMNet
     from deepim_warp.training import train as training
     from deepim_warp.training.config import TrainConfig, overrides_from_args, preset, replace_paths
+    from deepim_warp.training.synth import MissingObjectsError
 
     try:  # a bad flag, file or combination is named in the message: no traceback
         overrides = overrides_from_args(args, TrainConfig)
@@ -243,6 +244,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                                 export_path=args.export_to)
     except (training.NonFiniteLossError, FileExistsError) as e:
         raise SystemExit(f"deepim-warp train: {e}") from None
+    except MissingObjectsError as e:  # "config.split: the bundle ... has no 'train' objects (...)"
+        raise SystemExit(f"deepim-warp train: {str(e).replace('config.', 'synth.', 1)}") from None
     if not result.finished and os.environ.get("RANK", "0") == "0":
         print(f"not finished ({result.stop_reason}): run the same command with --resume to continue")
     return 0

@@ -168,6 +168,25 @@ def test_two_steps_on_a_bundle_of_your_own_meshes_only(tmp_path, cpu_warp, user_
     assert all(math.isfinite(float(r[k])) for r in rows for k in LOSS_KEYS) and float(rows[0]["pose"]) > 0
 
 
+@pytest.mark.filterwarnings("ignore::deepim_warp.training.assets.AssetSourceWarning")  # no photos, no colours
+def test_a_bundle_without_the_objects_to_draw_is_refused_before_the_run_starts(tmp_path, cpu_warp, user_mesh_files,
+                                                                               capsys):
+    from deepim_warp.training.assets import pack_assets
+    from deepim_warp.training.synth import MissingObjectsError
+
+    held_out = tmp_path / "held_out.npz"  # your meshes, all packed as unseen: nothing to train on
+    pack_assets(held_out, objects=(), meshes=user_mesh_files, mesh_units="mm", faces=500, mesh_split="unseen",
+                backgrounds=(), progress=False)
+    with pytest.raises(MissingObjectsError, match=r"^config\.split: .*no 'train' objects \(it has 0 train and 2"):
+        train(_cfg(tmp_path, "run"), device="cpu", assets_path=held_out, progress=False)
+    assert not (tmp_path / "run").exists()
+    with pytest.raises(SystemExit, match=r"^deepim-warp train: synth\.target_names: \['knob'\] are not in the "
+                                         r"bundle .*user/bracket, user/knob"):
+        main(["train", "--preset", "tiny", "--out-dir", str(tmp_path / "cli"), "--device", "cpu", "--no-progress",
+              "--assets", str(held_out), "--synth.split", "unseen", "--synth.target-names", "knob"])
+    assert not (tmp_path / "cli").exists()
+
+
 def test_separate_regressor_is_rejected_by_name():
     with pytest.raises(ValueError, match="network.regressor"):
         replace_path(replace_path(tiny(), "network.num_objects", 3), "network.regressor", "separate")

@@ -52,7 +52,8 @@ from deepim_warp.geometry import angular_distance, euler_to_rotation_matrix, rot
 from deepim_warp.render import Light, project_vertices, random_lights, render, zbuffer
 from deepim_warp.transfer import to_device
 
-__all__ = ["SynthBatch", "SynthConfig", "draw_euler_noise", "sample_pose_noise", "synthesize"]
+__all__ = ["MissingObjectsError", "SynthBatch", "SynthConfig", "check_objects", "draw_euler_noise",
+           "sample_pose_noise", "synthesize"]
 
 _REF_SIZE = (480, 640)
 
@@ -459,19 +460,48 @@ def _clamp_into_view(t: torch.Tensor, K: torch.Tensor, size: tuple[int, int], ma
     return torch.stack([x, y, z], -1)
 
 
-def _scene_layout(assets: Assets, config: SynthConfig, B: int, g: torch.Generator):
-    """Meshes and poses of every slot (CPU, float64 poses): mesh_ids (B, N), T (B, N, 4, 4), K (B, 3, 3)."""
+class MissingObjectsError(ValueError):
+    """The bundle has none of the objects a :class:`SynthConfig` draws: none in its ``split``, or a target name
+    that is not in the bundle or not in that split (a bundle of your own meshes, all packed ``unseen``, has no
+    ``"train"`` objects; one without held-out objects has no ``"unseen"`` ones)."""
+
+
+def check_objects(assets: Assets, config: SynthConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """The objects ``config`` draws from ``assets``: ``(pool, targets)``, (K,) int64 CPU indices into
+    ``assets.meshes`` of the objects of ``config.split`` and of those that may be targets (``target_names``,
+    else the whole pool).
+
+    Raises:
+        MissingObjectsError: the split is empty, or a target name is not in the bundle or not in the split.
+    """
     pool = assets.indices(config.split)
     if len(pool) == 0:
-        raise ValueError(f"config.split: the bundle {assets.path!r} has no {config.split!r} objects")
-    if config.target_names:
-        tpool = torch.tensor([assets.index(n) for n in config.target_names], dtype=torch.long)
-        in_split = set(pool.tolist())
-        outside = [n for n, i in zip(config.target_names, tpool.tolist(), strict=True) if i not in in_split]
-        if outside:
-            raise ValueError(f"config.target_names: {outside} are not in split {config.split!r}")
-    else:
-        tpool = pool
+        counts = {s: assets.splits.count(s) for s in ("train", "unseen")}
+        raise MissingObjectsError(f"config.split: the bundle {assets.path!r} has no {config.split!r} objects "
+                                  f"(it has {counts['train']} train and {counts['unseen']} unseen)")
+    if not config.target_names:
+        return pool, pool
+    found, unknown = [], []
+    for n in config.target_names:
+        try:
+            found.append(assets.index(n))
+        except KeyError:
+            unknown.append(n)
+    if unknown:
+        shown = ", ".join(assets.names[:10]) + (", ..." if len(assets.names) > 10 else "")
+        raise MissingObjectsError(f"config.target_names: {unknown} are not in the bundle {assets.path!r} "
+                                  f"(its objects: {shown})")
+    tpool = torch.tensor(found, dtype=torch.long)
+    in_split = set(pool.tolist())
+    outside = [n for n, i in zip(config.target_names, tpool.tolist(), strict=True) if i not in in_split]
+    if outside:
+        raise MissingObjectsError(f"config.target_names: {outside} are not in split {config.split!r}")
+    return pool, tpool
+
+
+def _scene_layout(assets: Assets, config: SynthConfig, B: int, g: torch.Generator):
+    """Meshes and poses of every slot (CPU, float64 poses): mesh_ids (B, N), T (B, N, 4, 4), K (B, 3, 3)."""
+    pool, tpool = check_objects(assets, config)
     N = config.slots
     target = tpool[torch.randint(len(tpool), (B,), generator=g)]
     ids = torch.full((B, N), -1, dtype=torch.long)
@@ -717,7 +747,8 @@ def synthesize(
         A :class:`SynthBatch`.
 
     Raises:
-        TypeError / ValueError naming the argument (an empty split, unknown target names, ...).
+        TypeError / ValueError naming the argument; :class:`MissingObjectsError` (a ValueError) for an empty
+        split or unknown target names.
     """
     if not isinstance(assets, Assets):
         raise TypeError(f"assets: expected an Assets (load_assets), got {type(assets).__name__}")

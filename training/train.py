@@ -100,7 +100,7 @@ from deepim_warp.training.assets import load_assets
 from deepim_warp.training.config import TrainConfig, config_from_dict
 from deepim_warp.training.curves import CURVES_NAME, plot_curves
 from deepim_warp.training.distributed import DistContext, Reduced, init_distributed, shutdown_distributed
-from deepim_warp.training.synth import synthesize
+from deepim_warp.training.synth import check_objects, synthesize
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 from torch.nn.parallel import DistributedDataParallel
@@ -885,6 +885,8 @@ def train(
     Raises:
         NonFiniteLossError: a loss or network output was not finite (nothing was written for that step).
         FileExistsError: ``out_dir`` holds a checkpoint or a snapshot and ``resume`` is False.
+        MissingObjectsError: the bundle has no objects in ``config.synth.split`` or lacks one of its target
+            names (:func:`~deepim_warp.training.synth.check_objects`), found before anything is written.
         ValueError: a bad argument (named), or a checkpoint whose network differs from ``config.network``.
     """
     if not isinstance(config, TrainConfig):
@@ -951,6 +953,7 @@ def _run(config, ctx, resume, max_minutes, max_steps, assets_path, progress, exp
                                       gradient_as_bucket_view=True)
 
     assets = load_assets(assets_path, dev)
+    check_objects(assets, config.synth)  # a bundle without the objects to draw fails here, before out_dir is written
     objects = _objects(assets, dev)
     generator = torch.Generator().manual_seed(_rank_seed(config.seed, ctx.rank))
     torch.manual_seed(_rank_seed(config.seed, ctx.rank))
