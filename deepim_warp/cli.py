@@ -259,7 +259,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     """
     from deepim_warp.evaluate import SPLITS, bop_source, run_evaluation, synthetic_source
     from deepim_warp.training.config import TrainConfig, config_to_dict, overrides_from_args, replace_paths
-    from deepim_warp.training.synth import SynthConfig
+    from deepim_warp.training.synth import MissingObjectsError, SynthConfig
 
     weights = _weights_file(args.weights, " (train some with `deepim-warp train`)")
     device = _device(args.device)
@@ -271,8 +271,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
         from deepim_warp.training.assets import load_assets
 
         assets = load_assets(args.assets, device)
-        sources += [synthetic_source(assets, s, n=args.n, seed=args.seed, synth_config=synth, device=device)
-                    for s in splits]
+        for s in splits:
+            try:
+                sources.append(synthetic_source(assets, s, n=args.n, seed=args.seed, synth_config=synth,
+                                                device=device))
+            except MissingObjectsError as e:  # e.g. a bundle of your own meshes only, none held out as unseen
+                # (the benchmark sets the split itself; target names come from --synth.target-names)
+                why = str(e).removeprefix("config.split: ").replace("config.", "synth.", 1)
+                if args.splits is not None:
+                    raise SystemExit(f"--splits: {s}: {why}") from None
+                print(f"note: skipped the {s!r} benchmark: {why}")
     if args.bop:
         from deepim_warp.network import weights_config
 
@@ -779,7 +787,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--weights", default=None, help="a .safetensors file (default: the bundled weights)")
     v.add_argument("--assets", default=None, help="asset bundle of the synthetic benchmark (default: bundled)")
     v.add_argument("--splits", nargs="*", default=None, choices=["seen", "seen_occluded", "unseen"],
-                   help="synthetic benchmark splits (default: all three, none when --bop is given)")
+                   help="synthetic benchmark splits (default: all three, none when --bop is given; by default a "
+                        "split the bundle has no objects for, such as unseen in a bundle of your own meshes, is "
+                        "skipped with a note)")
     v.add_argument("--n", type=int, default=200, help="scenes per synthetic split")
     v.add_argument("--seed", type=int, default=2024, help="seed of the benchmark scenes and of the BOP noise")
     v.add_argument("--train-config", default=None, help="a run's config.json: take its synthesis settings")

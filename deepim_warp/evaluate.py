@@ -161,15 +161,18 @@ def synthetic_source(
         chunk: scenes per synthesis call; part of the benchmark's definition (keep the default).
 
     Raises:
-        ValueError: an unknown ``split``, or the bundle has no objects for it.
+        ValueError: an unknown ``split``. :class:`~deepim_warp.training.synth.MissingObjectsError` (a
+        ValueError): the bundle has no objects for it (a bundle without ``unseen`` objects has no
+        ``"unseen"`` benchmark), found here rather than when the first scenes are drawn.
     """
-    from deepim_warp.training.synth import SynthConfig, synthesize
+    from deepim_warp.training.synth import SynthConfig, check_objects, synthesize
 
     if split not in SPLITS:
         raise ValueError(f"split: expected one of {SPLITS}, got {split!r}")
     n = check_int(n, "n", 1)
     base = synth_config if synth_config is not None else SynthConfig()
     cfg = benchmark_config(base, split)
+    check_objects(assets, cfg)
     dev = torch.device(device)
 
     def chunks() -> Iterator[EvalChunk]:

@@ -82,6 +82,27 @@ def test_eval_command_writes_json_and_overlays(tmp_path, bundle, weights, capsys
         assert (img[..., 0] > 200).any() and (img[..., 1] > 200).any()  # red and green contours drawn
 
 
+@pytest.mark.filterwarnings("ignore::deepim_warp.training.assets.AssetSourceWarning")  # no photos, no colours
+def test_eval_of_a_bundle_without_unseen_objects_skips_or_refuses_that_split(tmp_path, cpu_warp, weights,
+                                                                             user_mesh_files, capsys):
+    from deepim_warp.training.assets import pack_assets
+    from deepim_warp.training.synth import MissingObjectsError
+
+    mine = tmp_path / "mine.npz"  # your own meshes only, all for training: no unseen benchmark
+    pack_assets(mine, objects=(), meshes=user_mesh_files, mesh_units="mm", faces=500, backgrounds=(), progress=False)
+    with pytest.raises(MissingObjectsError, match="no 'unseen' objects"):
+        synthetic_source(load_assets(mine), "unseen", n=1)  # when the source is made, not when it is drawn
+    args = ["eval", "--weights", weights, "--assets", str(mine), "--n", "1", "--synth.image-size", "96,128",
+            "--iters", "1", "--device", "cpu", "--no-progress"]
+    with pytest.raises(SystemExit, match=r"^--splits: unseen: the bundle .*no 'unseen' objects \(it has 2 train"):
+        main([*args, "--out-dir", str(tmp_path / "refused"), "--splits", "seen", "unseen"])
+    assert not (tmp_path / "refused").exists()
+    assert main([*args, "--out-dir", str(tmp_path / "eval")]) == 0  # the default splits: what the bundle has
+    assert "note: skipped the 'unseen' benchmark: the bundle" in capsys.readouterr().out
+    doc = json.loads((tmp_path / "eval" / "eval.json").read_text())
+    assert set(doc["sets"]) == {"seen", "seen_occluded"}
+
+
 def test_eval_without_weights_says_so(tmp_path):
     with pytest.raises(SystemExit, match="--weights: no weights file"):
         main(["eval", "--weights", str(tmp_path / "none.safetensors"), "--device", "cpu"])
