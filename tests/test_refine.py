@@ -726,3 +726,31 @@ def test_cuda_paths_agree(cuda_device, gen, box, sphere, tmp_path):
         torch.testing.assert_close(got, want, rtol=0, atol=1e-4)
     with pytest.raises(ValueError, match="model"):
         refine(img, _K(), box, T0[0], iters=1, model=_net(), device=cuda_device)
+
+
+def test_the_origin_offset_benchmark_moves_only_the_frame(tmp_path, monkeypatch, bundle):
+    """benchmarks/origin_offset.py re-expresses each scene in a mesh frame whose origin is moved: the initial
+    poses' errors on the same physical points stay what they were (the scenes are the same), and the JSON is
+    complete."""
+    import importlib.util
+    import json
+    import sys
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("origin_offset",
+                                                  Path(__file__).parents[1] / "benchmarks" / "origin_offset.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    out = tmp_path / "o.json"
+    monkeypatch.setattr(sys, "argv", ["origin_offset.py", "--assets", str(bundle), "--n", "3", "--offsets-cm",
+                                      "0,30", "--iters", "1", "--json", str(out)])
+    module.main()
+    got = json.loads(out.read_text())
+    assert got["complete"] and [r["offset_cm"] for r in got["rows"]] == [0.0, 30.0]
+    a, b = got["rows"]
+    assert a["scenes"] == b["scenes"] == 3
+    assert abs(a["initial_mean_add_cm"] - b["initial_mean_add_cm"]) < 1e-4
+    assert a["mean_add_cm"] != b["mean_add_cm"]  # the refiner did see another frame
+    monkeypatch.setattr(sys, "argv", ["origin_offset.py", "--direction", "0,0,0"])
+    with pytest.raises(SystemExit):
+        module.main()
