@@ -69,6 +69,19 @@ def _weights_file(arg: str | None, hint: str = "") -> Path:
     return weights
 
 
+def _assets_file(arg: str | None, flag: str = "--assets") -> str | None:
+    """``--assets``: None (the bundled bundle) or a bundle file, checked (its manifest read) before any work."""
+    if arg is None:
+        return None
+    from deepim_warp.training.assets import check_bundle
+
+    try:
+        check_bundle(arg)
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(f"{flag}: {str(e).removeprefix('path: ')}") from None
+    return arg
+
+
 def cmd_render(args: argparse.Namespace) -> int:
     """Render a scene and write a PNG strip (RGB, depth, instance ids) per view."""
     import numpy as np
@@ -151,6 +164,7 @@ def cmd_assets(args: argparse.Namespace) -> int:
     from deepim_warp.training.assets import DEMO_OBJECTS, add_symmetries, draw_symmetries, load_assets, pack_assets
 
     if args.action == "symmetries":
+        _assets_file(args.out, "--out")
         t0 = time.perf_counter()
         manifest = add_symmetries(args.out, progress=not args.quiet)
         found = [(o["name"], o["symmetries"]) for o in manifest["objects"] if o["symmetries"] > 1]
@@ -240,8 +254,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         return 0
     try:
         result = training.train(cfg, device=args.device, resume=args.resume, max_minutes=args.max_minutes,
-                                max_steps=args.max_steps, assets_path=args.assets, progress=not args.no_progress,
-                                export_path=args.export_to)
+                                max_steps=args.max_steps, assets_path=_assets_file(args.assets),
+                                progress=not args.no_progress, export_path=args.export_to)
     except (training.NonFiniteLossError, FileExistsError) as e:
         raise SystemExit(f"deepim-warp train: {e}") from None
     except MissingObjectsError as e:  # "config.split: the bundle ... has no 'train' objects (...)"
@@ -270,7 +284,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if splits:
         from deepim_warp.training.assets import load_assets
 
-        assets = load_assets(args.assets, device)
+        assets = load_assets(_assets_file(args.assets), device)
         for s in splits:
             try:
                 sources.append(synthetic_source(assets, s, n=args.n, seed=args.seed, synth_config=synth,
@@ -301,7 +315,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     try:
         run_demo(args.weights, args.out, iters=args.iters, device=_device(args.device), seed=args.seed,
-                 max_objects=args.objects, json_path=args.json, assets_path=args.assets)
+                 max_objects=args.objects, json_path=args.json, assets_path=_assets_file(args.assets))
     except MissingWeightsError as e:
         print(f"deepim-warp demo: {e}", file=sys.stderr)
         return 2

@@ -274,6 +274,24 @@ def test_train_flags_apply_together_whatever_their_order(capsys):
         main(["train", "--preset", "tiny", "--network.aux-heads", "false", "--print-config"])
 
 
+def test_a_missing_or_foreign_assets_file_ends_each_command_naming_the_flag(tmp_path):
+    # train, eval and demo raised FileNotFoundError / numpy's "pickled (object) data" ValueError with a traceback
+    np.save(tmp_path / "one.npy", np.zeros(3))
+    (tmp_path / "junk.npz").write_text("not a zip")
+    np.savez(tmp_path / "other.npz", x=np.zeros(2))
+    cases = [(tmp_path / "none.npz", "no asset bundle at"), (tmp_path / "junk.npz", "not an .npz archive"),
+             (tmp_path / "one.npy", "a single .npy array"), (tmp_path / "other.npz", "no manifest")]
+    for path, message in cases:
+        for argv in (["train", "--preset", "tiny", "--out-dir", str(tmp_path / "run"), "--max-steps", "1"],
+                     ["eval", "--n", "1", "--out-dir", str(tmp_path / "eval")],
+                     ["demo", "--out", str(tmp_path / "d.png")]):
+            with pytest.raises(SystemExit, match=f"^--assets: .*{message}"):
+                main([*argv, "--assets", str(path), "--device", "cpu"])
+        with pytest.raises(SystemExit, match=f"^--out: .*{message}"):
+            main(["assets", "symmetries", "--out", str(path)])
+    assert not (tmp_path / "run").exists() and not (tmp_path / "d.png").exists()
+
+
 def test_assets_pack_demo_keeps_an_explicit_zero_backgrounds(tmp_path, monkeypatch, capsys):
     import deepim_warp.training.assets as assets_mod
 

@@ -46,6 +46,7 @@ import warnings
 import zipfile
 import zlib
 from collections.abc import Iterable, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -1138,6 +1139,34 @@ def demo_assets_path() -> Path:
     return Path(str(resources.files("deepim_warp") / "assets" / "demo_assets.npz"))
 
 
+@contextmanager
+def _open_bundle(path: Path):
+    """The open ``.npz`` of a bundle and its manifest, checked: the file exists, is a bundle, of this version."""
+    if not path.is_file():
+        raise FileNotFoundError(f"path: no asset bundle at {path} (write one with `deepim-warp assets pack`)")
+    try:
+        z = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, zipfile.BadZipFile):  # not an .npz zip (numpy then reads it as a pickle)
+        raise ValueError(f"path: {path} is not a deepim-warp asset bundle (not an .npz archive)") from None
+    if not isinstance(z, np.lib.npyio.NpzFile):
+        raise ValueError(f"path: {path} is not a deepim-warp asset bundle (a single .npy array, not an .npz)")
+    with z:
+        if "manifest" not in z.files:
+            raise ValueError(f"path: {path} is not a deepim-warp asset bundle (no manifest)")
+        manifest = json.loads(bytes(z["manifest"]).decode())
+        if manifest.get("format") != BUNDLE_FORMAT or manifest.get("version") != BUNDLE_VERSION:
+            raise ValueError(f"path: {path} is format {manifest.get('format')!r} version {manifest.get('version')!r}; "
+                             f"expected {BUNDLE_FORMAT!r} version {BUNDLE_VERSION}")
+        yield z, manifest
+
+
+def check_bundle(path: str | os.PathLike) -> dict:
+    """The manifest of the bundle at ``path``, read without loading its arrays (the checks of :func:`load_assets`:
+    FileNotFoundError, ValueError)."""
+    with _open_bundle(Path(path)) as (_, manifest):
+        return manifest
+
+
 def load_assets(
     path: str | os.PathLike | None = None,
     device: torch.device | str = "cpu",
@@ -1160,15 +1189,7 @@ def load_assets(
         FileNotFoundError: no such file. ValueError: not a bundle, or another bundle version.
     """
     path = demo_assets_path() if path is None else Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"path: no asset bundle at {path} (write one with `deepim-warp assets pack`)")
-    with np.load(path, allow_pickle=False) as z:
-        if "manifest" not in z.files:
-            raise ValueError(f"path: {path} is not a deepim-warp asset bundle (no manifest)")
-        manifest = json.loads(bytes(z["manifest"]).decode())
-        if manifest.get("format") != BUNDLE_FORMAT or manifest.get("version") != BUNDLE_VERSION:
-            raise ValueError(f"path: {path} is format {manifest.get('format')!r} version {manifest.get('version')!r}; "
-                             f"expected {BUNDLE_FORMAT!r} version {BUNDLE_VERSION}")
+    with _open_bundle(path) as (z, manifest):
         a = {k: z[k] for k in z.files if k != "manifest"}
     vo, fo = a["mesh_vertex_offsets"], a["mesh_face_offsets"]
     meshes = []
