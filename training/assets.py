@@ -613,7 +613,7 @@ def sh3d_objects(
 
 def user_objects(
     paths: Sequence[str | os.PathLike],
-    units: Literal["m", "cm", "mm", "auto"] = "m",
+    units: Literal["m", "cm", "mm", "auto"] = "auto",
     faces: int = 3000,
     split: Literal["train", "unseen"] = "train",
     notes: list[str] | None = None,
@@ -631,7 +631,8 @@ def user_objects(
     Args:
         paths: the mesh files; each becomes ``"user/<file stem>"``, so two files may not share a stem.
         units: the unit of the files' coordinates, as :func:`~deepim_warp.mesh.load_mesh` takes it (``"m"``,
-            ``"cm"``, ``"mm"``, or ``"auto"``: metres, refused when a mesh looks like millimetres).
+            ``"cm"``, ``"mm"``, or ``"auto"``, the default as there: metres, refused when a mesh looks like
+            millimetres).
         faces: face budget per object after decimation.
         split: ``"train"`` (synthesis draws them for training) or ``"unseen"`` (held out for the benchmark).
         notes: receives a line for each mesh that had no colour of its own.
@@ -830,7 +831,7 @@ def pack_assets(
     objects: Sequence[Literal["ycb", "sh3d"]] = ("ycb", "sh3d"),
     ycb_names: Iterable[str] | None = None,
     meshes: Sequence[str | os.PathLike] = (),
-    mesh_units: Literal["m", "cm", "mm", "auto"] = "m",
+    mesh_units: Literal["m", "cm", "mm", "auto"] = "auto",
     mesh_split: Literal["train", "unseen"] = "train",
     faces: int = 3000,
     n_points: int = 3000,
@@ -865,8 +866,8 @@ def pack_assets(
         objects: which object sources to use (``()``: none, with ``meshes`` only your own).
         ycb_names: YCB scans to include (default all 78).
         meshes: your own mesh files (:func:`user_objects`), first in the bundle, each kept in its own frame.
-        mesh_units: the unit of their coordinates (``"m"``, ``"cm"``, ``"mm"``; ``"auto"`` as
-            :func:`~deepim_warp.mesh.load_mesh` takes it).
+        mesh_units: the unit of their coordinates (``"m"``, ``"cm"``, ``"mm"``; ``"auto"``, the default, as
+            :func:`~deepim_warp.mesh.load_mesh` takes it: metres, refused when a mesh looks like millimetres).
         mesh_split: their split, ``"train"`` or ``"unseen"``.
         faces: face budget per object after decimation (the renderer pads every mesh to the largest).
         n_points: surface points stored per object (the point matching loss uses 3000).
