@@ -299,6 +299,24 @@ def test_your_own_meshes_default_units_refuse_millimetres(tmp_path):
     assert not out.exists()
 
 
+def test_your_own_meshes_without_a_material_get_the_procedural_pattern(tmp_path):
+    # An OBJ with texture coordinates but no material (no mtllib, or one whose file is missing) holds no colour:
+    # trimesh gives it a stand-in material (a 2x2 grey image), which is not the mesh's appearance. Like a mesh
+    # without texture coordinates, it gets the procedural pattern and a note.
+    s = trimesh.creation.icosphere(subdivisions=3, radius=0.04)
+    body = ("".join(f"v {x} {y} {z}\n" for x, y, z in s.vertices)
+            + "".join(f"vt {0.5 + 10 * x} {0.5 + 10 * y}\n" for x, y, _ in s.vertices)
+            + "".join(f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}\n" for a, b, c in s.faces))
+    (tmp_path / "plain.obj").write_text(body)
+    (tmp_path / "lost.obj").write_text("mtllib missing.mtl\nusemtl paint\n" + body)
+    for name in ("plain.obj", "lost.obj"):
+        notes = []
+        with pytest.warns(AssetSourceWarning, match=f"{name} has no colours"):
+            (r,) = user_objects([tmp_path / name], faces=300, notes=notes)
+        assert len(notes) == 1 and name in notes[0]
+        assert len(np.unique(r.colors, axis=0)) > 2  # a pattern, not the stand-in's uniform grey (100, 100, 100)
+
+
 def test_photo_backgrounds_from_scikit_image(tmp_path):
     pytest.importorskip("skimage")
     bgs = photo_backgrounds(("skimage",), size=(60, 80), limit=3)

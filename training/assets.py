@@ -442,6 +442,8 @@ def _surface_colour(g: trimesh.Trimesh, tri: np.ndarray, w: np.ndarray) -> np.nd
     visual = g.visual
     if isinstance(visual, trimesh.visual.TextureVisuals):
         mat = visual.material
+        if _stand_in_material(mat):
+            return None
         image = getattr(mat, "image", None)
         if image is None:
             image = getattr(mat, "baseColorTexture", None)
@@ -460,6 +462,16 @@ def _surface_colour(g: trimesh.Trimesh, tri: np.ndarray, w: np.ndarray) -> np.nd
         vc = np.asarray(visual.vertex_colors, np.float64)[:, :3] / 255.0
         return (vc[tri] * w[:, :, None]).sum(1)
     return None
+
+
+def _stand_in_material(material) -> bool:
+    """Whether ``material`` is trimesh's stand-in for none (``TextureVisuals`` made without one: an OBJ with texture
+    coordinates and no MTL, or an MTL it could not find): a plain material whose image is trimesh's default 2x2
+    grey, no appearance of the mesh's own."""
+    image = getattr(material, "image", None)
+    if not isinstance(material, trimesh.visual.material.SimpleMaterial) or image is None or image.size != (2, 2):
+        return False
+    return np.array_equal(np.asarray(image), np.asarray(trimesh.visual.material.color_image()))
 
 
 def _transfer_colours(vertices: np.ndarray, points: np.ndarray, colours: np.ndarray) -> np.ndarray:
