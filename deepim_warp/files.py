@@ -26,7 +26,8 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], object]) -> Pa
     tmp = _new_temporary(path)
     try:
         write(tmp)
-        _fsync(tmp, os.O_RDWR if os.name == "nt" else os.O_RDONLY)
+        # (opened for writing, as it was written: under a umask without the owner's read bit it has none)
+        _fsync(tmp, os.O_RDWR if os.name == "nt" else os.O_WRONLY)
         os.replace(tmp, path)
     finally:
         if tmp.exists():

@@ -69,3 +69,27 @@ def test_the_data_reaches_the_disk_before_the_rename(tmp_path, monkeypatch):
     assert events.index(("fsync", file_ino)) < events.index(("replace", None))
     if os.name == "posix":
         assert ("fsync", dir_ino) in events[events.index(("replace", None)):]
+
+
+def test_a_umask_without_the_owners_read_bit_still_writes(tmp_path, monkeypatch):
+    # Under umask 0o444 a plain open() writes a new file (the descriptor O_CREAT returns is writable; the file comes
+    # out 0o222), and so did atomic_write before it fsync'ed the temporary: the fsync must not reopen it for reading,
+    # which the kernel refuses an owner without the read bit. (Emulated: as root, these tests would not see it;
+    # /tmp/review-session/umask/umask_write.py shows it as an unprivileged user.)
+    real_open = os.open
+
+    def owner_open(path, flags, mode=0o777, *, dir_fd=None):
+        if dir_fd is None and os.path.isfile(path):
+            m, access = os.stat(path).st_mode, flags & os.O_ACCMODE
+            if ((access != os.O_WRONLY and not m & stat.S_IRUSR)
+                    or (access != os.O_RDONLY and not m & stat.S_IWUSR)):
+                raise PermissionError(13, "Permission denied", str(path))
+        return real_open(path, flags, mode, dir_fd=dir_fd)
+
+    monkeypatch.setattr(os, "open", owner_open)
+    old = os.umask(0o444)
+    try:
+        path = atomic_write(tmp_path / "w.bin", lambda tmp: tmp.write_bytes(b"\0"))
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o222 and path.stat().st_size == 1  # as a plain open makes it
