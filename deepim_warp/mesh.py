@@ -124,11 +124,15 @@ def _version(t: torch.Tensor | None) -> int:
     return t._version
 
 
+DEFAULT_COLOR = (0.7, 0.7, 0.7)
+"""The uniform albedo of a mesh file with no colours, texture or material colour (``load_mesh``'s ``color``)."""
+
+
 def load_mesh(
     source: str | os.PathLike | trimesh.Trimesh | trimesh.Scene,
     units: Literal["auto", "m", "mm", "cm"] = "auto",
     n_points: int = 3000,
-    color: Sequence[float] = (0.7, 0.7, 0.7),
+    color: Sequence[float] = DEFAULT_COLOR,
     name: str | None = None,
     seed: int = 0,
 ) -> Mesh:

@@ -237,7 +237,8 @@ def test_your_own_meshes_pack_in_their_own_frame_in_metres(tmp_path, user_mesh_f
     bracket, knob = a.meshes
     assert bracket.num_faces == 12
     assert torch.equal(bracket.vertex_colors, torch.tensor([1.0, 0.0, 0.0]).expand(bracket.num_vertices, 3))
-    assert len(torch.unique(knob.vertex_colors, dim=0)) > 2  # no colour of its own: a procedural pattern
+    # no colour of its own: load_mesh's uniform grey, as refine draws the file
+    assert torch.equal(knob.vertex_colors, torch.full((knob.num_vertices, 3), 178 / 255))
 
 
 def test_your_own_meshes_keep_their_textures(tmp_path):
@@ -299,10 +300,10 @@ def test_your_own_meshes_default_units_refuse_millimetres(tmp_path):
     assert not out.exists()
 
 
-def test_your_own_meshes_without_a_material_get_the_procedural_pattern(tmp_path):
+def test_your_own_meshes_without_a_material_get_load_meshs_grey(tmp_path):
     # An OBJ with texture coordinates but no material (no mtllib, or one whose file is missing) holds no colour:
     # trimesh gives it a stand-in material (a 2x2 grey image), which is not the mesh's appearance. Like a mesh
-    # without texture coordinates, it gets the procedural pattern and a note.
+    # without texture coordinates, it is packed in load_mesh's grey, with a note.
     s = trimesh.creation.icosphere(subdivisions=3, radius=0.04)
     body = ("".join(f"v {x} {y} {z}\n" for x, y, z in s.vertices)
             + "".join(f"vt {0.5 + 10 * x} {0.5 + 10 * y}\n" for x, y, _ in s.vertices)
@@ -314,7 +315,26 @@ def test_your_own_meshes_without_a_material_get_the_procedural_pattern(tmp_path)
         with pytest.warns(AssetSourceWarning, match=f"{name} has no colours"):
             (r,) = user_objects([tmp_path / name], faces=300, notes=notes)
         assert len(notes) == 1 and name in notes[0]
-        assert len(np.unique(r.colors, axis=0)) > 2  # a pattern, not the stand-in's uniform grey (100, 100, 100)
+        assert (r.colors == 178).all()  # load_mesh's 0.7, not the stand-in's grey (100, 100, 100)
+
+
+def test_a_plain_symmetric_part_of_your_own_keeps_its_symmetries(tmp_path):
+    # An uncoloured 64-sided rod off its origin: packed plain, the symmetry finder sees its shape's turns (the
+    # YCB scans' procedural pattern left it none); each maps the rod's vertices onto themselves.
+    rod = trimesh.creation.cylinder(radius=0.02, height=0.1, sections=64)
+    rod.apply_translation((0.05, 0.0, 0.0))
+    rod.export(tmp_path / "rod.ply")
+    out = tmp_path / "b.npz"
+    with pytest.warns(AssetSourceWarning, match="rod.ply has no colours"):
+        pack_assets(out, objects=(), meshes=[tmp_path / "rod.ply"], mesh_units="m", backgrounds=(), faces=500,
+                    n_points=500, progress=False)
+    a = load_assets(out)
+    S = a.symmetries[0]
+    assert S is not None and len(S) >= 64
+    v = a.meshes[0].vertices.double()
+    for T in S[:: max(1, len(S) // 16)].double():
+        moved = v @ T[:3, :3].T + T[:3, 3]
+        assert float(torch.cdist(moved, v).min(1).values.max()) < 2e-3
 
 
 def test_photo_backgrounds_from_scikit_image(tmp_path):

@@ -60,6 +60,7 @@ from PIL import Image
 from deepim_warp.checks import check_int
 from deepim_warp.files import atomic_write
 from deepim_warp.mesh import (
+    DEFAULT_COLOR,
     Mesh,
     MeshSet,
     _diameter,
@@ -637,8 +638,10 @@ def user_objects(
     you have for it (BOP ground truth, say) and the poses :func:`~deepim_warp.refine.refine` returns for
     it are in the file's frame. A scene file's parts are placed by its scene graph and merged. The
     colours are the mesh's own (vertex colours, texture, material colour), baked onto the decimated
-    vertices exactly as the Sweet Home 3D models' are; a mesh with none of them gets a procedural pattern
-    like the YCB scans (and a note).
+    vertices exactly as the Sweet Home 3D models' are; a mesh with none of them is packed in
+    :func:`~deepim_warp.mesh.load_mesh`'s uniform grey (and a note), the colour ``refine`` draws it in from the
+    file, so training sees what refinement will render (and the symmetry finder sees its shape: the YCB scans'
+    procedural pattern would hide a plain part's symmetries).
 
     Args:
         paths: the mesh files; each becomes ``"user/<file stem>"``, so two files may not share a stem.
@@ -698,9 +701,11 @@ def user_objects(
         pts, cols, coloured = _colour_samples(scene, 60_000, np.random.default_rng(seed))
         if coloured:
             colors = _transfer_colours(v, pts * scale, cols)
-        else:
-            _note(notes, f"{path} has no colours, texture or material colour: it gets a procedural pattern")
-            colors = procedural_vertex_colors(v, seed)
+        else:  # as refine draws the file (load_mesh's colour): training sees the object refine will render,
+            # and the symmetry finder its shape (a procedural pattern would hide a plain part's symmetries)
+            _note(notes, f"{path} has no colours, texture or material colour: packed a uniform grey "
+                         f"{DEFAULT_COLOR[0]}, as load_mesh draws it")
+            colors = np.tile(np.round(np.asarray(DEFAULT_COLOR) * 255).astype(np.uint8), (len(v), 1))
         records.append(ObjectRecord(
             name=name,
             split=split,
