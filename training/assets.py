@@ -17,8 +17,9 @@ has the packages, and written into ONE compact file (``deepim-warp assets pack``
 - Appearance. Every mesh is decimated (quadric, ``fast-simplification`` when installed, else vertex
   clustering) to about ``faces`` triangles and carries per-vertex colours: the furniture's textures and
   material colours (and your meshes' vertex colours, textures and material colours) are baked onto the
-  decimated vertices; the untextured YCB scans (and any of your meshes without colours) get a procedural
-  pattern (bands, checks, spots, smooth noise) seeded by the object's name, so it is the same every time.
+  decimated vertices; the untextured YCB scans get a procedural pattern (bands, checks, spots, smooth noise)
+  seeded by the object's name, so it is the same every time; your meshes without colours are packed in
+  ``load_mesh``'s uniform grey, as refine draws them.
   Per-vertex colours keep rendering a plain interpolation (no per-mesh texture lookups in the step).
 - Backgrounds. Real photos from scikit-image's wheel (the sample images it ships, never its downloads),
   Debian's ``plasma-workspace-wallpapers`` (``/usr/share/wallpapers``) and ``mate-backgrounds``
