@@ -57,6 +57,7 @@ def _write_json(path: str, result: dict) -> None:
     atomic_write(path, lambda tmp: tmp.write_text(text))
 
 
+@torch.no_grad()
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--assets", default=None, help="asset bundle (deepim-warp assets pack); default: bundled")
@@ -85,7 +86,6 @@ def main() -> None:
         ap.error(f"--iters: expected an int >= 1, got {args.iters}")
     direction /= np.linalg.norm(direction)
     dev = torch.device(args.device)
-    torch.set_grad_enabled(False)
     weights = args.weights or str(default_weights_path())
     iters = args.iters if args.iters is not None else (trained_iterations(weights) or 4)
     model = load_model(weights).to(dev).eval()

@@ -745,6 +745,7 @@ def test_the_origin_offset_benchmark_moves_only_the_frame(tmp_path, monkeypatch,
     monkeypatch.setattr(sys, "argv", ["origin_offset.py", "--assets", str(bundle), "--n", "3", "--offsets-cm",
                                       "0,30", "--iters", "1", "--json", str(out)])
     module.main()
+    assert torch.is_grad_enabled()  # (it turned gradients off for the whole process: later tests failed)
     got = json.loads(out.read_text())
     assert got["complete"] and [r["offset_cm"] for r in got["rows"]] == [0.0, 30.0]
     a, b = got["rows"]
