@@ -325,9 +325,10 @@ def test_a_plain_symmetric_part_of_your_own_keeps_its_symmetries(tmp_path):
     rod.apply_translation((0.05, 0.0, 0.0))
     rod.export(tmp_path / "rod.ply")
     out = tmp_path / "b.npz"
-    with pytest.warns(AssetSourceWarning, match="rod.ply has no colours"):
+    with pytest.warns(AssetSourceWarning) as caught:  # (and "no background photos")
         pack_assets(out, objects=(), meshes=[tmp_path / "rod.ply"], mesh_units="m", backgrounds=(), faces=500,
                     n_points=500, progress=False)
+    assert any("rod.ply has no colours" in str(w.message) for w in caught)
     a = load_assets(out)
     S = a.symmetries[0]
     assert S is not None and len(S) >= 64
