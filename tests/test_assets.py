@@ -286,7 +286,7 @@ def test_your_own_meshes_that_cannot_be_packed_name_the_file(tmp_path, user_mesh
     assert not out.exists()
 
 
-def test_your_own_meshes_default_units_refuse_millimetres(tmp_path):
+def test_your_own_meshes_default_units_refuse_millimetres(tmp_path, monkeypatch):
     # An 8 x 6 x 4 cm part written in millimetres (as BOP models are): by default user_objects and pack_assets read
     # the units as load_mesh and `assets pack --units` do ("auto"), so it is refused, never packed as an 80 m object.
     trimesh.creation.box(extents=(80.0, 60.0, 40.0)).export(tmp_path / "obj_000001.ply")
@@ -298,6 +298,15 @@ def test_your_own_meshes_default_units_refuse_millimetres(tmp_path):
     with pytest.raises(ValueError, match=r"^paths: .*obj_000001\.ply.*looks like millimetres"):
         pack_assets(out, objects=(), meshes=[tmp_path / "obj_000001.ply"], backgrounds=(), progress=False)
     assert not out.exists()
+    # refused before the decimation spends its time on it
+    import deepim_warp.training.assets as assets_module
+
+    def no_decimation(*args, **kwargs):
+        raise AssertionError("decimated before the units check")
+
+    monkeypatch.setattr(assets_module, "decimate", no_decimation)
+    with pytest.raises(ValueError, match="looks like millimetres"):
+        user_objects([tmp_path / "obj_000001.ply"])
 
 
 def test_your_own_meshes_without_a_material_get_load_meshs_grey(tmp_path):

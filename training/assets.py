@@ -694,10 +694,11 @@ def user_objects(
         v0 = np.asarray(whole.vertices, np.float64) * scale
         if not np.isfinite(v0).all():
             raise ValueError(f"paths: {path} has {int((~np.isfinite(v0)).sum())} non-finite coordinates")
+        # ("auto" is metres: v0 is in file units then; checked before the decimation spends its time)
+        check_metric_size(_diameter(v0), units, path, "paths")
         v, f = decimate(v0, np.asarray(whole.faces), faces)
         if len(f) == 0:
             raise ValueError(f"paths: {path} holds no triangles with an area")
-        check_metric_size(_diameter(v), units, path, "paths")  # "auto" is metres: v is in file units then
         seed = zlib.crc32(name.encode())
         pts, cols, coloured = _colour_samples(scene, 60_000, np.random.default_rng(seed))
         if coloured:
