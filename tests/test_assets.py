@@ -225,6 +225,11 @@ def test_your_own_meshes_pack_in_their_own_frame_in_metres(tmp_path, user_mesh_f
                                progress=False)
     a = load_assets(out)
     assert a.names == ["user/bracket", "user/knob"] and a.splits == ["train", "train"]
+    assert a.index("knob") == a.index("user/knob") == 1  # the short name, as for YCB scans
+    a.names.append("ycb/knob")  # a short name two meshes share is refused, not guessed
+    with pytest.raises(KeyError, match=r"'knob' could be \['user/knob', 'ycb/knob'\]"):
+        a.index("knob")
+    a.names.pop()
     assert a.sources == ["user", "user"] and manifest["counts"]["by_source"] == {"user": 2}
     assert any("knob.obj" in n for n in manifest["notes"])
     for path, mesh, obj, n_faces in zip(user_mesh_files, a.meshes, manifest["objects"], (12, 5120), strict=True):

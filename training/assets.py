@@ -1147,11 +1147,16 @@ class Assets:
         return torch.tensor([i for i, s in enumerate(self.splits) if split == "all" or s == split], dtype=torch.long)
 
     def index(self, name: str) -> int:
-        """Position of the mesh called ``name`` (a full name, or the part after ``ycb/`` for YCB scans)."""
-        for i, n in enumerate(self.names):
-            if n == name or n == f"ycb/{name}":
-                return i
-        raise KeyError(f"name: no mesh called {name!r} in the bundle (it has {len(self.names)} meshes)")
+        """Position of the mesh called ``name``: a full name, or the part after ``ycb/`` (YCB scans) or ``user/``
+        (your meshes) where only one mesh has it."""
+        if name in self.names:
+            return self.names.index(name)
+        hits = [i for i, n in enumerate(self.names) if n in (f"ycb/{name}", f"user/{name}")]
+        if len(hits) > 1:
+            raise KeyError(f"name: {name!r} could be {[self.names[i] for i in hits]}: give the full name")
+        if not hits:
+            raise KeyError(f"name: no mesh called {name!r} in the bundle (it has {len(self.names)} meshes)")
+        return hits[0]
 
 
 def demo_assets_path() -> Path:

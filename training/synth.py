@@ -97,8 +97,8 @@ class SynthConfig:
     the unseen-object benchmark ``"unseen"``."""
 
     target_names: tuple[str, ...] = ()
-    """Restrict targets to these bundle names (e.g. the 21 YCB-Video objects); others still occlude. Empty:
-    any object of ``split``."""
+    """Restrict targets to these bundle names (e.g. the 21 YCB-Video objects; ``ycb/`` and ``user/`` may be left
+    off where only one mesh has the rest); others still occlude. Empty: any object of ``split``."""
 
     image_size: tuple[int, int] = (480, 640)
     """(H, W) of the observed image, pixels."""
