@@ -180,10 +180,10 @@ def test_a_bundle_without_the_objects_to_draw_is_refused_before_the_run_starts(t
     with pytest.raises(MissingObjectsError, match=r"^config\.split: .*no 'train' objects \(it has 0 train and 2"):
         train(_cfg(tmp_path, "run"), device="cpu", assets_path=held_out, progress=False)
     assert not (tmp_path / "run").exists()
-    with pytest.raises(SystemExit, match=r"^deepim-warp train: synth\.target_names: \['knob'\] are not in the "
+    with pytest.raises(SystemExit, match=r"^deepim-warp train: synth\.target_names: \['nut'\] are not in the "
                                          r"bundle .*user/bracket, user/knob"):
         main(["train", "--preset", "tiny", "--out-dir", str(tmp_path / "cli"), "--device", "cpu", "--no-progress",
-              "--assets", str(held_out), "--synth.split", "unseen", "--synth.target-names", "knob"])
+              "--assets", str(held_out), "--synth.split", "unseen", "--synth.target-names", "nut"])
     assert not (tmp_path / "cli").exists()
 
 
