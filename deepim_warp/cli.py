@@ -412,6 +412,19 @@ def _read_rgb(path, flag: str):
                          f"{type(e).__name__}: {e}") from None
 
 
+def _check_depth_scale(scale: float) -> None:
+    if not scale > 0:
+        raise SystemExit(f"--depth-scale: expected metres per depth unit > 0 (0.001 for millimetres), got {scale}")
+
+
+def _check_depth_given(model, weights: Path, given: bool, needs: str) -> None:
+    """``--depth`` is given exactly when ``model`` is a depth variant (which needs ``needs``)."""
+    if model.config.use_depth and not given:
+        raise SystemExit(f"--depth: {weights.name} is a depth variant and needs {needs}")
+    if given and not model.config.use_depth:
+        raise SystemExit(f"--depth: given, but {weights.name} uses no depth; leave --depth out")
+
+
 def _depth_file(path: str, scale: float, size: tuple[int, int]) -> torch.Tensor:
     """``--depth``: a depth image (16-bit PNG and the like, times ``scale`` metres per unit) or a ``.npy``
     array already in metres, as an (H, W) float tensor; 0 where unknown."""
@@ -420,8 +433,7 @@ def _depth_file(path: str, scale: float, size: tuple[int, int]) -> torch.Tensor:
 
     if not Path(path).is_file():
         raise SystemExit(f"--depth: no depth file at {path}")
-    if not scale > 0:
-        raise SystemExit(f"--depth-scale: expected metres per depth unit > 0 (0.001 for millimetres), got {scale}")
+    _check_depth_scale(scale)
     try:
         if path.endswith(".npy"):
             d = np.load(path, allow_pickle=False).astype(np.float32)
@@ -470,10 +482,7 @@ def cmd_refine(args: argparse.Namespace) -> int:
     iters = args.iters if args.iters is not None else (trained_iterations(weights) or 4)
     try:
         model = load_model(weights, device)
-        if depth is None and model.config.use_depth:
-            raise SystemExit(f"--depth: {weights.name} is a depth variant and needs the observed depth image")
-        if depth is not None and not model.config.use_depth:
-            raise SystemExit(f"--depth: given, but {weights.name} uses no depth; leave --depth out")
+        _check_depth_given(model, weights, depth is not None, "the observed depth image")
         T, res = refine(image, K, meshes, T0, iters=iters, model=model, device=device, return_history=True,
                         depth=depth)
     except (ValueError, TypeError) as e:  # refine names the argument (K, pose0, iters, ...) in its message
@@ -544,8 +553,7 @@ _DEPTH_SUFFIXES = (".png", ".npy", ".tif", ".tiff")
 def _depth_files(folder: str, frames: list[Path], scale: float) -> list[Path]:
     """``--depth`` for track: a folder holding each frame's depth image, named by the frame's stem (``0001.png``
     or ``0001.npy`` for ``0001.jpg``); all are looked up before the first frame runs."""
-    if not scale > 0:
-        raise SystemExit(f"--depth-scale: expected metres per depth unit > 0 (0.001 for millimetres), got {scale}")
+    _check_depth_scale(scale)
     if not Path(folder).is_dir():
         raise SystemExit(f"--depth: expected a folder of depth images, one per frame, got {folder}")
     found, missing = [], []
@@ -647,11 +655,7 @@ def cmd_track(args: argparse.Namespace) -> int:
     device = _device(args.device)
     iters = args.iters if args.iters is not None else (trained_iterations(weights) or 4)
     model = load_model(weights, device)
-    if model.config.use_depth and depth_files is None:
-        raise SystemExit(f"--depth: {weights.name} is a depth variant and needs a folder of depth images, one per "
-                         "frame")
-    if depth_files is not None and not model.config.use_depth:
-        raise SystemExit(f"--depth: given, but {weights.name} uses no depth; leave --depth out")
+    _check_depth_given(model, weights, depth_files is not None, "a folder of depth images, one per frame")
     try:
         tracker = Tracker(meshes, K, T0, model=model, iters=iters, device=device, reinit=source,
                           window=args.window, max_rot_deg=args.max_rot_deg, max_trans_cm=args.max_trans_cm)
@@ -841,7 +845,8 @@ def build_parser() -> argparse.ArgumentParser:
     k = sub.add_parser("track", help="track objects through a sequence of frames", description=cmd_track.__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     k.add_argument("--frames", nargs="+", required=True,
-                   help="a folder of frames (sorted by file name) or the frame files in order (RGB)")
+                   help="a folder of frames (in name order, numbers by value: frame_2 before frame_10) or the "
+                        "frame files in order (RGB)")
     objects(k, "the first frame's initial poses, one per --mesh (as for refine)")
     k.add_argument("--reinit", default=None,
                    help="JSON {frame file name: [pose per --mesh or null]}: where a lost object restarts")
