@@ -36,7 +36,7 @@ import torch
 from PIL import Image
 from torch.utils.data import Dataset
 
-from deepim_warp.checks import check_finite, check_int, check_shape
+from deepim_warp.checks import check_finite, check_int, check_int_pair, check_shape
 from deepim_warp.files import atomic_write
 
 if TYPE_CHECKING:
@@ -570,16 +570,13 @@ def export_synthetic_bop(
     from deepim_warp.render import random_lights, render
 
     out = Path(out_dir)
-    if not isinstance(size, (tuple, list)) or len(size) != 2:
-        raise ValueError(f"size: expected (H, W), two positive ints, got {size!r}")
-    H, W = (check_int(s, "size", 1) for s in size)
+    H, W = check_int_pair(size, "size", 1)
     if not meshes:
         raise ValueError("meshes: expected at least one (obj_id, Mesh) pair, got none")
     ids = [int(o) for o, _ in meshes]
     if len(set(ids)) != len(ids) or min(ids) < 1:
         raise ValueError(f"meshes: expected distinct positive obj ids, got {ids}")
-    lo, hi = objects_per_image
-    lo, hi = check_int(lo, "objects_per_image", 1), check_int(hi, "objects_per_image", 1)
+    lo, hi = check_int_pair(objects_per_image, "objects_per_image", 1, "(min, max)")
     if lo > hi:
         raise ValueError(f"objects_per_image: expected (min, max) with 1 <= min <= max, got {objects_per_image!r}")
     if not 0 < depth_range[0] <= depth_range[1]:

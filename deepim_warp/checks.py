@@ -26,6 +26,7 @@ __all__ = [
     "check_finite",
     "check_float",
     "check_int",
+    "check_int_pair",
     "check_intrinsics",
     "check_number",
     "check_rotation",
@@ -95,6 +96,15 @@ def check_int(v: object, name: str, lower: int = 0, upper: int | None = None) ->
     if v < lower or (upper is not None and v > upper):
         raise ValueError(f"{name}: expected {want}, got {int(v)}")
     return int(v)
+
+
+def check_int_pair(v: object, name: str, lower: int = 0, what: str = "(H, W)",
+                   types: type | tuple[type, ...] = (tuple, list)) -> tuple[int, int]:
+    """Two integer settings given together (an image size, a ``(low, high)`` range): ``v`` a tuple or list
+    (``types``) of two, each checked by :func:`check_int` under ``name``; returned as a tuple of Python ints."""
+    if not isinstance(v, types) or len(v) != 2:
+        raise ValueError(f"{name}: expected {what}, two ints >= {lower}, got {v!r}")
+    return check_int(v[0], name, lower), check_int(v[1], name, lower)
 
 
 def check_shape(x: torch.Tensor, spec: Sequence[str | int], name: str) -> dict[str, int]:

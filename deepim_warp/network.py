@@ -96,7 +96,15 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from deepim_warp.checks import ShapeError, check_float, check_int, check_number, check_shape, checking_values
+from deepim_warp.checks import (
+    ShapeError,
+    check_float,
+    check_int,
+    check_int_pair,
+    check_number,
+    check_shape,
+    checking_values,
+)
 from deepim_warp.files import atomic_write
 from deepim_warp.fused import (
     bilinear_resize,
@@ -216,10 +224,7 @@ class NetworkConfig:
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}: expected a bool, got {getattr(self, name)!r}")
         check_number(self.width_mult, "width_mult")
-        size = self.input_size
-        if not isinstance(size, (tuple, list)) or len(size) != 2:
-            raise ValueError(f"input_size: expected a pair of ints (H, W), got {size!r}")
-        size = tuple(check_int(s, "input_size", 1) for s in size)
+        size = check_int_pair(self.input_size, "input_size", 1)
         if any(s % 32 for s in size):
             raise ValueError(f"input_size: expected H and W positive multiples of 32, got {size}")
         object.__setattr__(self, "input_size", size)

@@ -28,7 +28,7 @@ from deepim_warp.checks import (
     ShapeError,
     check_finite,
     check_float,
-    check_int,
+    check_int_pair,
     check_intrinsics,
     check_rotation,
     check_same_device,
@@ -249,9 +249,7 @@ def rotation_tolerance(dtype: torch.dtype) -> tuple[torch.dtype, float]:
 
 
 def _check_size(size) -> tuple[int, int]:
-    if not isinstance(size, (tuple, list)) or len(size) != 2:
-        raise ValueError(f"size: expected (H, W) as two positive ints, got {size!r}")
-    return check_int(size[0], "size", 1), check_int(size[1], "size", 1)
+    return check_int_pair(size, "size", 1)
 
 
 def _camera_vertices(mesh_set: MeshSet, T_co: torch.Tensor, mesh_ids: torch.Tensor) -> torch.Tensor:

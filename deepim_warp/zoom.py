@@ -32,7 +32,7 @@ from deepim_warp.checks import (
     ShapeError,
     check_finite,
     check_float,
-    check_int,
+    check_int_pair,
     check_intrinsics,
     check_number,
     check_same_device,
@@ -417,6 +417,4 @@ def _check_boxes(boxes: torch.Tensor) -> int:
 
 
 def _check_size(out_size: tuple[int, int]) -> tuple[int, int]:
-    if not isinstance(out_size, (tuple, list)) or len(out_size) != 2:
-        raise ValueError(f"out_size: expected (h, w), two positive ints, got {out_size!r}")
-    return check_int(out_size[0], "out_size", 1), check_int(out_size[1], "out_size", 1)
+    return check_int_pair(out_size, "out_size", 1, "(h, w)")

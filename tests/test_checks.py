@@ -102,3 +102,21 @@ def test_finite_is_isfinite(dtype):
                       float("inf"), float("-inf")], dtype=dtype)
     x = torch.cat([x, torch.randn(1000, generator=torch.Generator().manual_seed(0)).to(dtype) * 1e3])
     assert torch.equal(finite(x), torch.isfinite(x))
+
+
+def test_check_int_pair_takes_two_ints_as_a_tuple():
+    import numpy as np
+
+    from deepim_warp.checks import IntTypeError, check_int_pair
+
+    assert check_int_pair([480, np.int64(640)], "size", 1) == (480, 640)
+    assert type(check_int_pair((2, 3), "n", 1)[1]) is int
+    for bad in (480, (480,), (1, 2, 3), "ab"):
+        with pytest.raises(ValueError, match=r"^size: expected \(H, W\), two ints >= 1, got "):
+            check_int_pair(bad, "size", 1)
+    with pytest.raises(ValueError, match=r"^num: expected \(low, high\), two ints >= 1, got \[1, 2\]"):
+        check_int_pair([1, 2], "num", 1, "(low, high)", types=tuple)
+    with pytest.raises(ValueError, match=r"^size: expected an int >= 16, got 8"):
+        check_int_pair((8, 64), "size", 16)
+    with pytest.raises(IntTypeError, match="^size:"):
+        check_int_pair((True, 64), "size", 1)

@@ -47,7 +47,7 @@ from deepim_warp.kernels.raster import EMPTY_KEY
 from deepim_warp.training.assets import Assets
 from torch.profiler import record_function
 
-from deepim_warp.checks import check_float, check_int, check_shape, trusted
+from deepim_warp.checks import check_float, check_int, check_int_pair, check_shape, trusted
 from deepim_warp.geometry import angular_distance, euler_to_rotation_matrix, rotation_matrix_to_euler
 from deepim_warp.render import Light, project_vertices, random_lights, render, zbuffer
 from deepim_warp.transfer import to_device
@@ -197,11 +197,7 @@ class SynthConfig:
             raise ValueError(f"split: expected 'train', 'unseen' or 'all', got {self.split!r}")
         if not isinstance(self.target_names, tuple) or not all(isinstance(n, str) for n in self.target_names):
             raise ValueError(f"target_names: expected a tuple of str, got {self.target_names!r}")
-        s = self.image_size
-        if not (isinstance(s, tuple) and len(s) == 2):
-            raise ValueError(f"image_size: expected (H, W) ints >= 16, got {s!r}")
-        s = (check_int(s[0], "image_size", 16), check_int(s[1], "image_size", 16))
-        object.__setattr__(self, "image_size", s)
+        object.__setattr__(self, "image_size", check_int_pair(self.image_size, "image_size", 16, types=tuple))
         _pair(self.focal_px, "focal_px", lo=1e-6, ordered=False)
         _pair(self.principal_px, "principal_px", ordered=False)
         _unit(self.focal_jitter, "focal_jitter", hi=0.5)
@@ -213,10 +209,7 @@ class SynthConfig:
         _unit(self.center_margin, "center_margin", hi=0.49)
         _pair(self.occluder_overlap, "occluder_overlap", lo=0.0, hi=1.0)
         _pair(self.occluder_gap, "occluder_gap", lo=0.0)
-        n = self.num_objects
-        if not (isinstance(n, tuple) and len(n) == 2):
-            raise ValueError(f"num_objects: expected (low, high) ints with 1 <= low <= high, got {n!r}")
-        n = (check_int(n[0], "num_objects", 1), check_int(n[1], "num_objects", 1))
+        n = check_int_pair(self.num_objects, "num_objects", 1, "(low, high)", types=tuple)
         if n[0] > n[1]:
             raise ValueError(f"num_objects: expected (low, high) ints with 1 <= low <= high, got {n!r}")
         object.__setattr__(self, "num_objects", n)
