@@ -413,12 +413,25 @@ def _read_catalog(text: str) -> list[dict[str, str]]:
     return [entries[i] for i in sorted(entries)]
 
 
-def _colour_samples(tm_scene: trimesh.Scene, n: int,
+def _scene_geometry(scene: trimesh.Scene) -> tuple[list[trimesh.Trimesh], trimesh.Trimesh | None]:
+    """A loaded model's parts with triangles (placed by its scene graph) and their merged geometry (None: no
+    triangles)."""
+    geoms = [g for g in scene.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+    if not geoms:
+        return geoms, None
+    return geoms, trimesh.util.concatenate([trimesh.Trimesh(g.vertices, g.faces, process=False) for g in geoms])
+
+
+def _plain_colours(n: int) -> np.ndarray:
+    """(n, 3) uint8 colours of a mesh with no appearance of its own: :data:`~deepim_warp.mesh.DEFAULT_COLOR`."""
+    return np.tile(np.round(np.asarray(DEFAULT_COLOR) * 255).astype(np.uint8), (n, 1))
+
+
+def _colour_samples(geoms: list[trimesh.Trimesh], n: int,
                     rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, bool]:
-    """``n`` surface points of a loaded model (model frame), their colours in [0, 1] (textures baked; a part
-    with no appearance of its own is grey 0.7) and whether any part had an appearance of its own (a texture,
-    vertex or face colours, a material colour)."""
-    geoms = [g for g in tm_scene.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+    """``n`` surface points of a loaded model's parts (:func:`_scene_geometry`; model frame), their colours in
+    [0, 1] (textures baked; a part with no appearance of its own is ``DEFAULT_COLOR``) and whether any part had
+    an appearance of its own (a texture, vertex or face colours, a material colour)."""
     areas = np.array([g.area for g in geoms], np.float64)
     if not geoms or areas.sum() <= 0:
         return np.zeros((0, 3)), np.zeros((0, 3)), False
@@ -434,7 +447,7 @@ def _colour_samples(tm_scene: trimesh.Scene, n: int,
         pts.append((g.vertices[tri] * w[:, :, None]).sum(1))
         col = _surface_colour(g, tri, w)
         coloured |= col is not None
-        cols.append(np.full((len(tri), 3), 0.7) if col is None else col)
+        cols.append(np.tile(DEFAULT_COLOR, (len(tri), 1)) if col is None else col)
     return np.concatenate(pts), np.concatenate(cols), coloured
 
 
@@ -493,13 +506,11 @@ def _sh3d_model(zf: zipfile.ZipFile, entry: dict[str, str], faces: int, tmp: str
     folder = model.rsplit("/", 1)[0] + "/" if "/" in model else ""
     members = [n for n in zf.namelist() if n.startswith(folder) and not n.endswith("/")] if folder else [model]
     zf.extractall(tmp, members=members)
-    scene = trimesh.load(os.path.join(tmp, model), force="scene", process=False)
-    geoms = [g for g in scene.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
-    if not geoms:
+    geoms, whole = _scene_geometry(trimesh.load(os.path.join(tmp, model), force="scene", process=False))
+    if whole is None:
         raise ValueError("no triangles")
-    whole = trimesh.util.concatenate([trimesh.Trimesh(g.vertices, g.faces, process=False) for g in geoms])
     rng = np.random.default_rng(seed)
-    pts, cols, _ = _colour_samples(scene, 60_000, rng)
+    pts, cols, _ = _colour_samples(geoms, 60_000, rng)
 
     def placed(x: np.ndarray) -> np.ndarray:
         """Model frame -> catalogue frame (modelRotation), sized to width x height x depth, then z up."""
@@ -520,7 +531,7 @@ def _sh3d_model(zf: zipfile.ZipFile, entry: dict[str, str], faces: int, tmp: str
 
     v, f = decimate(to_object(np.asarray(whole.vertices, np.float64)), np.asarray(whole.faces), faces)
     if len(pts) == 0:
-        return v, f, np.full((len(v), 3), round(0.7 * 255), np.uint8)
+        return v, f, _plain_colours(len(v))
     return v, f, _transfer_colours(v, to_object(pts), cols)
 
 
@@ -687,10 +698,9 @@ def user_objects(
             scene = trimesh.load(path, force="scene", process=False, resolver=_resolver(path))
         except Exception as exc:  # trimesh raises whatever its loader for the format raises
             raise ValueError(f"paths: trimesh cannot read {path}: {type(exc).__name__}: {exc}") from None
-        geoms = [g for g in scene.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
-        if not geoms:
+        geoms, whole = _scene_geometry(scene)
+        if whole is None:
             raise ValueError(f"paths: {path} holds no triangles")
-        whole = trimesh.util.concatenate([trimesh.Trimesh(g.vertices, g.faces, process=False) for g in geoms])
         v0 = np.asarray(whole.vertices, np.float64) * scale
         if not np.isfinite(v0).all():
             raise ValueError(f"paths: {path} has {int((~np.isfinite(v0)).sum())} non-finite coordinates")
@@ -700,14 +710,14 @@ def user_objects(
         if len(f) == 0:
             raise ValueError(f"paths: {path} holds no triangles with an area")
         seed = zlib.crc32(name.encode())
-        pts, cols, coloured = _colour_samples(scene, 60_000, np.random.default_rng(seed))
+        pts, cols, coloured = _colour_samples(geoms, 60_000, np.random.default_rng(seed))
         if coloured:
             colors = _transfer_colours(v, pts * scale, cols)
         else:  # as refine draws the file (load_mesh's colour): training sees the object refine will render,
             # and the symmetry finder its shape (a procedural pattern would hide a plain part's symmetries)
             _note(notes, f"{path} has no colours, texture or material colour: packed a uniform grey "
                          f"{DEFAULT_COLOR[0]}, as load_mesh draws it")
-            colors = np.tile(np.round(np.asarray(DEFAULT_COLOR) * 255).astype(np.uint8), (len(v), 1))
+            colors = _plain_colours(len(v))
         records.append(ObjectRecord(
             name=name,
             split=split,
@@ -1091,7 +1101,7 @@ def _record_mesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, na
     tm = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64),
                          vertex_colors=np.asarray(colors, np.uint8), process=False)
     seed = zlib.crc32(name.encode())
-    return mesh_from_trimesh(tm, "m", n_points, torch.tensor([0.7, 0.7, 0.7]), name, seed, 1.0)
+    return mesh_from_trimesh(tm, "m", n_points, torch.tensor(DEFAULT_COLOR), name, seed, 1.0)
 
 
 @dataclass(eq=False)
@@ -1225,7 +1235,7 @@ def load_assets(
             vertex_colors=torch.from_numpy(a["mesh_colors"][vo[i]:vo[i + 1]].astype(np.float32) / 255.0),
             uvs=None,
             texture=None,
-            color=torch.tensor([0.7, 0.7, 0.7]),
+            color=torch.tensor(DEFAULT_COLOR),
             points=torch.from_numpy(a["mesh_points"][i].copy()),
             diameter=float(a["mesh_diameters"][i]),
             extents=torch.from_numpy((v.max(0) - v.min(0)).astype(np.float32)),
