@@ -27,9 +27,11 @@ from deepim_warp.training.assets import load_assets
 from deepim_warp.training.synth import SynthConfig
 
 from deepim_warp.bench import machine
+from deepim_warp.checks import trusted
 from deepim_warp.evaluate import synthetic_source
 from deepim_warp.files import atomic_write
 from deepim_warp.mesh import Mesh, mesh_from_trimesh
+from deepim_warp.metrics import add
 from deepim_warp.network import default_weights_path, load_model, trained_iterations
 from deepim_warp.refine import refine
 
@@ -46,10 +48,6 @@ def _moved(mesh: Mesh, d: np.ndarray) -> Mesh:
     tm = trimesh.Trimesh(mesh.vertices.double().numpy() + d, mesh.faces.numpy(), vertex_colors=colours,
                          process=False)
     return mesh_from_trimesh(tm, "m", 3000, torch.tensor([0.7, 0.7, 0.7]), f"{mesh.name}+{d.tolist()}", 0, 1.0)
-
-
-def _mean_distance(P: torch.Tensor, A: torch.Tensor, B: torch.Tensor) -> float:
-    return float(((P @ A[:3, :3].T + A[:3, 3]) - (P @ B[:3, :3].T + B[:3, 3])).norm(dim=1).mean())
 
 
 def _write_json(path: str, result: dict) -> None:
@@ -98,7 +96,7 @@ def main() -> None:
     for off in offsets:
         d = off / 100 * direction
         moved: dict[int, Mesh] = {}
-        add, passed, initial = [], [], []
+        errors, passed, initial = [], [], []
         t0 = time.perf_counter()
         for c in chunks:
             objs = c.obj.tolist()
@@ -109,12 +107,14 @@ def main() -> None:
             T = T.double().cpu()
             for b, i in enumerate(objs):
                 P = assets.meshes[i].points.double().cpu() + torch.as_tensor(d)  # the same physical points
-                add.append(_mean_distance(P, T[b], T_gt[b]))
-                initial.append(_mean_distance(P, T0[b].float().double(), T_gt[b]))
-                passed.append(add[-1] < 0.1 * assets.meshes[i].diameter)
-        row = {"offset_cm": off, "mean_add_cm": 100 * float(np.mean(add)), "median_add_cm": 100 * float(np.median(add)),
+                with trusted():  # (float32 poses in float64: rigid to float32's rounding, not float64's)
+                    errors.append(float(add(T[b][None], T_gt[b][None], P)))
+                    initial.append(float(add(T0[b].float().double()[None], T_gt[b][None], P)))
+                passed.append(errors[-1] < 0.1 * assets.meshes[i].diameter)
+        row = {"offset_cm": off, "mean_add_cm": 100 * float(np.mean(errors)),
+               "median_add_cm": 100 * float(np.median(errors)),
                "add_0.1d": 100 * float(np.mean(passed)), "initial_mean_add_cm": 100 * float(np.mean(initial)),
-               "scenes": len(add), "seconds": time.perf_counter() - t0}
+               "scenes": len(errors), "seconds": time.perf_counter() - t0}
         result["rows"].append(row)
         print(f"{off:>15.0f} cm {row['mean_add_cm']:>11.2f} {row['median_add_cm']:>9.2f} {row['add_0.1d']:>7.0f}% "
               f"{row['initial_mean_add_cm']:>10.2f}", flush=True)
