@@ -149,8 +149,10 @@ def load_mesh(
         seed: seed of the surface sampling.
 
     Returns:
-        A :class:`Mesh` in metres. Textures referenced by an MTL in another folder are resolved by trimesh
-        relative to the MTL file.
+        A :class:`Mesh` in metres. Its appearance is the file's: vertex or face colours, a texture (an MTL's
+        ``map_Kd``, resolved by trimesh relative to the MTL file; a glTF's base colour texture times its
+        ``baseColorFactor``, as glTF defines it), or a material colour (``Kd``, ``baseColorFactor``); else
+        ``color``.
 
     Raises:
         FileNotFoundError: the path does not exist. ValueError: empty mesh, non-finite vertices, faces out of
@@ -255,11 +257,11 @@ def mesh_from_trimesh(
         image = _material_image(visual.material) if has_uv else None
         if image is not None:
             uvs = torch.as_tensor(np.asarray(visual.uv, dtype=np.float32))
-            texture = image
+            texture = torch.as_tensor(image).permute(2, 0, 1).contiguous()
         else:
             base = _material_color(visual.material)
             if base is not None:
-                color = base
+                color = torch.as_tensor(base)
     elif isinstance(visual, trimesh.visual.ColorVisuals) and visual.kind in ("vertex", "face"):
         vc = np.asarray(visual.vertex_colors, dtype=np.float32)[:, :3] / 255.0
         vertex_colors = torch.as_tensor(vc)
@@ -361,31 +363,42 @@ def surface_barycentrics(area: np.ndarray, n: int, rng: np.random.Generator) -> 
     return idx, np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
 
 
-def _material_image(material) -> torch.Tensor | None:
-    """(3, H, W) float texture of a trimesh material (simple or PBR base colour), or None."""
+def _material_image(material, dtype=np.float32) -> np.ndarray | None:
+    """(H, W, 3) albedo texture in [0, 1] of a trimesh material, or None: a simple material's image, or a PBR
+    material's base colour texture times its ``baseColorFactor`` (glTF 2.0: the factor's RGB multiplies the
+    sampled texels; its alpha is not a colour and is dropped)."""
     image = getattr(material, "image", None)
+    factor = None
     if image is None:
         image = getattr(material, "baseColorTexture", None)
+        factor = getattr(material, "baseColorFactor", None)
     if image is None:
         return None
-    arr = np.asarray(image.convert("RGB"), dtype=np.float32) / 255.0
-    return torch.as_tensor(arr).permute(2, 0, 1).contiguous()
+    arr = np.asarray(image.convert("RGB"), dtype=dtype) / dtype(255.0)
+    if factor is not None:
+        arr = arr * _rgb01(factor, dtype)
+    return arr
 
 
-def _material_color(material) -> torch.Tensor | None:
-    """Uniform diffuse/base colour of a material without a texture image, or None."""
+def _material_color(material, dtype=np.float32) -> np.ndarray | None:
+    """(3,) uniform diffuse/base colour in [0, 1] of a material without a texture image, or None."""
     c = getattr(material, "diffuse", None)
     if c is None:
         c = getattr(material, "baseColorFactor", None)
     if c is None:
         return None
+    return _rgb01(c, dtype)
+
+
+def _rgb01(c, dtype=np.float32) -> np.ndarray:
+    """(3,) RGB in [0, 1] of a material colour (RGB or RGBA)."""
     raw = np.asarray(c)
-    rgb = raw[:3].astype(np.float32)
+    rgb = raw[:3].astype(dtype)
     # The scale follows the type, never the values: trimesh keeps material colours as integers in 0-255 (an
     # MTL's Kd of 0.004 becomes 1, a near-black that must stay near-black), floats are in [0, 1] already.
     if np.issubdtype(raw.dtype, np.integer):
-        rgb = rgb / np.float32(255.0)
-    return torch.as_tensor(np.clip(rgb, 0.0, 1.0))
+        rgb = rgb / dtype(255.0)
+    return np.clip(rgb, 0.0, 1.0)
 
 
 class MeshSet:

@@ -98,6 +98,27 @@ def user_mesh_files(tmp_path) -> list[str]:
     return paths
 
 
+@pytest.fixture
+def textured_glb_with_factor(tmp_path):
+    """A sphere whose PBR base colour texture is (200, 100, 255) on the image's left half, mapped to x < 0, and
+    (50, 250, 10) on the right, with baseColorFactor (128, 255, 51) / 255; returns the two halves' albedo that
+    glTF defines, texel times factor, (2, 3) in [0, 1], with the file's path."""
+    import numpy as np
+    import trimesh
+    from PIL import Image
+
+    s = trimesh.creation.icosphere(subdivisions=3, radius=0.04)
+    uv = np.stack([np.where(s.vertices[:, 0] < 0, 0.25, 0.75), np.full(len(s.vertices), 0.5)], 1)
+    img = np.zeros((8, 16, 3), np.uint8)
+    img[:, :8], img[:, 8:] = [200, 100, 255], [50, 250, 10]
+    factor = np.array([128, 255, 51, 255], np.uint8)
+    mat = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(img), baseColorFactor=factor)
+    visual = trimesh.visual.TextureVisuals(uv=uv, material=mat)
+    path = str(tmp_path / "factor.glb")
+    trimesh.Trimesh(s.vertices, s.faces, visual=visual, process=False).export(path)
+    return path, np.array([[200, 100, 255], [50, 250, 10]]) / 255 * factor[:3] / 255
+
+
 @pytest.fixture(scope="session")
 def weights(tmp_path_factory) -> str:
     """A tiny randomly initialised network file whose pose heads are perturbed, so refinement moves the

@@ -252,7 +252,10 @@ def test_your_own_meshes_keep_their_textures(tmp_path):
     uv = np.stack([np.where(s.vertices[:, 0] < 0, 0.25, 0.75), np.full(len(s.vertices), 0.5)], 1)
     img = np.zeros((8, 16, 3), np.uint8)
     img[:, :8, 1], img[:, 8:, 2] = 255, 255
-    visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(img))
+    # A white diffuse: trimesh writes a plain material's diffuse (0.4 grey by default) as the glTF
+    # baseColorFactor, which multiplies the texture.
+    material = trimesh.visual.material.SimpleMaterial(image=Image.fromarray(img), diffuse=[255, 255, 255, 255])
+    visual = trimesh.visual.TextureVisuals(uv=uv, material=material)
     trimesh.Trimesh(s.vertices, s.faces, visual=visual, process=False).export(tmp_path / "ball.glb")
     (r,) = user_objects([tmp_path / "ball.glb"], faces=300)
     assert r.name == "user/ball" and r.source == "user" and r.split == "train" and len(r.faces) <= 315
@@ -261,6 +264,16 @@ def test_your_own_meshes_keep_their_textures(tmp_path):
     assert (r.colors[left] == [0, 255, 0]).all() and (r.colors[right] == [0, 0, 255]).all()
     (held_out,) = user_objects([tmp_path / "ball.glb"], faces=300, split="unseen")
     assert held_out.split == "unseen"
+
+
+def test_your_own_gltf_bakes_texture_times_factor_as_load_mesh_reads_it(textured_glb_with_factor):
+    # The bake and load_mesh share one reading of a material: trained on in the colours refine draws it in.
+    path, halves = textured_glb_with_factor
+    (r,) = user_objects([path], faces=300)
+    left, right = r.vertices[:, 0] < -0.01, r.vertices[:, 0] > 0.01
+    assert left.sum() > 10 and right.sum() > 10
+    assert (r.colors[left] == np.round(halves[0] * 255)).all()
+    assert (r.colors[right] == np.round(halves[1] * 255)).all()
 
 
 def test_your_own_meshes_that_cannot_be_packed_name_the_file(tmp_path, user_mesh_files):

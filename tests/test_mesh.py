@@ -241,10 +241,10 @@ def test_material_colour_scale_follows_the_dtype(tmp_path):
     mesh = load_mesh(tmp_path / "m.obj")
     assert mesh.appearance == "uniform"
     assert torch.allclose(mesh.color, torch.tensor([0.004, 0.0, 0.004]), atol=1 / 255)
-    assert torch.equal(_material_color(SimpleNamespace(diffuse=np.array([255, 128, 0, 255], np.uint8))),
-                       torch.tensor([1.0, 128 / 255, 0.0]))
+    ints = _material_color(SimpleNamespace(diffuse=np.array([255, 128, 0, 255], np.uint8)))
+    assert ints.dtype == np.float32 and np.array_equal(ints, np.float32([255, 128, 0]) / np.float32(255))
     floats = _material_color(SimpleNamespace(diffuse=np.array([0.2, 0.4, 1.0, 1.0])))
-    assert torch.allclose(floats, torch.tensor([0.2, 0.4, 1.0]))
+    np.testing.assert_allclose(floats, [0.2, 0.4, 1.0], rtol=1e-6)
 
 
 def test_material_colour_without_uvs_is_kept(tmp_path):
@@ -263,6 +263,16 @@ def test_material_colour_without_uvs_is_kept(tmp_path):
     glb = load_mesh(tmp_path / "b.glb", color=(0.5, 0.5, 0.5))
     assert glb.appearance == "uniform"
     assert torch.allclose(glb.color, torch.tensor([1.0, 0.0, 0.2]), atol=1 / 255)
+
+
+def test_gltf_base_colour_factor_multiplies_the_texture(textured_glb_with_factor):
+    # glTF 2.0: base colour = baseColorFactor * baseColorTexture. The factor was dropped where a texture came,
+    # so the sphere drew as (200, 100, 255) where the file says (100, 100, 51).
+    path, halves = textured_glb_with_factor
+    mesh = load_mesh(path)
+    assert mesh.appearance == "texture" and mesh.texture.shape == (3, 8, 16)
+    assert torch.allclose(mesh.texture[:, 4, 2], torch.as_tensor(halves[0], dtype=torch.float32), atol=1e-6)
+    assert torch.allclose(mesh.texture[:, 4, 12], torch.as_tensor(halves[1], dtype=torch.float32), atol=1e-6)
 
 
 @pytest.mark.parametrize(("kw", "name"), [

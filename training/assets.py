@@ -65,6 +65,8 @@ from deepim_warp.mesh import (
     Mesh,
     MeshSet,
     _diameter,
+    _material_color,
+    _material_image,
     _resolver,
     check_metric_size,
     corner_normals,
@@ -459,20 +461,19 @@ def _surface_colour(g: trimesh.Trimesh, tri: np.ndarray, w: np.ndarray) -> np.nd
         mat = visual.material
         if _stand_in_material(mat):
             return None
-        image = getattr(mat, "image", None)
-        if image is None:
-            image = getattr(mat, "baseColorTexture", None)
+        # The texture and the material colour exactly as load_mesh reads them, so a file is trained on in the
+        # colours refine draws it in.
         uv = visual.uv
-        if image is not None and uv is not None and len(uv) == len(g.vertices):
-            img = np.asarray(image.convert("RGB"), np.float64) / 255.0
+        img = _material_image(mat, np.float64) if uv is not None and len(uv) == len(g.vertices) else None
+        if img is not None:
             h, wd = img.shape[:2]
             uvp = (uv[tri] * w[:, :, None]).sum(1)
             col = np.clip((np.remainder(uvp[:, 0], 1.0) * wd).astype(int), 0, wd - 1)
             row = np.clip(((1.0 - np.remainder(uvp[:, 1], 1.0)) * h).astype(int), 0, h - 1)
             return img[row, col]
-        main = getattr(mat, "main_color", None)
-        if main is not None:
-            return np.repeat(np.asarray(main, np.float64)[None, :3] / 255.0, len(tri), 0)
+        base = _material_color(mat, np.float64)
+        if base is not None:
+            return np.repeat(base[None], len(tri), 0)
     elif isinstance(visual, trimesh.visual.ColorVisuals) and visual.kind in ("vertex", "face"):
         vc = np.asarray(visual.vertex_colors, np.float64)[:, :3] / 255.0
         return (vc[tri] * w[:, :, None]).sum(1)
