@@ -49,7 +49,8 @@ upsampled copies, which DeepIM does not use:
 
 Initialisation. The paper starts from pretrained FlowNetS weights; none can be downloaded here, so every
 layer is initialised from scratch: convolutions, deconvolutions and the two hidden FC layers with Kaiming
-normal (fan-in, LeakyReLU slope 0.1), biases zero; the 1x1 auxiliary convs with Kaiming normal for a linear
+normal (fan-in, LeakyReLU slope 0.1; a deconvolution's fan-in is the taps one output sums, input channels
+times (4 / 2)^2), biases zero; the 1x1 auxiliary convs with Kaiming normal for a linear
 output. As in the paper, the conv1 weights of the mask channels (and, for the depth variant, of the depth
 channels) start at zero; conv1's RGB weights are drawn with the fan-in of the 6 RGB channels only. The
 quaternion head starts at the identity (weight 0, bias (1, 0, 0, 0)) and the translation head at zero
@@ -357,7 +358,14 @@ class DeepIMNet(nn.Module):
 
     def _init_weights(self) -> None:
         for m in self.modules():
-            if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d, nn.Linear)):
+            if isinstance(m, nn.ConvTranspose2d):
+                # torch's fan-in of a transposed conv's (in, out, kh, kw) weight is out * kh * kw; an output
+                # pixel sums in * (kh / sh) * (kw / sw) taps (1024 * 2 * 2 for deconv5, not 512 * 4 * 4).
+                taps = m.in_channels * m.kernel_size[0] * m.kernel_size[1] // (m.stride[0] * m.stride[1])
+                gain = nn.init.calculate_gain("leaky_relu", _LEAK)
+                nn.init.normal_(m.weight, 0.0, gain / math.sqrt(taps))
+                nn.init.zeros_(m.bias)
+            elif isinstance(m, (nn.Conv2d, nn.Linear)):
                 nn.init.kaiming_normal_(m.weight, a=_LEAK, mode="fan_in", nonlinearity="leaky_relu")
                 nn.init.zeros_(m.bias)
         # conv1: draw the RGB weights with the fan-in of the 6 RGB channels, zero the mask/depth ones.

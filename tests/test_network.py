@@ -106,6 +106,21 @@ def test_heads_start_at_identity_and_zero():
     assert torch.equal(net.quat_head.bias, torch.tensor([[1.0, 0, 0, 0]]).expand(4, 4))
 
 
+@pytest.mark.parametrize("width_mult", [0.25, 1.0])
+def test_deconvolutions_keep_the_kaiming_variance(width_mult):
+    # Kaiming fan-in: a unit-variance input gives pre-activation variance gain^2 = 2 / (1 + 0.1^2). torch's
+    # fan-in for a transposed conv (out * 4 * 4) is not the taps an output sums (in * 2 * 2): deconv5,
+    # which halves the channels, started at half that variance.
+    net = DeepIMNet(NetworkConfig(width_mult=width_mult, aux_heads=True))
+    gen = torch.Generator().manual_seed(0)
+    for name in ("deconv5", "deconv4"):
+        m = net.aux[name]
+        x = torch.randn(2, m.in_channels, 8, 8, generator=gen)
+        with torch.no_grad():
+            y = m(x)[:, :, 1:-1, 1:-1]  # the border sums fewer taps
+        assert y.var().item() == pytest.approx(2 / (1 + 0.1**2), rel=0.05), name
+
+
 def test_wrong_input_raises_naming_x(gen):
     net = _net()
     with pytest.raises(ShapeError, match=r"^x: .*input_size=\(64, 64\)"):
