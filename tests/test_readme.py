@@ -1,0 +1,71 @@
+"""The README's Python examples run as written, on stand-in files of the names they use."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+from PIL import Image
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _python_blocks() -> list[str]:
+    return re.findall(r"^```python\n(.*?)^```", README.read_text(), flags=re.S | re.M)
+
+
+def _write_stand_ins(K: np.ndarray, T_true: np.ndarray, T_init: np.ndarray) -> None:
+    """``obj_000005.ply`` (a 60 x 40 x 90 mm box, millimetres, a colour per corner), ``rgb.png`` (that box
+    at ``T_true`` on grey) and ``pose0.txt`` (``T_init``, row-major)."""
+    from deepim_warp.mesh import load_mesh
+    from deepim_warp.render import render
+
+    box = trimesh.creation.box(extents=(60.0, 40.0, 90.0))
+    corners = (box.vertices > 0).astype(int) @ np.array([1, 2, 4])  # 0..7, one colour per corner
+    palette = np.array([[230, 40, 40], [40, 200, 60], [40, 70, 230], [230, 200, 40],
+                        [200, 60, 200], [40, 200, 210], [250, 250, 250], [60, 60, 60]])
+    box.visual.vertex_colors = np.c_[palette[corners], np.full(8, 255)].astype(np.uint8)
+    box.export("obj_000005.ply")
+    out = render(load_mesh("obj_000005.ply", units="mm"), torch.as_tensor(T_true, dtype=torch.float32)[None],
+                 torch.as_tensor(K, dtype=torch.float32), size=(480, 640))
+    rgb = torch.where(out.mask > 0, out.rgb, torch.full_like(out.rgb, 0.45))[0]
+    Image.fromarray((rgb.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)).save("rgb.png")
+    np.savetxt("pose0.txt", T_init.reshape(1, 16))
+
+
+def test_the_readme_has_the_examples_this_test_runs():
+    blocks = _python_blocks()
+    assert len(blocks) == 2, "a new Python example in the README: give it its stand-ins here"
+    assert 'load_mesh("obj_000005.ply"' in blocks[0] and "refine(image, K, mesh, pose0" in blocks[1]
+
+
+def test_readme_python_examples_run_as_written(tmp_path, monkeypatch):
+    from deepim_warp.geometry import euler_to_rotation_matrix
+
+    monkeypatch.chdir(tmp_path)
+    torch.manual_seed(0)
+    K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
+    T_true = np.eye(4)
+    T_true[:3, :3] = euler_to_rotation_matrix(torch.tensor([0.5, -0.4, 0.3], dtype=torch.float64)).numpy()
+    T_true[:3, 3] = (0.02, -0.01, 0.6)
+    T_init = T_true.copy()
+    T_init[:3, :3] = euler_to_rotation_matrix(torch.tensor([0.1, -0.08, 0.06], dtype=torch.float64)).numpy() \
+        @ T_true[:3, :3]
+    T_init[:3, 3] += (0.01, -0.008, 0.03)
+    _write_stand_ins(K, T_true, T_init)
+
+    ns: dict = {}
+    for i, code in enumerate(_python_blocks()):
+        exec(compile(code, f"README.md, Python example {i + 1}", "exec"), ns)
+    # the render example: the shapes its comment states
+    out = ns["out"]
+    assert out.rgb.shape == (1, 3, 480, 640) and out.depth.shape == out.mask.shape == (1, 1, 480, 640)
+    # the refine example: a (4, 4) numpy pose, closer to the truth than pose0 (ADD over the box's points)
+    T_co, res = ns["T_co"], ns["res"]
+    assert isinstance(T_co, np.ndarray) and T_co.shape == (4, 4) and not bool(res.outside)
+    pts = ns["mesh"].points.double().numpy()
+    add = lambda T: np.linalg.norm(pts @ (T[:3, :3] - T_true[:3, :3]).T + (T[:3, 3] - T_true[:3, 3]), axis=1).mean()
+    assert add(T_co) < 0.5 * add(T_init), (add(T_init), add(T_co))
