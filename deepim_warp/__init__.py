@@ -8,6 +8,7 @@ images ``(B, 3, H, W)`` in [0, 1], masks and depth ``(B, 1, H, W)``, depth 0 whe
 from deepim_warp import geometry, metrics, symmetry
 from deepim_warp.bop import BopDataset, BopResult, read_bop_results, write_bop_results
 from deepim_warp.checks import ShapeError
+from deepim_warp.evaluate import draw_poses
 from deepim_warp.mesh import Mesh, load_mesh
 from deepim_warp.network import DeepIMNet, NetworkConfig, load_model, save_model
 from deepim_warp.refine import RefineResult, refine
@@ -26,6 +27,7 @@ __all__ = [
     "RenderOutput",
     "ShapeError",
     "__version__",
+    "draw_poses",
     "geometry",
     "load_mesh",
     "load_model",

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from deepim_warp.checks import check_int
+from deepim_warp.checks import ShapeError, check_int
 from deepim_warp.files import atomic_write
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.metrics import Evaluator
@@ -52,6 +52,7 @@ __all__ = [
     "bop_source",
     "contours",
     "draw_contours",
+    "draw_poses",
     "evaluate_source",
     "overlay_grid",
     "pose_contours",
@@ -387,6 +388,52 @@ def draw_contours(image: torch.Tensor, meshes: Sequence[Mesh] | MeshSet, T: torc
     for i in range(n):
         out[:, edges[i]] = torch.tensor(colours[i], dtype=out.dtype, device=out.device)[:, None]
     return out
+
+
+def draw_poses(image, K, mesh: Mesh | Sequence[Mesh], poses, colour: Sequence[float] = GREEN,
+               line_width: int = 2, *, layout: str = "auto") -> np.ndarray:
+    """A picture of poses: ``image`` with each object's silhouette contour at its pose drawn in ``colour``.
+
+    It takes what :func:`~deepim_warp.refine.refine` takes and gives, so a refinement is looked at in one
+    line, and its result goes back in to draw more poses over it::
+
+        pic = draw_poses(draw_poses(image, K, mesh, pose0, colour=RED), K, mesh, T_co)  # before red, after green
+        PIL.Image.fromarray(pic).save("refined.png")
+
+    Args:
+        image: one RGB image, ``(H, W, 3)`` or ``(3, H, W)``, uint8 or float in [0, 1], numpy or torch
+            (``layout`` as in refine, for a shape that fits both).
+        K: ``(3, 3)`` intrinsics in pixels.
+        mesh: a :class:`~deepim_warp.mesh.Mesh` for every object, or a list of ``B`` (one per pose).
+        poses: ``(4, 4)`` or ``(B, 4, 4)`` ``T_co`` in metres (an object less than 1 cm in front of the
+            camera draws nothing).
+        colour: RGB in [0, 1] (``evaluate.RED``, ``evaluate.GREEN``).
+        line_width: contour width in pixels, >= 1.
+
+    Returns:
+        ``(H, W, 3)`` uint8 numpy array.
+    """
+    from deepim_warp.refine import _prepare_images, _prepare_K, _prepare_meshes, _prepare_pose
+
+    if layout not in ("auto", "CHW", "HWC"):
+        raise ValueError(f"layout: expected 'auto', 'CHW' or 'HWC', got {layout!r}")
+    img, _ = _prepare_images(image, layout, torch.device("cpu"))
+    if img.shape[0] != 1:
+        raise ShapeError(f"image: draw_poses draws on one image, got {img.shape[0]} (shape {tuple(img.shape)}, as CHW)")
+    T, _, _ = _prepare_pose(poses, "poses")
+    B = T.shape[0]
+    Kt = _prepare_K(K, 1, B, torch.zeros(B, dtype=torch.int64), torch.device("cpu"))
+    mesh_set, mesh_ids = _prepare_meshes(mesh, B, torch.device("cpu"))
+    try:
+        c = [float(v) for v in colour]
+    except (TypeError, ValueError):
+        raise TypeError(f"colour: expected 3 numbers (RGB in [0, 1]), got {colour!r}") from None
+    if len(c) != 3 or not all(0.0 <= v <= 1.0 for v in c):
+        raise ValueError(f"colour: expected 3 numbers in [0, 1] (RGB; divide 0-255 values by 255), got {colour!r}")
+    line_width = check_int(line_width, "line_width", 1)
+    edge = pose_contours(mesh_set, T, Kt, mesh_ids[:, 0], tuple(img.shape[-2:]), line_width).any(0)
+    out = torch.where(edge, torch.tensor(c).view(3, 1, 1), img[0])
+    return (out.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
 
 
 def overlay_grid(tiles: torch.Tensor, ncols: int = 4, pad: int = 4) -> np.ndarray:

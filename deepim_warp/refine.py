@@ -812,23 +812,23 @@ def _check_model_device(net: DeepIMNet, dev: torch.device) -> None:
         )
 
 
-def _prepare_pose(pose0) -> tuple[torch.Tensor, tuple[int, ...], str]:
+def _prepare_pose(pose0, name: str = "pose0") -> tuple[torch.Tensor, tuple[int, ...], str]:
     kind = "numpy" if isinstance(pose0, np.ndarray) else "torch" if isinstance(pose0, torch.Tensor) else None
     if kind is None:
         raise TypeError(
-            f"pose0: expected a (4, 4) or (B, 4, 4) numpy array or torch tensor, got {type(pose0).__name__}"
+            f"{name}: expected a (4, 4) or (B, 4, 4) numpy array or torch tensor, got {type(pose0).__name__}"
         )
-    T = _to_tensor(pose0, "pose0")
+    T = _to_tensor(pose0, name)
     if T.dim() not in (2, 3):
-        raise ShapeError(f"pose0: expected shape (4, 4) or (B, 4, 4), got {tuple(T.shape)}")
-    check_shape(T, ("...", 4, 4), "pose0")
+        raise ShapeError(f"{name}: expected shape (4, 4) or (B, 4, 4), got {tuple(T.shape)}")
+    check_shape(T, ("...", 4, 4), name)
     # Poses often come from float32 sources or rounded text files (BOP): accept rotation blocks that are
     # orthonormal to 1e-4 whatever the dtype; the computation re-orthonormalises them (_orthonormalise).
-    check_pose(T, "pose0", atol=ROTATION_ATOL)  # as render() accepts T_co
+    check_pose(T, name, atol=ROTATION_ATOL)  # as render() accepts T_co
     lead = tuple(T.shape[:-2])
     T = T.detach().reshape(-1, 4, 4)
     if T.shape[0] == 0:
-        raise ShapeError(f"pose0: expected at least one pose, got shape {tuple(pose0.shape)}")
+        raise ShapeError(f"{name}: expected at least one pose, got shape {tuple(pose0.shape)}")
     return T, lead, kind
 
 

@@ -178,3 +178,66 @@ def test_draw_contours_paints_each_objects_contour_in_its_colour():
     assert (got[:, edges[1]] == torch.tensor([0, 0, 1.0])[:, None]).all()
     off = ~(edges[0] | edges[1])
     assert torch.equal(got[:, off], image[:, off]) and not torch.equal(got, image)
+
+
+def _two_objects():
+    meshes = builtin_meshes()[:2]
+    K = np.array([[120.0, 0, 47.5], [0, 120.0, 35.5], [0, 0, 1]])
+    T = np.tile(np.eye(4), (2, 1, 1))
+    T[:, :3, 3] = [[-0.06, 0.0, 0.5], [0.05, 0.0, 0.5]]
+    return meshes, K, T
+
+
+def test_draw_poses_draws_the_rendered_silhouettes_outline():
+    # Independent of the contour code: render()'s own mask, its outline found by a numpy 3x3 erosion.
+    from deepim_warp import draw_poses, render
+
+    meshes, K, T = _two_objects()
+    image = np.full((72, 96, 3), 128, np.uint8)
+    got = draw_poses(image, K, meshes, T, colour=(1.0, 0.0, 1.0), line_width=1)
+    assert got.dtype == np.uint8 and got.shape == (72, 96, 3)
+    mask = render(meshes, torch.as_tensor(T, dtype=torch.float32)[None], torch.as_tensor(K, dtype=torch.float32),
+                  size=(72, 96)).mask[0, 0].numpy() > 0.5
+    pad = np.pad(mask, 1)
+    interior = np.ones_like(mask)
+    for dy in (0, 1, 2):
+        for dx in (0, 1, 2):
+            interior &= pad[dy:dy + 72, dx:dx + 96]
+    outline = mask & ~interior
+    drawn = (got == [255, 0, 255]).all(-1)
+    assert outline.sum() > 60 and np.array_equal(drawn, outline)
+    assert (got[~drawn] == 128).all()
+
+
+def test_draw_poses_takes_what_refine_takes_and_its_own_output():
+    from deepim_warp import draw_poses
+
+    meshes, K, T = _two_objects()
+    rgb = torch.rand(3, 72, 96, generator=torch.Generator().manual_seed(0))
+    hwc = (rgb.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
+    # float CHW torch and uint8 HWC numpy draw the same picture; one Mesh serves every pose
+    assert np.array_equal(draw_poses(rgb, torch.as_tensor(K), meshes, torch.as_tensor(T)),
+                          draw_poses(hwc, K, meshes, T))
+    one = draw_poses(hwc, K, meshes[0], T[0])
+    both = draw_poses(one, K, meshes[0], T[1], colour=(1.0, 0.0, 0.0))
+    red = (both == [255, 0, 0]).all(-1)
+    assert red.sum() > 20 and np.array_equal((both != one).any(-1), red)  # drawn over, nothing else changed
+
+
+@pytest.mark.parametrize(("kw", "exc", "match"), [
+    (dict(image=np.zeros((2, 72, 96, 3), np.uint8)), ValueError, r"^image: draw_poses draws on one image, got 2"),
+    (dict(colour=(255, 0, 0)), ValueError, r"^colour: .*divide 0-255 values by 255"),
+    (dict(colour="red"), TypeError, r"^colour:"),
+    (dict(poses=np.ones((2, 4, 4))), ValueError, r"^poses:"),
+    (dict(mesh=[None, None]), TypeError, r"^mesh\[0\]"),
+    (dict(K=np.eye(2)), ValueError, r"^K:"),
+    (dict(line_width=0), ValueError, r"^line_width:"),
+    (dict(layout="hwc"), ValueError, r"^layout:"),
+])
+def test_draw_poses_names_a_bad_argument(kw, exc, match):
+    from deepim_warp import draw_poses
+
+    meshes, K, T = _two_objects()
+    args = dict(image=np.zeros((72, 96, 3), np.uint8), K=K, mesh=meshes, poses=T) | kw
+    with pytest.raises(exc, match=match):
+        draw_poses(**args)

@@ -69,3 +69,5 @@ def test_readme_python_examples_run_as_written(tmp_path, monkeypatch):
     pts = ns["mesh"].points.double().numpy()
     add = lambda T: np.linalg.norm(pts @ (T[:3, :3] - T_true[:3, :3]).T + (T[:3, 3] - T_true[:3, 3]), axis=1).mean()
     assert add(T_co) < 0.5 * add(T_init), (add(T_init), add(T_co))
+    picture = np.asarray(Image.open("refined.png"))
+    assert picture.shape == (480, 640, 3) and (picture == [255, 0, 0]).all(-1).sum() > 100
