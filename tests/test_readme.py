@@ -17,9 +17,10 @@ def _python_blocks() -> list[str]:
     return re.findall(r"^```python\n(.*?)^```", README.read_text(), flags=re.S | re.M)
 
 
-def _write_stand_ins(K: np.ndarray, T_true: np.ndarray, T_init: np.ndarray) -> None:
+def _write_stand_ins(K: np.ndarray, T_true: np.ndarray, T_init: np.ndarray, T_frames: list[np.ndarray]) -> None:
     """``obj_000005.ply`` (a 60 x 40 x 90 mm box, millimetres, a colour per corner), ``rgb.png`` (that box
-    at ``T_true`` on grey) and ``pose0.txt`` (``T_init``, row-major)."""
+    at ``T_true`` on grey), ``pose0.txt`` (``T_init``, row-major) and ``frames/frame_0001.png``, ... (the box
+    at each of ``T_frames``)."""
     from deepim_warp.mesh import load_mesh
     from deepim_warp.render import render
 
@@ -29,17 +30,21 @@ def _write_stand_ins(K: np.ndarray, T_true: np.ndarray, T_init: np.ndarray) -> N
                         [200, 60, 200], [40, 200, 210], [250, 250, 250], [60, 60, 60]])
     box.visual.vertex_colors = np.c_[palette[corners], np.full(8, 255)].astype(np.uint8)
     box.export("obj_000005.ply")
-    out = render(load_mesh("obj_000005.ply", units="mm"), torch.as_tensor(T_true, dtype=torch.float32)[None],
-                 torch.as_tensor(K, dtype=torch.float32), size=(480, 640))
-    rgb = torch.where(out.mask > 0, out.rgb, torch.full_like(out.rgb, 0.45))[0]
-    Image.fromarray((rgb.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)).save("rgb.png")
+    mesh = load_mesh("obj_000005.ply", units="mm")
+    Path("frames").mkdir()
+    for path, T in [("rgb.png", T_true)] + [(f"frames/frame_{i + 1:04d}.png", T) for i, T in enumerate(T_frames)]:
+        out = render(mesh, torch.as_tensor(T, dtype=torch.float32)[None], torch.as_tensor(K, dtype=torch.float32),
+                     size=(480, 640))
+        rgb = torch.where(out.mask > 0, out.rgb, torch.full_like(out.rgb, 0.45))[0]
+        Image.fromarray((rgb.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)).save(path)
     np.savetxt("pose0.txt", T_init.reshape(1, 16))
 
 
 def test_the_readme_has_the_examples_this_test_runs():
     blocks = _python_blocks()
-    assert len(blocks) == 2, "a new Python example in the README: give it its stand-ins here"
+    assert len(blocks) == 3, "a new Python example in the README: give it its stand-ins here"
     assert 'load_mesh("obj_000005.ply"' in blocks[0] and "refine(image, K, mesh, pose0" in blocks[1]
+    assert 'Path("frames").glob("*.png")' in blocks[2] and "tracker.step(" in blocks[2]
 
 
 def test_readme_python_examples_run_as_written(tmp_path, monkeypatch):
@@ -55,7 +60,15 @@ def test_readme_python_examples_run_as_written(tmp_path, monkeypatch):
     T_init[:3, :3] = euler_to_rotation_matrix(torch.tensor([0.1, -0.08, 0.06], dtype=torch.float64)).numpy() \
         @ T_true[:3, :3]
     T_init[:3, 3] += (0.01, -0.008, 0.03)
-    _write_stand_ins(K, T_true, T_init)
+    # three frames: the box moves 1 cm a frame and turns 3 degrees about z
+    T_frames = []
+    for i in range(1, 4):
+        T = T_true.copy()
+        T[:3, :3] = euler_to_rotation_matrix(torch.tensor([0.0, 0.0, 0.05 * i], dtype=torch.float64)).numpy() \
+            @ T_true[:3, :3]
+        T[:3, 3] += (0.01 * i, 0.0, 0.0)
+        T_frames.append(T)
+    _write_stand_ins(K, T_true, T_init, T_frames)
 
     ns: dict = {}
     for i, code in enumerate(_python_blocks()):
@@ -67,7 +80,14 @@ def test_readme_python_examples_run_as_written(tmp_path, monkeypatch):
     T_co, res = ns["T_co"], ns["res"]
     assert isinstance(T_co, np.ndarray) and T_co.shape == (4, 4) and not bool(res.outside)
     pts = ns["mesh"].points.double().numpy()
-    add = lambda T: np.linalg.norm(pts @ (T[:3, :3] - T_true[:3, :3]).T + (T[:3, 3] - T_true[:3, 3]), axis=1).mean()
+    add = lambda T, T_ref=T_true: np.linalg.norm(pts @ (T[:3, :3] - T_ref[:3, :3]).T + T[:3, 3] - T_ref[:3, 3],
+                                                 axis=1).mean()
     assert add(T_co) < 0.5 * add(T_init), (add(T_init), add(T_co))
     picture = np.asarray(Image.open("refined.png"))
     assert picture.shape == (480, 640, 3) and (picture == [255, 0, 0]).all(-1).sum() > 100
+    # the tracking example: it followed the box to the last frame
+    step = ns["step"]
+    assert ns["path"].name == "frame_0003.png" and step.index == 2 and not bool(step.lost)
+    # closer to the last frame's pose than the first refined pose, left where it was, is (3 cm and 9 degrees away)
+    tracked, stale = add(step.T_co.numpy(), T_frames[-1]), add(T_co, T_frames[-1])
+    assert tracked < 0.5 * stale, (tracked, stale)
