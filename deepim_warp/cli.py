@@ -7,6 +7,7 @@
     deepim-warp eval        evaluate weights on the synthetic benchmark and BOP datasets: tables, JSON, PNGs
     deepim-warp demo        refine the bundled objects in a built-in scene with the bundled weights
     deepim-warp refine      refine your own poses: an image, its intrinsics, meshes and initial poses in files
+    deepim-warp track       track objects through a sequence of frames from the first frame's initial poses
     deepim-warp assets pack gather training meshes (from installed packages, or your own files) and background
                             photos into one bundle
     deepim-warp assets symmetries  add the meshes' symmetry sets to a bundle packed without them

@@ -524,3 +524,15 @@ def test_track_command_names_an_unreadable_frame_and_keeps_the_frames_before(tmp
               str(tmp_path / "t.jsonl"), "--device", "cpu", "--no-progress"])
     lines = [json.loads(x) for x in (tmp_path / "t.jsonl").read_text().splitlines()]
     assert [x["image"] for x in lines] == ["0000.png", "0001.png"]
+
+
+def test_help_lists_every_subcommand(capsys):
+    # track was missing from the command list at the top of --help
+    from deepim_warp.cli import build_parser
+
+    parser = build_parser()
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    listed = {line.split()[1] for line in capsys.readouterr().out.splitlines() if line.startswith("    deepim-warp ")}
+    commands = next(a for a in parser._actions if a.dest == "command").choices
+    assert listed == set(commands)
