@@ -32,9 +32,17 @@ __all__ = ["build_parser", "main"]
 def _device(name: str | None) -> torch.device:
     if name in (None, "auto"):
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(name)
+    try:
+        dev = torch.device(name)
+    except RuntimeError:  # "Expected one of cpu, cuda, ... device type", "Invalid device string"
+        dev = None
+    if dev is None or dev.type not in ("cpu", "cuda"):
+        raise SystemExit(f"--device: expected cpu, cuda, cuda:N or auto, got {name!r}")
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit(f"--device: {name} was asked for, but torch sees no CUDA device here")
+    if dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise SystemExit(f"--device: {name} was asked for, but torch sees {torch.cuda.device_count()} CUDA "
+                         "device(s) here")
     return dev
 
 

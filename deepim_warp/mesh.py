@@ -155,8 +155,9 @@ def load_mesh(
         ``color``.
 
     Raises:
-        FileNotFoundError: the path does not exist. ValueError: empty mesh, non-finite vertices, faces out of
-        range, a millimetre-looking mesh with ``units="auto"``, or a bad ``units``/``n_points``/``color``.
+        FileNotFoundError: the path does not exist. ValueError: a file trimesh cannot read, empty mesh,
+        non-finite vertices, faces out of range, a millimetre-looking mesh with ``units="auto"``, or a bad
+        ``units``/``n_points``/``color``.
     """
     scale = unit_scale(units)
     n_points = check_int(n_points, "n_points", 1)
@@ -175,7 +176,11 @@ def load_mesh(
         path = os.fspath(source)
         if not os.path.exists(path):
             raise FileNotFoundError(f"source: no such mesh file: {path}")
-        tm = trimesh.load(path, process=False, resolver=_resolver(path))
+        try:
+            tm = trimesh.load(path, process=False, resolver=_resolver(path))
+        except Exception as exc:  # trimesh raises whatever its loader for the format raises (NotImplementedError
+            # for an unknown suffix, a parser's own errors for a broken file)
+            raise ValueError(f"source: trimesh cannot read {path}: {type(exc).__name__}: {exc}") from None
         label = name or os.path.splitext(os.path.basename(path))[0]
     if isinstance(tm, trimesh.Scene):
         geoms = [g for g in tm.dump() if isinstance(g, trimesh.Trimesh)] if tm.geometry else []

@@ -536,3 +536,17 @@ def test_help_lists_every_subcommand(capsys):
     listed = {line.split()[1] for line in capsys.readouterr().out.splitlines() if line.startswith("    deepim-warp ")}
     commands = next(a for a in parser._actions if a.dest == "command").choices
     assert listed == set(commands)
+
+
+def test_a_bad_device_or_a_mesh_file_trimesh_cannot_read_ends_the_command_naming_the_flag(tmp_path):
+    # --device foo / cuda:x / meta ended in torch's RuntimeError traceback; a --mesh text file in trimesh's
+    # NotImplementedError (file_type 'txt' not supported)
+    (tmp_path / "notes.txt").write_text("not a mesh")
+    small = ["render", "--height", "24", "--width", "32", "--views", "1", "--out", str(tmp_path / "r.png")]
+    for device in ("foo", "", "cuda:x", "meta"):
+        with pytest.raises(SystemExit, match=f"^--device: expected cpu, cuda, cuda:N or auto, got '{device}'$"):
+            main([*small, "--device", device])
+    for argv in (small, ["bop-export", str(tmp_path / "bop"), "--images", "1"]):
+        with pytest.raises(SystemExit, match=r"^--mesh: .*notes\.txt: source: trimesh cannot read .*NotImplemented"):
+            main([*argv, "--device", "cpu", "--mesh", str(tmp_path / "notes.txt")])
+    assert not (tmp_path / "r.png").exists() and not (tmp_path / "bop").exists()
