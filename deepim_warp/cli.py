@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import sys
 import time
@@ -44,6 +45,28 @@ def _device(name: str | None) -> torch.device:
         raise SystemExit(f"--device: {name} was asked for, but torch sees {torch.cuda.device_count()} CUDA "
                          "device(s) here")
     return dev
+
+
+def _out_path(path: str, flag: str, folder: bool = False, suffix: str | None = None) -> Path:
+    """An output of the command (a file, or with ``folder`` a folder to write into), checked before any work:
+    not empty, ending in ``suffix`` where one is asked for, not a folder where a file goes (nor a file where a
+    folder goes), and in a place a file can be made (no file in the way of its folders, writable)."""
+    what = "a folder" if folder else "a file"
+    if not str(path):
+        raise SystemExit(f"{flag}: expected {what} to write, got ''")
+    p = Path(path)
+    if suffix is not None and p.suffix.lower() != suffix:
+        raise SystemExit(f"{flag}: expected a path ending in {suffix}, got {str(path)!r}")
+    if p.exists() and p.is_dir() != folder:
+        raise SystemExit(f"{flag}: expected {what} to write, got the {'file' if folder else 'folder'} {path}")
+    above = p if folder else p.parent
+    while not above.exists():
+        above = above.parent
+    if not above.is_dir():
+        raise SystemExit(f"{flag}: cannot write {path}: {above} is a file, not a folder")
+    if not os.access(above, os.W_OK | os.X_OK):
+        raise SystemExit(f"{flag}: cannot write {path}: the folder {above} is not writable")
+    return p
 
 
 def _load_meshes(paths: list[str] | None, units: str):
@@ -99,6 +122,10 @@ def cmd_render(args: argparse.Namespace) -> int:
     from deepim_warp.render import random_lights, render
     from deepim_warp.scenes import builtin_scene, colorize_instances, depth_to_image
 
+    out_path = _out_path(args.out, "--out")
+    image_format = Image.registered_extensions().get(out_path.suffix.lower())
+    if image_format not in Image.SAVE:
+        raise SystemExit(f"--out: expected an image file name PIL writes (.png, .jpg, ...), got {args.out!r}")
     device = _device(args.device)
     size = (args.height, args.width)
     meshes, T, K = builtin_scene(args.views, size=size, seed=args.seed)
@@ -114,9 +141,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     strip = torch.cat([out.rgb.detach().cpu(), depth_to_image(out.depth), colorize_instances(out.instance)], dim=3)
     grid = torch.cat(list(strip), dim=1)  # views stacked vertically
     img = (grid.clamp(0, 1).permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
-    out_path = Path(args.out)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(img).save(out_path)
+    atomic_write(out_path, lambda tmp: Image.fromarray(img).save(tmp, format=image_format))
     visible = [sorted(set(v.unique().tolist()) - {0}) for v in out.instance.cpu()]
     print(f"rendered {args.views} view(s) of {len(meshes)} objects at {args.width}x{args.height} on {device} "
           f"in {elapsed * 1e3:.1f} ms (first call includes kernel loading); visible instance ids per view: "
@@ -129,14 +154,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
     """Time rasterize / render / raycast and print a table (optionally write JSON)."""
     from deepim_warp.bench import bench_render, format_render_table, machine
 
+    if args.json:
+        _out_path(args.json, "--json")
     device = _device(args.device)
     batches = args.batches or ([1, 16, 64] if device.type == "cuda" else [1])
     print(f"machine: {machine(device)}; 640x480 views")
     rows = bench_render(device, batches, args.meshes, args.objects, args.ops, args.repeat)
     print(format_render_table(rows))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"machine": machine(device), "rows": rows}, indent=1))
+        text = json.dumps({"machine": machine(device), "rows": rows}, indent=1)
+        atomic_write(args.json, lambda tmp: tmp.write_text(text))
         print(f"wrote {args.json}")
     return 0
 
@@ -154,6 +181,7 @@ def cmd_bop_export(args: argparse.Namespace) -> int:
                     "the dataset root first or as --out)")
         raise SystemExit("out: expected the dataset root to write, once (positional or --out), got "
                          f"{[x for x in (args.out, args.out_dir) if x is not None]}{hint}")
+    _out_path(out, "out" if args.out is not None else "--out", folder=True)
     meshes = _load_meshes(args.mesh, args.units)
     root = export_synthetic_bop(
         out, list(enumerate(meshes, start=1)), n_scenes=args.scenes, n_images_per_scene=args.images,
@@ -186,6 +214,7 @@ def cmd_assets(args: argparse.Namespace) -> int:
         return 0
     if args.demo and args.meshes:
         raise SystemExit("--demo: packs the bundled demo objects; pack --meshes without it")
+    _out_path(args.out, "--out")
     objects = args.objects if args.objects is not None else ([] if args.meshes else ["ycb", "sh3d"])
     kw = dict(objects=objects, faces=args.faces, max_furniture=args.max_furniture,
               max_backgrounds=args.max_backgrounds, background_size=(args.bg_height, args.bg_width),
@@ -242,6 +271,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.print_config:
         print(cfg.to_json(), end="")
         return 0
+    _out_path(run_dir, "--out-dir", folder=True)
+    if args.export_to:
+        _out_path(args.export_to, "--export-to")
     if args.plot_only:
         from deepim_warp.training.curves import CURVES_NAME, plot_curves
 
@@ -285,6 +317,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from deepim_warp.training.synth import MissingObjectsError, SynthConfig
 
     weights = _weights_file(args.weights, " (train some with `deepim-warp train`)")
+    _out_path(args.out_dir, "--out-dir", folder=True)
     device = _device(args.device)
     synth = TrainConfig.from_json(args.train_config).synth if args.train_config else SynthConfig()
     synth = replace_paths(synth, overrides_from_args(args, SynthConfig, prefix="synth."))
@@ -322,6 +355,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     """Refine the bundled objects in a built-in scene with the bundled weights: before/after metrics and a PNG."""
     from deepim_warp.demo import MissingWeightsError, run_demo
 
+    _out_path(args.out, "--out", suffix=".png")
+    if args.json is not None:
+        _out_path(args.json, "--json")
     try:
         run_demo(args.weights, args.out, iters=args.iters, device=_device(args.device), seed=args.seed,
                  max_objects=args.objects, json_path=args.json, assets_path=_assets_file(args.assets))
@@ -482,6 +518,9 @@ def cmd_refine(args: argparse.Namespace) -> int:
     if len(args.pose) != len(args.mesh):
         raise SystemExit(f"--pose: expected one pose per --mesh ({len(args.mesh)}), got {len(args.pose)}")
     weights = _weights_file(args.weights)
+    _out_path(args.out, "--out")
+    if args.overlay:
+        _out_path(args.overlay, "--overlay")
     image = _read_rgb(args.image, "--image")
     depth = _depth_file(args.depth, args.depth_scale, image.shape[:2]) if args.depth else None
     K = _intrinsics(" ".join(args.K))
@@ -657,6 +696,9 @@ def cmd_track(args: argparse.Namespace) -> int:
                 seen[key(f)] = f
     depth_files = _depth_files(args.depth, frames, args.depth_scale) if args.depth else None
     weights = _weights_file(args.weights)
+    out = _out_path(args.out, "--out")
+    if args.overlay_dir:
+        _out_path(args.overlay_dir, "--overlay-dir", folder=True)
     K = _intrinsics(" ".join(args.K))
     T0 = torch.stack([_pose(p) for p in args.pose])
     meshes = _load_meshes(args.mesh, args.units)
@@ -670,7 +712,6 @@ def cmd_track(args: argparse.Namespace) -> int:
                           window=args.window, max_rot_deg=args.max_rot_deg, max_trans_cm=args.max_trans_cm)
     except (ValueError, TypeError) as e:
         raise SystemExit(f"deepim-warp track: {e}") from None
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     if args.overlay_dir:
         Path(args.overlay_dir).mkdir(parents=True, exist_ok=True)

@@ -550,3 +550,40 @@ def test_a_bad_device_or_a_mesh_file_trimesh_cannot_read_ends_the_command_naming
         with pytest.raises(SystemExit, match=r"^--mesh: .*notes\.txt: source: trimesh cannot read .*NotImplemented"):
             main([*argv, "--device", "cpu", "--mesh", str(tmp_path / "notes.txt")])
     assert not (tmp_path / "r.png").exists() and not (tmp_path / "bop").exists()
+
+
+def test_an_output_that_cannot_be_written_is_refused_before_any_work(tmp_path, weights):
+    # a folder as --out, an --out under a file, an empty --out, a render --out PIL cannot write: each ended in a
+    # traceback (IsADirectoryError, FileExistsError, PIL's "unknown file extension", ...), some after the work and
+    # after writing the command's other outputs (refine's JSON before its --overlay, render's folders)
+    (tmp_path / "file.txt").write_text("in the way")
+    (tmp_path / "folder").mkdir()
+    Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(tmp_path / "folder" / "0000.png")
+    file, folder, under = str(tmp_path / "file.txt"), str(tmp_path / "folder"), str(tmp_path / "file.txt" / "x")
+    new = str(tmp_path / "new")
+    objects = ["--K", "150,150,79.5,59.5", "--mesh", str(tmp_path / "box.ply"), "--pose", str(tmp_path / "p.txt"),
+               "--weights", weights, "--device", "cpu"]
+    refine = ["refine", "--image", str(tmp_path / "folder" / "0000.png"), *objects]
+    track = ["track", "--frames", folder, *objects]
+    cases = [(["render", "--out", folder], f"--out: expected a file to write, got the folder {folder}$"),
+             (["render", "--out", f"{new}/r.txt"], "--out: expected an image file name PIL writes"),
+             (["render", "--out", ""], "--out: expected a file to write, got ''$"),
+             (["render", "--out", f"{under}/r.png"], f"--out: cannot write .* {file} is a file, not a folder$"),
+             (["bench", "--json", folder], "--json: expected a file to write, got the folder"),
+             (["bop-export", file], f"out: expected a folder to write, got the file {file}$"),
+             (["bop-export", "--out", ""], "--out: expected a folder to write, got ''$"),
+             (["demo", "--out", f"{new}/demo"], "--out: expected a path ending in .png"),
+             (["demo", "--out", f"{new}/d.png", "--json", folder], "--json: expected a file to write"),
+             (["eval", "--weights", weights, "--out-dir", file], "--out-dir: expected a folder to write"),
+             (["train", "--preset", "tiny", "--out-dir", f"{under}/run"], "--out-dir: cannot write"),
+             (["train", "--preset", "tiny", "--out-dir", f"{new}/run", "--export-to", folder],
+              "--export-to: expected a file"),
+             (["assets", "pack", "--out", folder], "--out: expected a file to write, got the folder"),
+             ([*refine, "--out", folder], "--out: expected a file to write"),
+             ([*refine, "--out", f"{new}/r.json", "--overlay", f"{under}/r.png"], "--overlay: cannot write"),
+             ([*track, "--out", folder], "--out: expected a file to write"),
+             ([*track, "--out", f"{new}/t.jsonl", "--overlay-dir", file], "--overlay-dir: expected a folder")]
+    for argv, message in cases:
+        with pytest.raises(SystemExit, match=f"^{message}"):
+            main(argv if argv[0] in ("refine", "track", "assets") else [*argv, "--device", "cpu"])
+    assert not (tmp_path / "new").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["file.txt", "folder"]
