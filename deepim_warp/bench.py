@@ -140,6 +140,8 @@ def bench_render(
         raise ValueError("batches: expected at least one batch size, got none")
     for b in batches:
         check_int(b, "batches", 1)
+    for n in objects:
+        check_int(n, "objects", 1)
     device = torch.device(device)
     Kd = K.to(device)
     rows = []

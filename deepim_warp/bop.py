@@ -583,6 +583,7 @@ def export_synthetic_bop(
         raise ValueError(f"depth_range: expected (min, max) with 0 < min <= max metres, got {depth_range!r}")
     n_scenes = check_int(n_scenes, "n_scenes", 1)
     n_images_per_scene = check_int(n_images_per_scene, "n_images_per_scene", 1)
+    seed = check_int(seed, "seed", 0, 2**64 - 1)  # (numpy's default_rng and torch's manual_seed both take it)
     if not depth_scale > 0:
         raise ValueError(f"depth_scale: expected a number > 0 (mm per unit), got {depth_scale!r}")
     f = float(focal) if focal is not None else 1.1 * W

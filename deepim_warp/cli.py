@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import re
@@ -45,6 +46,20 @@ def _device(name: str | None) -> torch.device:
         raise SystemExit(f"--device: {name} was asked for, but torch sees {torch.cuda.device_count()} CUDA "
                          "device(s) here")
     return dev
+
+
+@contextlib.contextmanager
+def _flags_named(flags: dict[str, str]):
+    """Within: a library's ValueError / TypeError whose message starts with an argument named in ``flags``
+    (``"repeat: expected an int >= 1, got 0"``) ends the command naming that argument's flag instead
+    (``"--repeat: ..."``), with no traceback; any other error goes on as it was."""
+    try:
+        yield
+    except (ValueError, TypeError, FileNotFoundError) as e:
+        name, sep, rest = str(e).partition(": ")
+        if not sep or name not in flags:
+            raise
+        raise SystemExit(f"{flags[name]}: {rest}") from None
 
 
 def _out_path(path: str, flag: str, folder: bool = False, suffix: str | None = None) -> Path:
@@ -128,7 +143,8 @@ def cmd_render(args: argparse.Namespace) -> int:
         raise SystemExit(f"--out: expected an image file name PIL writes (.png, .jpg, ...), got {args.out!r}")
     device = _device(args.device)
     size = (args.height, args.width)
-    meshes, T, K = builtin_scene(args.views, size=size, seed=args.seed)
+    with _flags_named({"n_views": "--views", "size": "--height / --width", "seed": "--seed"}):
+        meshes, T, K = builtin_scene(args.views, size=size, seed=args.seed)
     if args.mesh:
         meshes = _load_meshes(args.mesh, args.units)
         T = T[:, : len(meshes)]
@@ -159,7 +175,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     device = _device(args.device)
     batches = args.batches or ([1, 16, 64] if device.type == "cuda" else [1])
     print(f"machine: {machine(device)}; 640x480 views")
-    rows = bench_render(device, batches, args.meshes, args.objects, args.ops, args.repeat)
+    with _flags_named({"batches": "--batches", "objects": "--objects", "repeat": "--repeat"}):
+        rows = bench_render(device, batches, args.meshes, args.objects, args.ops, args.repeat)
     print(format_render_table(rows))
     if args.json:
         text = json.dumps({"machine": machine(device), "rows": rows}, indent=1)
@@ -183,10 +200,13 @@ def cmd_bop_export(args: argparse.Namespace) -> int:
                          f"{[x for x in (args.out, args.out_dir) if x is not None]}{hint}")
     _out_path(out, "out" if args.out is not None else "--out", folder=True)
     meshes = _load_meshes(args.mesh, args.units)
-    root = export_synthetic_bop(
-        out, list(enumerate(meshes, start=1)), n_scenes=args.scenes, n_images_per_scene=args.images,
-        size=(args.height, args.width), seed=args.seed, device=str(_device(args.device)),
-    )
+    device = str(_device(args.device))
+    with _flags_named({"n_scenes": "--scenes", "n_images_per_scene": "--images", "size": "--height / --width",
+                       "seed": "--seed"}):
+        root = export_synthetic_bop(
+            out, list(enumerate(meshes, start=1)), n_scenes=args.scenes, n_images_per_scene=args.images,
+            size=(args.height, args.width), seed=args.seed, device=device,
+        )
     print(f"wrote a BOP dataset with {args.scenes} scene(s) x {args.images} image(s) to {root}")
     return 0
 
@@ -225,13 +245,17 @@ def cmd_assets(args: argparse.Namespace) -> int:
         photos = 8 if args.max_backgrounds is None else args.max_backgrounds  # 0: none, as asked
         kw.update(objects=("ycb",), ycb_names=DEMO_OBJECTS, max_backgrounds=photos, jpeg_quality=80)
     t0 = time.perf_counter()
-    try:
-        manifest = pack_assets(args.out, **kw)
-    except ValueError as e:
-        if not str(e).startswith("paths:"):  # one of --meshes (user_objects names its files)
-            raise
-        message = str(e).removeprefix("paths: ").replace("units='mm'", "--units mm").replace("units='m'", "--units m")
-        raise SystemExit(f"--meshes: {message}") from None
+    flags = {"faces": "--faces", "max_furniture": "--max-furniture", "max_backgrounds": "--max-backgrounds",
+             "background_size": "--bg-height / --bg-width", "jpeg_quality": "--jpeg-quality"}
+    with _flags_named(flags):
+        try:
+            manifest = pack_assets(args.out, **kw)
+        except ValueError as e:
+            if not str(e).startswith("paths:"):  # one of --meshes (user_objects names its files)
+                raise
+            message = (str(e).removeprefix("paths: ").replace("units='mm'", "--units mm")
+                       .replace("units='m'", "--units m"))
+            raise SystemExit(f"--meshes: {message}") from None
     c = manifest["counts"]
     size = Path(args.out).stat().st_size / 2**20
     n_sym = sum(o["symmetries"] > 1 for o in manifest["objects"])
@@ -294,9 +318,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         print(f"exported step {state['step']} of {run_dir} to {path} ({path.stat().st_size / 1e6:.1f} MB)")
         return 0
     try:
-        result = training.train(cfg, device=args.device, resume=args.resume, max_minutes=args.max_minutes,
-                                max_steps=args.max_steps, assets_path=_assets_file(args.assets),
-                                progress=not args.no_progress, export_path=args.export_to)
+        with _flags_named({"device": "--device", "max_minutes": "--max-minutes", "max_steps": "--max-steps"}):
+            result = training.train(cfg, device=args.device, resume=args.resume, max_minutes=args.max_minutes,
+                                    max_steps=args.max_steps, assets_path=_assets_file(args.assets),
+                                    progress=not args.no_progress, export_path=args.export_to)
     except (training.NonFiniteLossError, FileExistsError) as e:
         raise SystemExit(f"deepim-warp train: {e}") from None
     except MissingObjectsError as e:  # "config.split: the bundle ... has no 'train' objects (...)"
@@ -319,8 +344,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
     weights = _weights_file(args.weights, " (train some with `deepim-warp train`)")
     _out_path(args.out_dir, "--out-dir", folder=True)
     device = _device(args.device)
-    synth = TrainConfig.from_json(args.train_config).synth if args.train_config else SynthConfig()
-    synth = replace_paths(synth, overrides_from_args(args, SynthConfig, prefix="synth."))
+    try:  # as for train: a bad field or file is named in the message
+        with _flags_named({"source": "--train-config"}):  # TrainConfig.from_json's "no config file", "not JSON"
+            synth = TrainConfig.from_json(args.train_config).synth if args.train_config else SynthConfig()
+        synth = replace_paths(synth, overrides_from_args(args, SynthConfig, prefix="synth."))
+    except (ValueError, TypeError) as e:
+        raise SystemExit(f"deepim-warp eval: {e}") from None
     splits = args.splits if args.splits is not None else ([] if args.bop else list(SPLITS))
     sources = []
     if splits:
@@ -329,8 +358,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         assets = load_assets(_assets_file(args.assets), device)
         for s in splits:
             try:
-                sources.append(synthetic_source(assets, s, n=args.n, seed=args.seed, synth_config=synth,
-                                                device=device))
+                with _flags_named({"n": "--n", "seed": "--seed"}):
+                    sources.append(synthetic_source(assets, s, n=args.n, seed=args.seed, synth_config=synth,
+                                                    device=device))
             except MissingObjectsError as e:  # e.g. a bundle of your own meshes only, none held out as unseen
                 # (the benchmark sets the split itself; target names come from --synth.target-names)
                 why = str(e).removeprefix("config.split: ").replace("config.", "synth.", 1)
@@ -341,26 +371,38 @@ def cmd_eval(args: argparse.Namespace) -> int:
         from deepim_warp.network import weights_config
 
         use_depth = weights_config(weights).use_depth  # a depth variant also reads the dataset's depth maps
-        sources.append(bop_source(args.bop, args.bop_split, obj_ids=args.obj_ids, results_csv=args.bop_results,
-                                  max_items=args.bop_max, seed=args.seed, targets=args.bop_targets, noise=synth,
-                                  load_depth=use_depth))
+        try:
+            sources.append(bop_source(args.bop, args.bop_split, obj_ids=args.obj_ids, results_csv=args.bop_results,
+                                      max_items=args.bop_max, seed=args.seed, targets=args.bop_targets,
+                                      noise=synth, load_depth=use_depth))
+        except (FileNotFoundError, ValueError) as e:  # the dataset's files, named by path ("no such BOP file")
+            flag = next((f for f, v in (("--bop-results", args.bop_results), ("--bop-targets", args.bop_targets))
+                         if v and v in str(e)), "--bop")
+            raise SystemExit(f"{flag}: {e}") from None
     if not sources:
         raise SystemExit("--splits / --bop: nothing to evaluate")
-    run_evaluation(weights, sources, args.out_dir, iters=args.iters, device=device, progress=not args.no_progress,
-                   extra={"synth": config_to_dict(synth), "assets": args.assets})
+    with _flags_named({"iters": "--iters"}):
+        run_evaluation(weights, sources, args.out_dir, iters=args.iters, device=device,
+                       progress=not args.no_progress, extra={"synth": config_to_dict(synth), "assets": args.assets})
     return 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Refine the bundled objects in a built-in scene with the bundled weights: before/after metrics and a PNG."""
     from deepim_warp.demo import MissingWeightsError, run_demo
+    from deepim_warp.network import default_weights_path
 
     _out_path(args.out, "--out", suffix=".png")
     if args.json is not None:
         _out_path(args.json, "--json")
+    weights = Path(args.weights) if args.weights else default_weights_path()
+    if weights.is_file():  # a missing one is run_demo's MissingWeightsError (status 2, saying how to get some)
+        _weights_file(str(weights))
+    device, assets = _device(args.device), _assets_file(args.assets)
     try:
-        run_demo(args.weights, args.out, iters=args.iters, device=_device(args.device), seed=args.seed,
-                 max_objects=args.objects, json_path=args.json, assets_path=_assets_file(args.assets))
+        with _flags_named({"iters": "--iters", "max_objects": "--objects", "seed": "--seed"}):
+            run_demo(args.weights, args.out, iters=args.iters, device=device, seed=args.seed,
+                     max_objects=args.objects, json_path=args.json, assets_path=assets)
     except MissingWeightsError as e:
         print(f"deepim-warp demo: {e}", file=sys.stderr)
         return 2

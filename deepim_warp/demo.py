@@ -27,6 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from deepim_warp.checks import check_int
 from deepim_warp.evaluate import GREEN, RED, contours, rigid_float64
 from deepim_warp.files import atomic_write
 from deepim_warp.mesh import as_mesh_set
@@ -111,6 +112,7 @@ def demo_scene(
     from deepim_warp.training.assets import load_assets
     from deepim_warp.training.synth import SynthConfig, sample_pose_noise
 
+    max_objects = check_int(max_objects, "max_objects", 1)  # (0 gave one object, -2 all but the last two)
     dev = torch.device(device)
     if assets is None:
         assets = load_assets(None, dev)

@@ -612,6 +612,7 @@ def run_evaluation(
         model = load_model(model, device=dev)
     else:
         model = model.to(dev)
+    iters = check_int(iters, "iters", 1)  # (before the folder is made: refine checks it only per batch)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     doc: dict = {"weights": weights, "network": model.config.to_dict(), "iters": iters, "device": str(dev),

@@ -11,6 +11,7 @@ import torch
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from deepim_warp.checks import check_int, check_int_pair
 from deepim_warp.mesh import Mesh, mesh_from_trimesh
 
 __all__ = ["builtin_meshes", "builtin_scene", "colorize_instances", "default_intrinsics", "depth_to_image"]
@@ -53,6 +54,9 @@ def builtin_scene(
     Returns:
         meshes (5 Mesh), T_co (n_views, 5, 4, 4) float32 metres, K (3, 3) float32.
     """
+    n_views = check_int(n_views, "n_views", 1)
+    check_int_pair(size, "size", 1)
+    seed = check_int(seed, "seed", 0, 2**32 - 1)  # (scipy's Rotation.random takes a numpy RandomState seed)
     meshes = builtin_meshes()
     rng = np.random.default_rng(seed)
     N = len(meshes)

@@ -587,3 +587,45 @@ def test_an_output_that_cannot_be_written_is_refused_before_any_work(tmp_path, w
         with pytest.raises(SystemExit, match=f"^{message}"):
             main(argv if argv[0] in ("refine", "track", "assets") else [*argv, "--device", "cpu"])
     assert not (tmp_path / "new").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["file.txt", "folder"]
+
+
+def test_counts_sizes_seeds_and_files_the_library_refuses_end_the_command_naming_the_flag(tmp_path, weights):
+    # each ended in a traceback of the library's ValueError ("repeat: expected an int >= 1, got 0", numpy's
+    # "expected non-negative integer" for a seed, ...) or of a torch error (render --views 0: torch.cat); eval
+    # --iters 0 left its --out-dir behind, bop-export --seed -1 its models folder, and demo --objects -2 ran
+    # with all but the last two objects
+    (tmp_path / "notes.txt").write_text("not JSON, not weights")
+    run, notes = str(tmp_path / "run"), str(tmp_path / "notes.txt")
+    render = ["render", "--device", "cpu", "--height", "24", "--width", "32", "--views", "1", "--out", f"{run}/r.png"]
+    bench = ["bench", "--device", "cpu", "--meshes", "box12", "--ops", "raster", "--repeat", "1"]
+    bop = ["bop-export", f"{run}/bop", "--device", "cpu", "--height", "24", "--width", "32", "--images", "1"]
+    demo = ["demo", "--device", "cpu", "--weights", weights, "--out", f"{run}/d.png"]
+    ev = ["eval", "--device", "cpu", "--weights", weights, "--n", "1", "--splits", "seen", "--out-dir", run]
+    train = ["train", "--preset", "tiny", "--device", "cpu", "--out-dir", run]
+    pack = ["assets", "pack", "--out", f"{run}/a.npz", "--quiet"]
+    cases = [([*render, "--views", "0"], "--views: expected an int >= 1, got 0"),
+             ([*render, "--height", "0"], "--height / --width: expected an int >= 1, got 0"),
+             ([*render, "--seed", "-1"], r"--seed: expected an int in \[0, 4294967295\], got -1"),
+             ([*bench, "--repeat", "0"], "--repeat: expected an int >= 1, got 0"),
+             ([*bench, "--batches", "0"], "--batches: expected an int >= 1, got 0"),
+             ([*bench, "--objects", "-1"], "--objects: expected an int >= 1, got -1"),
+             ([*bop, "--scenes", "0"], "--scenes: expected an int >= 1, got 0"),
+             ([*bop, "--images", "-1"], "--images: expected an int >= 1, got -1"),
+             ([*bop, "--seed", "-1"], "--seed: expected an int in"),
+             ([*demo, "--iters", "0"], "--iters: expected an int >= 1, got 0"),
+             ([*demo, "--objects", "-2"], "--objects: expected an int >= 1, got -2"),
+             ([*demo, "--weights", notes], "--weights: .*notes.txt is not a safetensors file"),
+             ([*ev, "--n", "0"], "--n: expected an int >= 1, got 0"),
+             ([*ev, "--iters", "0"], "--iters: expected an int >= 1, got 0"),
+             ([*ev, "--train-config", notes], "--train-config: not valid JSON"),
+             ([*ev, "--train-config", str(tmp_path / "none.json")], "--train-config: no config file at"),
+             ([*ev, "--bop", str(tmp_path / "nobop")], "--bop: no such BOP file: .*nobop"),
+             ([*train, "--max-steps", "-1"], "--max-steps: expected an int >= 0, got -1"),
+             ([*train, "--max-minutes", "nan"], "--max-minutes: expected None or a number > 0, got nan"),
+             ([*pack, "--faces", "0"], "--faces: expected an int >= 4, got 0"),
+             ([*pack, "--jpeg-quality", "1000"], r"--jpeg-quality: expected an int in \[1, 95\], got 1000"),
+             ([*pack, "--bg-width", "0"], "--bg-height / --bg-width: expected an int >= 16, got 0")]
+    for argv, message in cases:
+        with pytest.raises(SystemExit, match=f"^{message}"):
+            main(argv)
+        assert not (tmp_path / "run").exists(), argv
