@@ -754,13 +754,11 @@ def cmd_track(args: argparse.Namespace) -> int:
                           window=args.window, max_rot_deg=args.max_rot_deg, max_trans_cm=args.max_trans_cm)
     except (ValueError, TypeError) as e:
         raise SystemExit(f"deepim-warp track: {e}") from None
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if args.overlay_dir:
-        Path(args.overlay_dir).mkdir(parents=True, exist_ok=True)
     n = len(meshes)
     lost_frames, reinits = [0] * n, [0] * n
     t0 = time.perf_counter()
-    with out.open("w") as log:
+    with contextlib.ExitStack() as opened:
+        log = None  # opened with the first frame tracked: a first frame that fails leaves no file behind
         for f, path in enumerate(tqdm(frames, desc="track", unit="frame", disable=args.no_progress)):
             image = _read_rgb(path, "--frames")
             depth = None if depth_files is None else _depth_file(str(depth_files[f]), args.depth_scale, image.shape[:2])
@@ -776,6 +774,11 @@ def cmd_track(args: argparse.Namespace) -> int:
                              "reinitialised": bool(step.reinitialised[i]), "outside": bool(step.outside[i]),
                              "rot_update_deg": float(step.rot_update_deg[i]),
                              "trans_update_cm": float(step.trans_update_cm[i])})
+            if log is None:
+                out.parent.mkdir(parents=True, exist_ok=True)
+                log = opened.enter_context(out.open("w"))
+                if args.overlay_dir:
+                    Path(args.overlay_dir).mkdir(parents=True, exist_ok=True)
             log.write(json.dumps({"frame": f, "image": path.name, "objects": rows}) + "\n")
             log.flush()
             if args.overlay_dir:

@@ -629,3 +629,16 @@ def test_counts_sizes_seeds_and_files_the_library_refuses_end_the_command_naming
         with pytest.raises(SystemExit, match=f"^{message}"):
             main(argv)
         assert not (tmp_path / "run").exists(), argv
+
+
+def test_track_command_whose_first_frame_fails_leaves_no_output_behind(tmp_path, weights):
+    # an unreadable first frame ended the command naming --frames, but left an empty --out file and an empty
+    # --overlay-dir folder
+    _, _, _, frames = _track_inputs(tmp_path)
+    (frames / "0000.png").write_text("not an image")
+    with pytest.raises(SystemExit, match=r"^--frames: .*0000\.png: expected an image"):
+        main(["track", "--frames", str(frames), "--K", "150,150,79.5,59.5", "--mesh", str(tmp_path / "box.ply"),
+              "--pose", str(tmp_path / "pose.txt"), "--iters", "1", "--weights", weights, "--out",
+              str(tmp_path / "out" / "t.jsonl"), "--overlay-dir", str(tmp_path / "ov"), "--device", "cpu",
+              "--no-progress"])
+    assert not (tmp_path / "out").exists() and not (tmp_path / "ov").exists()
