@@ -979,7 +979,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run ``deepim-warp`` with ``argv`` (default: the process arguments)."""
     args = build_parser().parse_args(argv)
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except OSError as e:  # the machine's, not the input's (checked up front): a full disk, a folder that went away
+        raise SystemExit(f"deepim-warp: {e}") from None
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -587,6 +588,21 @@ def test_an_output_that_cannot_be_written_is_refused_before_any_work(tmp_path, w
         with pytest.raises(SystemExit, match=f"^{message}"):
             main(argv if argv[0] in ("refine", "track", "assets") else [*argv, "--device", "cpu"])
     assert not (tmp_path / "new").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["file.txt", "folder"]
+
+
+def test_an_output_the_machine_refuses_at_write_time_ends_without_a_traceback(tmp_path, monkeypatch):
+    # What a check up front cannot see (a full disk; /proc, which root may "write" by os.access) ended in an
+    # OSError traceback from the write; now the command ends with the system's message, naming the path.
+    def full_disk(args):
+        raise OSError(28, "No space left on device", str(tmp_path / "r.png"))
+
+    monkeypatch.setattr("deepim_warp.cli.cmd_render", full_disk)
+    with pytest.raises(SystemExit, match=r"^deepim-warp: \[Errno 28\] No space left on device: '.*r\.png'$"):
+        main(["render", "--out", str(tmp_path / "r.png")])
+    if Path("/proc/self").is_dir():
+        monkeypatch.undo()
+        with pytest.raises(SystemExit, match=r"^(--out|deepim-warp): .*/proc/deepim"):
+            main(["render", "--out", "/proc/deepim/r.png", "--height", "24", "--width", "32", "--device", "cpu"])
 
 
 def test_counts_sizes_seeds_and_files_the_library_refuses_end_the_command_naming_the_flag(tmp_path, weights):
