@@ -897,7 +897,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=cmd_train)
 
     v = sub.add_parser("eval", help="evaluate weights: synthetic benchmark, BOP", description=cmd_eval.__doc__)
-    v.add_argument("--weights", default=None, help="a .safetensors file (default: the bundled weights)")
+    v.add_argument("--weights", default=None, help="a .safetensors file (default: $DEEPIM_WARP_WEIGHTS or bundled)")
     v.add_argument("--assets", default=None, help="asset bundle of the synthetic benchmark (default: bundled)")
     v.add_argument("--splits", nargs="*", default=None, choices=["seen", "seen_occluded", "unseen"],
                    help="synthetic benchmark splits (default: all three, none when --bop is given; by default a "

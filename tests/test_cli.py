@@ -539,6 +539,18 @@ def test_help_lists_every_subcommand(capsys):
     assert listed == set(commands)
 
 
+def test_every_weights_flag_names_the_environment_default():
+    # eval's --weights help said "default: the bundled weights", but eval, like demo, refine and track, takes
+    # $DEEPIM_WARP_WEIGHTS first (_weights_file)
+    from deepim_warp.cli import build_parser
+
+    commands = next(a for a in build_parser()._actions if a.dest == "command").choices
+    helps = {name: a.help for name, sp in commands.items() for a in sp._actions if a.dest == "weights"}
+    assert set(helps) == {"eval", "refine", "track", "demo"}
+    for name, text in helps.items():
+        assert "$DEEPIM_WARP_WEIGHTS" in text, name
+
+
 def test_a_bad_device_or_a_mesh_file_trimesh_cannot_read_ends_the_command_naming_the_flag(tmp_path):
     # --device foo / cuda:x / meta ended in torch's RuntimeError traceback; a --mesh text file in trimesh's
     # NotImplementedError (file_type 'txt' not supported)
