@@ -912,7 +912,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--bop-targets", default=None, help="a BOP targets JSON restricting the instances")
     v.add_argument("--bop-max", type=int, default=None, help="at most this many BOP instances")
     v.add_argument("--obj-ids", type=int, nargs="+", default=None, help="BOP object ids to evaluate")
-    v.add_argument("--iters", type=int, default=4, help="refinement iterations")
+    v.add_argument("--iters", type=int, default=4,
+                   help="refinement iterations (default 4, the paper's tables, whatever the weights were trained "
+                        "to unroll, so that weights compare)")
     v.add_argument("--device", default="auto", help="cpu, cuda or auto")
     v.add_argument("--out-dir", default="out/eval", help="where eval.json and the overlay PNGs go")
     v.add_argument("--no-progress", action="store_true", help="no progress bars")
