@@ -25,6 +25,7 @@ __all__ = [
     "ShapeError",
     "check_finite",
     "check_float",
+    "check_image_size",
     "check_int",
     "check_int_pair",
     "check_intrinsics",
@@ -105,6 +106,28 @@ def check_int_pair(v: object, name: str, lower: int = 0, what: str = "(H, W)",
     if not isinstance(v, types) or len(v) != 2:
         raise ValueError(f"{name}: expected {what}, two ints >= {lower}, got {v!r}")
     return check_int(v[0], name, lower), check_int(v[1], name, lower)
+
+
+MAX_IMAGE_SIDE = 65536
+"""Largest image height or width: the rasterizer culls every triangle with a vertex more than 2**16 px from the
+image origin (``deepim_warp.kernels.raster.GUARD_PX``), so columns or rows past it could never be drawn."""
+
+MAX_IMAGE_PIXELS = 1 << 27
+"""Largest ``H * W`` of one image: warp addresses arrays with 32-bit byte strides, and a view's ``(3, H, W)``
+float32 image (12 bytes a pixel) must stay below 2 GiB; 2**27 pixels (e.g. 8192 x 16384) is 1.5 GiB."""
+
+
+def check_image_size(v: object, name: str, lower: int = 1, what: str = "(H, W)",
+                     types: type | tuple[type, ...] = (tuple, list)) -> tuple[int, int]:
+    """An image size: :func:`check_int_pair` (each side ``>= lower``), each side at most :data:`MAX_IMAGE_SIDE`
+    and ``H * W`` at most :data:`MAX_IMAGE_PIXELS`; returned as a tuple of Python ints."""
+    h, w = check_int_pair(v, name, lower, what, types)
+    if h > MAX_IMAGE_SIDE or w > MAX_IMAGE_SIDE or h * w > MAX_IMAGE_PIXELS:
+        raise ValueError(
+            f"{name}: expected {what} with each side at most {MAX_IMAGE_SIDE} and at most {MAX_IMAGE_PIXELS} "
+            f"pixels, got ({h}, {w})"
+        )
+    return h, w
 
 
 def check_shape(x: torch.Tensor, spec: Sequence[str | int], name: str) -> dict[str, int]:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import itertools
 import operator
 import os
+import weakref
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -21,11 +22,11 @@ import numpy as np
 import torch
 import trimesh
 
-from deepim_warp.checks import check_int
+from deepim_warp.checks import ShapeError, check_int
 
 __all__ = [
-    "MILLIMETRE_DIAMETER_M", "Mesh", "MeshSet", "check_metric_size", "corner_normals", "load_mesh", "make_box",
-    "make_sphere", "surface_barycentrics", "unit_scale",
+    "MILLIMETRE_DIAMETER_M", "Mesh", "MeshSet", "check_mesh", "check_metric_size", "corner_normals", "load_mesh",
+    "make_box", "make_sphere", "surface_barycentrics", "unit_scale",
 ]
 
 MILLIMETRE_DIAMETER_M = 5.0
@@ -122,6 +123,65 @@ def _version(t: torch.Tensor | None) -> int:
     if t is None or t.is_inference():
         return -1
     return t._version
+
+
+_GEOMETRY = ("vertices", "faces", "normals", "vertex_colors", "uvs", "texture", "color")
+_CHECKED: weakref.WeakKeyDictionary[Mesh, tuple] = weakref.WeakKeyDictionary()  # mesh -> the tensors checked
+
+
+def check_mesh(mesh: Mesh, name: str = "mesh") -> None:
+    """Check what the rasterization and shading kernels read of ``mesh`` (they index without bounds checks):
+    ``vertices`` float ``(V, 3)``, V >= 1, finite; ``faces`` integer ``(F, 3)`` in ``[0, V)``; ``normals`` float
+    ``(F, 3, 3)``; ``vertex_colors`` None or float ``(V, 3)``; ``uvs`` None or float ``(V, 2)``, given with a
+    ``texture``; ``texture`` None or float ``(3, Ht, Wt)``; ``color`` float ``(3,)``.
+
+    A mesh built by :func:`load_mesh` passes. Checked again only after one of these tensors was replaced
+    (not after an edit in place). Raises ``TypeError`` or :class:`~deepim_warp.checks.ShapeError` /
+    ``ValueError`` naming ``name.<field>``.
+    """
+    if not isinstance(mesh, Mesh):
+        raise TypeError(f"{name}: expected a deepim_warp.Mesh (see load_mesh), got {type(mesh).__name__}")
+    sources = tuple(getattr(mesh, f) for f in _GEOMETRY)
+    done = _CHECKED.get(mesh)
+    if done is not None and all(map(operator.is_, done, sources)):
+        return
+
+    def tensor(field: str, shape: tuple, optional: bool = False, floating: bool = True):
+        x = getattr(mesh, field)
+        if x is None and optional:
+            return None
+        want = f"{'a float' if floating else 'an integer'} tensor of shape ({', '.join(map(str, shape))})"
+        if not isinstance(x, torch.Tensor):
+            raise TypeError(f"{name}.{field}: expected {want}, got {type(x).__name__}")
+        if (x.is_floating_point() != floating or x.is_complex() or x.dtype == torch.bool
+                or x.device.type == "meta"):
+            raise TypeError(f"{name}.{field}: expected {want}, got {x.dtype} on {x.device}")
+        if x.dim() != len(shape) or any(isinstance(n, int) and n != g for n, g in zip(shape, x.shape)):
+            raise ShapeError(f"{name}.{field}: expected {want}, got shape {tuple(x.shape)}")
+        return x
+
+    v = tensor("vertices", ("V", 3))
+    V = int(v.shape[0])
+    if V == 0:
+        raise ShapeError(f"{name}.vertices: expected at least one vertex, got shape {tuple(v.shape)}")
+    if not bool(torch.isfinite(v.detach()).all()):
+        raise ValueError(f"{name}.vertices: expected finite values, got {int((~torch.isfinite(v.detach())).sum())} "
+                         "non-finite entries")
+    f = tensor("faces", ("F", 3), floating=False)
+    F = int(f.shape[0])
+    if F and (int(f.min()) < 0 or int(f.max()) >= V):
+        raise ValueError(f"{name}.faces: expected vertex indices in [0, {V}) ({V} vertices), got min {int(f.min())}, "
+                         f"max {int(f.max())}")
+    tensor("normals", (F, 3, 3))
+    tensor("vertex_colors", (V, 3), optional=True)
+    tensor("texture", (3, "Ht", "Wt"), optional=True)
+    if mesh.texture is not None and (mesh.texture.shape[1] == 0 or mesh.texture.shape[2] == 0):
+        raise ShapeError(f"{name}.texture: expected at least one texel, got shape {tuple(mesh.texture.shape)}")
+    if mesh.texture is not None and mesh.uvs is None:
+        raise ValueError(f"{name}.uvs: expected (V, 2) texture coordinates with the texture, got None")
+    tensor("uvs", (V, 2), optional=True)
+    tensor("color", (3,))
+    _CHECKED[mesh] = sources
 
 
 DEFAULT_COLOR = (0.7, 0.7, 0.7)
@@ -438,6 +498,8 @@ class MeshSet:
         buffer caches compare it by identity)."""
         edits, layout = self._counts
         if edits != _edits[0]:
+            for i, m in enumerate(self.meshes):  # (each mesh once, and again only when a tensor was replaced)
+                check_mesh(m, f"meshes[{i}]")
             nv = tuple(m.num_vertices for m in self.meshes)
             nf = tuple(m.num_faces for m in self.meshes)
             if layout[:2] != (nv, nf):

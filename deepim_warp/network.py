@@ -100,8 +100,8 @@ from torch import nn
 from deepim_warp.checks import (
     ShapeError,
     check_float,
+    check_image_size,
     check_int,
-    check_int_pair,
     check_number,
     check_shape,
     checking_values,
@@ -225,7 +225,7 @@ class NetworkConfig:
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name}: expected a bool, got {getattr(self, name)!r}")
         check_number(self.width_mult, "width_mult")
-        size = check_int_pair(self.input_size, "input_size", 1)
+        size = check_image_size(self.input_size, "input_size", 1)
         if any(s % 32 for s in size):
             raise ValueError(f"input_size: expected H and W positive multiples of 32, got {size}")
         object.__setattr__(self, "input_size", size)

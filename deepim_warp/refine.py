@@ -57,9 +57,18 @@ from typing import Literal, get_args
 import numpy as np
 import torch
 
-from deepim_warp.checks import ShapeError, check_finite, check_int, check_intrinsics, check_shape, finite, trusted
+from deepim_warp.checks import (
+    ShapeError,
+    check_finite,
+    check_image_size,
+    check_int,
+    check_intrinsics,
+    check_shape,
+    finite,
+    trusted,
+)
 from deepim_warp.geometry import DeltaMode, check_pose, delta_to_pose, sanitize_delta
-from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
+from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set, check_mesh
 from deepim_warp.network import WEIGHTS_ENV, DeepIMNet, default_weights_path, depth_parts, load_model
 from deepim_warp.network import _usage as network_usage
 from deepim_warp.render import ROTATION_ATOL, Light, coverage, project_vertices, render
@@ -884,6 +893,10 @@ def _prepare_images(image, layout: str, dev: torch.device) -> tuple[torch.Tensor
         raise ShapeError(f"image: layout={layout!r} needs 3 channels there, got shape {shape}")
     if layout == "HWC":
         x = x.permute(0, 3, 1, 2)
+    try:
+        check_image_size(tuple(x.shape[-2:]), "image", 1)
+    except ValueError as e:
+        raise ValueError(f"{e} (shape {shape}, read as {layout})") from None
     if x.dtype == torch.uint8:
         x = x.to(dev).float().div_(255.0)
     elif x.is_floating_point():
@@ -974,8 +987,9 @@ def _prepare_meshes(mesh, B: int, dev: torch.device) -> tuple[MeshSet, torch.Ten
     unique: list[Mesh] = []
     index: dict[int, int] = {}
     ids = []
-    for m in meshes:
+    for i, m in enumerate(meshes):
         if id(m) not in index:
+            check_mesh(m, "mesh" if isinstance(mesh, Mesh) else f"mesh[{i}]")
             index[id(m)] = len(unique)
             unique.append(m)
         ids.append(index[id(m)])

@@ -28,7 +28,7 @@ from deepim_warp.checks import (
     ShapeError,
     check_finite,
     check_float,
-    check_int_pair,
+    check_image_size,
     check_intrinsics,
     check_rotation,
     check_same_device,
@@ -249,7 +249,7 @@ def rotation_tolerance(dtype: torch.dtype) -> tuple[torch.dtype, float]:
 
 
 def _check_size(size) -> tuple[int, int]:
-    return check_int_pair(size, "size", 1)
+    return check_image_size(size, "size", 1)
 
 
 def _camera_vertices(mesh_set: MeshSet, T_co: torch.Tensor, mesh_ids: torch.Tensor) -> torch.Tensor:
@@ -584,6 +584,8 @@ def render(
         check_shape(zbuffer, (B, H, W), "zbuffer")
         if zbuffer.dtype != torch.int64 or zbuffer.device != device:
             raise TypeError(f"zbuffer: expected int64 on {device}, got {zbuffer.dtype} on {zbuffer.device}")
+        if checking_values():
+            _check_zbuffer_keys(zbuffer, ids, mesh_set.max_faces)
     if not differentiable and dtype != torch.float32:
         raise TypeError(f"T_co: the fused (differentiable=False) path renders float32, got {dtype}")
     if B == 0:  # an empty batch: empty images, the same shapes and dtypes on both paths
@@ -657,6 +659,20 @@ def render(
         mesh_id=ras.mesh[:, None],
     )
     return _select(_with_background(out, background, H, W), wanted)
+
+
+def _check_zbuffer_keys(zbuf: torch.Tensor, ids: torch.Tensor, fmax: int) -> None:
+    """Every key of ``zbuf (B, H, W)`` is empty or names a face of a slot that draws a mesh (``ids (B, N)``), so
+    the shading kernel, which indexes with the keys' ids unchecked, reads inside its buffers."""
+    empty = zbuf == _raster.EMPTY_KEY
+    tri = zbuf & 0xFFFFFFFF
+    slot = (tri // max(fmax, 1)).clamp(max=ids.shape[1] - 1)
+    drawn = ids.gather(1, slot.view(ids.shape[0], -1)).view_as(slot) >= 0
+    bad = ~empty & ((zbuf < 0) | (tri >= ids.shape[1] * fmax) | ~drawn)
+    if bool(bad.any()):
+        first = tuple(int(i) for i in bad.nonzero()[0])
+        raise ValueError(f"zbuffer: expected keys from zbuffer() of these meshes, slots and size (or EMPTY_KEY), "
+                         f"got {int(bad.sum())} that name no drawn face (first at {first}: {int(zbuf[first])})")
 
 
 def _empty_output(H: int, W: int, device: torch.device, dtype: torch.dtype) -> RenderOutput:

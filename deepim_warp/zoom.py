@@ -32,7 +32,7 @@ from deepim_warp.checks import (
     ShapeError,
     check_finite,
     check_float,
-    check_int_pair,
+    check_image_size,
     check_intrinsics,
     check_number,
     check_same_device,
@@ -417,4 +417,4 @@ def _check_boxes(boxes: torch.Tensor) -> int:
 
 
 def _check_size(out_size: tuple[int, int]) -> tuple[int, int]:
-    return check_int_pair(out_size, "out_size", 1, "(h, w)")
+    return check_image_size(out_size, "out_size", 1, "(h, w)")

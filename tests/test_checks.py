@@ -120,3 +120,16 @@ def test_check_int_pair_takes_two_ints_as_a_tuple():
         check_int_pair((8, 64), "size", 16)
     with pytest.raises(IntTypeError, match="^size:"):
         check_int_pair((True, 64), "size", 1)
+
+
+def test_check_image_size_caps_sides_and_pixels():
+    from deepim_warp.checks import MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE, check_image_size
+
+    assert check_image_size((480, 640), "size") == (480, 640)
+    assert check_image_size([1, MAX_IMAGE_SIDE], "size") == (1, MAX_IMAGE_SIDE)
+    assert check_image_size((8192, MAX_IMAGE_PIXELS // 8192), "size") == (8192, 16384)
+    for bad in [(100000, 100000), (1, MAX_IMAGE_SIDE + 1), (16384, 16384)]:
+        with pytest.raises(ValueError, match=r"^size: expected \(H, W\) with each side at most 65536 and at most "):
+            check_image_size(bad, "size")
+    with pytest.raises(ValueError, match=r"^size: expected an int >= 1, got 0"):
+        check_image_size((0, 5), "size")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -283,3 +284,38 @@ def test_bad_appearance_and_sampling_arguments_name_themselves(kw, name):
     # a NaN colour passed the range check (NaN < 0 and NaN > 1 are both False) and rendered as NaN albedo
     with pytest.raises(ValueError, match=name):
         load_mesh(_box_tm(), **kw)
+
+
+def test_hand_built_mesh_is_checked_before_the_kernels_read_it(cpu_warp):
+    # A Mesh built by hand with faces past its vertices (or negative, float, (F*3,)), no vertices, NaN vertices,
+    # normals or colours of the wrong length, or a texture without UVs went to the rasterizer and shading
+    # kernels, which index without bounds checks: garbage images or a segfault (no vertices). Now refused.
+    from dataclasses import replace
+
+    from deepim_warp.refine import _prepare_meshes
+    from deepim_warp.render import render
+
+    box = make_box()
+    T = torch.eye(4)[None].clone()
+    T[0, 2, 3] = 0.5
+    K = torch.tensor([[100.0, 0, 48], [0, 100.0, 32], [0, 0, 1]])
+    cases = {
+        "faces: expected vertex indices in [0, 8)": dict(faces=box.faces.clone().fill_(10**6)),
+        "faces: expected vertex indices in [0, 8) (8 vertices), got min -5": dict(
+            faces=torch.cat([torch.tensor([[-5, 0, 1]]), box.faces[1:]])),
+        "faces: expected an integer tensor": dict(faces=box.faces.float()),
+        "faces: expected an integer tensor of shape (F, 3), got shape (36,)": dict(faces=box.faces.reshape(-1)),
+        "vertices: expected at least one vertex": dict(vertices=box.vertices[:0]),
+        "vertices: expected finite values": dict(vertices=box.vertices * float("nan")),
+        "normals: expected a float tensor of shape (12, 3, 3)": dict(normals=box.normals[:2]),
+        "vertex_colors: expected a float tensor of shape (8, 3)": dict(vertex_colors=torch.ones(2, 3)),
+        "uvs: expected (V, 2) texture coordinates": dict(texture=torch.ones(3, 4, 4)),
+    }
+    for i, (msg, change) in enumerate(cases.items()):
+        bad = replace(box, uid=10**9 + i, _device_cache={}, **change)
+        with pytest.raises((ValueError, TypeError), match=r"^meshes\[0\]\." + re.escape(msg)):
+            render(bad, T, K, (16, 24))
+        with pytest.raises((ValueError, TypeError), match=r"^mesh\." + re.escape(msg)):
+            _prepare_meshes(bad, 1, torch.device("cpu"))  # refine's and draw_poses' name for it
+    render(replace(box, uid=10**9 + 99, _device_cache={}, faces=box.faces[:0], normals=box.normals[:0]),
+           T, K, (16, 24))  # no faces: draws nothing, as before

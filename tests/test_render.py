@@ -767,3 +767,35 @@ def test_empty_batch_gives_empty_outputs(device, differentiable):
     assert zbuffer(box, vp, ids, (H, W)).shape == (0, H, W)
     assert coverage(box, vp, ids, (H, W)).shape == (0, H, W)
     assert rasterize(box, vp, ids, (H, W)).mesh.shape == (0, H, W)
+
+
+def test_render_refuses_sizes_the_kernels_cannot_address(cpu_warp):
+    # (100000, 100000) went on to allocate 80 GB (a torch allocator error), and a side past 65536 px rendered,
+    # but blank past the rasterizer's guard band; warp's 32-bit strides cap a view at 2 GiB. Now refused by name.
+    box = make_box()
+    T = torch.eye(4)[None].clone()
+    T[0, 2, 3] = 0.5
+    K = torch.tensor([[100.0, 0, 48], [0, 100.0, 32], [0, 0, 1]])
+    for size in [(100000, 100000), (1, 100000), (16384, 16384)]:
+        with pytest.raises(ValueError, match=r"^size: expected \(H, W\) with each side at most 65536"):
+            render(box, T, K, size)
+
+
+def test_render_checks_the_keys_of_a_given_zbuffer(cpu_warp):
+    # The shading kernel indexes with the ids in a given zbuffer unchecked: random keys segfaulted the process.
+    box = make_box()
+    T = torch.eye(4)[None].clone()
+    T[0, 2, 3] = 0.5
+    K = torch.tensor([[100.0, 0, 12], [0, 100.0, 8], [0, 0, 1]])
+    _, vpix, ids = project_vertices(box, T, K)
+    keys = zbuffer(box, vpix, ids, (16, 24))
+    ok = render(box, T, K, (16, 24), zbuffer=keys, differentiable=False)
+    assert ok.mask.sum() > 0 and torch.equal(ok.rgb, render(box, T, K, (16, 24)).rgb)
+    for bad in [torch.randint(0, 2**62, (1, 16, 24)), torch.full((1, 16, 24), 2**31 + 7), keys.clone().fill_(-3)]:
+        with pytest.raises(ValueError, match="^zbuffer: expected keys from zbuffer"):
+            render(box, T, K, (16, 24), zbuffer=bad, differentiable=False)
+    empty_slot = render(box, T, K, (16, 24), mesh_ids=torch.full((1, 1), -1), zbuffer=keys.clone().fill_(EMPTY_KEY),
+                        differentiable=False)
+    assert empty_slot.mask.sum() == 0
+    with pytest.raises(ValueError, match="^zbuffer: "):  # keys of a slot since emptied, at pixels it shows
+        render(box, T, K, (16, 24), mesh_ids=torch.full((1, 1), -1), zbuffer=keys, differentiable=False)

@@ -389,3 +389,13 @@ def test_zoom_box_on_a_render_contains_the_object(device):
     assert m.sum(dim=(1, 2)).min() > 100
     # lam = 1.4: nothing within 2 px of the crop border.
     assert not m[:, :2].any() and not m[:, -2:].any() and not m[:, :, :2].any() and not m[:, :, -2:].any()
+
+
+def test_zoom_refuses_an_out_size_too_large_to_allocate():
+    # out_size=(100000, 100000) went on to allocate an 80 GB sampling grid (torch's allocator error).
+    img = torch.rand(1, 3, 16, 24)
+    box = torch.tensor([[2.0, 2.0, 12.0, 10.0]])
+    for call in (lambda: zoom(img, box, None, out_size=(100000, 100000)),
+                 lambda: crop_intrinsics(torch.eye(3)[None], box, (100000, 100000))):
+        with pytest.raises(ValueError, match=r"^out_size: expected \(h, w\) with each side at most 65536"):
+            call()

@@ -58,7 +58,7 @@ import torch
 import trimesh
 from PIL import Image
 
-from deepim_warp.checks import check_int, check_int_pair
+from deepim_warp.checks import check_image_size, check_int
 from deepim_warp.files import atomic_write
 from deepim_warp.mesh import (
     DEFAULT_COLOR,
@@ -788,7 +788,7 @@ def _wallpaper_source(root: Path, name: str) -> str:
 def _check_photo_format(size, quality, size_name: str, quality_name: str) -> tuple[tuple[int, int], int]:
     """The stored photos' ``(H, W)`` (ints >= 16) and JPEG quality (an int in [1, 95]), named as the caller
     takes them; returned as Python ints."""
-    return check_int_pair(size, size_name, 16), check_int(quality, quality_name, 1, 95)
+    return check_image_size(size, size_name, 16), check_int(quality, quality_name, 1, 95)
 
 
 def photo_backgrounds(

@@ -47,7 +47,7 @@ from deepim_warp.kernels.raster import EMPTY_KEY
 from deepim_warp.training.assets import Assets
 from torch.profiler import record_function
 
-from deepim_warp.checks import check_float, check_int, check_int_pair, check_shape, trusted
+from deepim_warp.checks import check_float, check_image_size, check_int, check_int_pair, check_shape, trusted
 from deepim_warp.geometry import angular_distance, euler_to_rotation_matrix, rotation_matrix_to_euler
 from deepim_warp.render import Light, project_vertices, random_lights, render, zbuffer
 from deepim_warp.transfer import to_device
@@ -197,7 +197,7 @@ class SynthConfig:
             raise ValueError(f"split: expected 'train', 'unseen' or 'all', got {self.split!r}")
         if not isinstance(self.target_names, tuple) or not all(isinstance(n, str) for n in self.target_names):
             raise ValueError(f"target_names: expected a tuple of str, got {self.target_names!r}")
-        object.__setattr__(self, "image_size", check_int_pair(self.image_size, "image_size", 16, types=tuple))
+        object.__setattr__(self, "image_size", check_image_size(self.image_size, "image_size", 16, types=tuple))
         _pair(self.focal_px, "focal_px", lo=1e-6, ordered=False)
         _pair(self.principal_px, "principal_px", ordered=False)
         _unit(self.focal_jitter, "focal_jitter", hi=0.5)
