@@ -310,7 +310,9 @@ def contours(mask: torch.Tensor, width: int = 2) -> torch.Tensor:
     eroded = -F.max_pool2d(-F.pad(m, (1, 1, 1, 1), value=0.0), 3, stride=1)
     edge = (m - eroded) > 0.5
     if width > 1:
-        k = 2 * (width // 2) + 1
+        # A window past twice the image covers all of it from every pixel: the same edge, without the hang of a
+        # huge pooling window (line_width=10**9).
+        k = min(2 * (width // 2) + 1, 2 * max(m.shape[-2:]) + 1)
         edge = F.max_pool2d(edge.float(), k, stride=1, padding=k // 2) > 0.5
     return edge
 

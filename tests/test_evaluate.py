@@ -241,3 +241,20 @@ def test_draw_poses_names_a_bad_argument(kw, exc, match):
     args = dict(image=np.zeros((72, 96, 3), np.uint8), K=K, mesh=meshes, poses=T) | kw
     with pytest.raises(exc, match=match):
         draw_poses(**args)
+
+
+def test_draw_poses_huge_line_width_and_image(cpu_warp):
+    # line_width=10**9 hung in a 2e9-pixel pooling window; a (3, 100000, 100000) image went on to allocate
+    # 120 GB (torch's allocator error). Now the same picture as any width past the image, and a refusal.
+    from deepim_warp import draw_poses
+    from deepim_warp.mesh import make_box
+
+    T = torch.eye(4)
+    T[2, 3] = 0.5
+    K = torch.tensor([[100.0, 0, 12], [0, 100.0, 8], [0, 0, 1]])
+    image = torch.zeros(3, 16, 24)
+    wide = draw_poses(image, K, make_box(), T, line_width=10**9)
+    assert np.array_equal(wide, draw_poses(image, K, make_box(), T, line_width=50))
+    huge = torch.zeros(1, 1, 1, dtype=torch.uint8).expand(3, 100000, 100000)
+    with pytest.raises(ValueError, match=r"^image: expected \(H, W\) with each side at most 65536"):
+        draw_poses(huge, K, make_box(), T)
