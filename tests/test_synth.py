@@ -404,5 +404,9 @@ def test_synthesis_on_cuda_never_waits_for_the_gpu(cuda_device, cuda_sync_sites,
     with cuda_sync_sites() as sites:
         b = _batch(assets, seed=1, style=style, device=cuda_device, B=4, photo_background_prob=0.5, blur_prob=0.5)
     assert sites == [], "\n".join(sites)
+    import warp as wp
+
+    if not wp.is_cpu_available():  # a CUDA-only warp build (the GPU hosts'): no CPU scene to compare with
+        return
     ref = _batch(assets, seed=1, style=style, device="cpu", B=4, photo_background_prob=0.5, blur_prob=0.5)
     assert torch.equal(b.T_init.cpu(), ref.T_init)  # drawn on the CPU: the same on every device
