@@ -47,6 +47,9 @@ TILE = 8  # tile side (pixels) for queued large triangles
 EMPTY_KEY = 0x7FFFFFFFFFFFFFFF  # z-buffer value of an empty pixel
 
 _SUB = wp.constant(wp.int64(SUBPIXEL))
+# The empty key as an int64 constant: written wp.int64(EMPTY_KEY) in a kernel, warp (1.20) first declares the
+# Python int as an int32 constant, which the CPU compiler warns about on every first compile.
+_EMPTY = wp.constant(wp.int64(EMPTY_KEY))
 _GUARD = wp.constant(GUARD_PX)
 _DEPTH_SCALE = wp.constant(float(2**DEPTH_BITS))
 _LARGE = wp.constant(LARGE_TRI_PIXELS)
@@ -343,7 +346,7 @@ def resolve_kernel(
     """Per pixel: the slot and face index of the nearest triangle, or -1 for both where empty."""
     b, v, u = wp.tid()
     key = zbuf[b, v, u]
-    if key == wp.int64(EMPTY_KEY):
+    if key == _EMPTY:
         slot_out[b, v, u] = -1
         face_out[b, v, u] = -1
         return

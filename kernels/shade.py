@@ -11,7 +11,7 @@ height)`` locates mesh m's texture (width 0: no texture). Sampling matches ``tor
 """
 
 import warp as wp
-from deepim_warp.kernels.raster import EMPTY_KEY
+from deepim_warp.kernels.raster import _EMPTY
 
 _ID_MASK = wp.constant(wp.int64(0xFFFFFFFF))
 
@@ -81,7 +81,7 @@ def shade_kernel(
     """
     b, v, u = wp.tid()
     key = zbuf[b, v, u]
-    if key == wp.int64(EMPTY_KEY):
+    if key == _EMPTY:
         slot_out[b, v, u] = -1
         face_out[b, v, u] = -1
         depth[b, v, u] = 0.0

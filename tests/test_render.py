@@ -799,3 +799,26 @@ def test_render_checks_the_keys_of_a_given_zbuffer(cpu_warp):
     assert empty_slot.mask.sum() == 0
     with pytest.raises(ValueError, match="^zbuffer: "):  # keys of a slot since emptied, at pixels it shows
         render(box, T, K, (16, 24), mesh_ids=torch.full((1, 1), -1), zbuffer=keys, differentiable=False)
+
+
+def test_kernel_modules_compile_without_compiler_warnings(cpu_warp, tmp_path):
+    # A user's first call compiles every kernel module, and the CPU compiler's warnings go to their terminal
+    # (warp 1.20 wrote wp.int64(EMPTY_KEY) as an int32 constant first: ten warnings on the demo's first run).
+    import subprocess
+    import sys
+
+    code = (
+        "import warp as wp\n"
+        "from deepim_warp import warp_runtime\n"
+        "from deepim_warp.kernels import flow, pointwise, raster, raycast, shade\n"
+        "wp.init()\n"
+        "for m in (flow, pointwise, raster, raycast, shade):\n"
+        "    wp.load_module(m, device='cpu')\n"
+    )
+    env = dict(os.environ, WARP_CACHE_PATH=str(tmp_path / "warp-cache"))
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    import re
+
+    warnings = re.findall(r"\S+:\d+:\d+: warning: .*", done.stdout + done.stderr)
+    assert warnings == [], "\n".join(warnings[:10])
