@@ -37,7 +37,7 @@ from PIL import Image
 from torch.utils.data import Dataset
 
 from deepim_warp.checks import check_finite, check_int, check_int_pair, check_shape
-from deepim_warp.files import atomic_write
+from deepim_warp.files import atomic_write, check_file, check_path, check_write_path
 
 if TYPE_CHECKING:
     from deepim_warp.mesh import Mesh
@@ -235,7 +235,14 @@ class BopDataset(Dataset):
         load_depth: bool = True,
         load_mask: bool = True,
     ):
-        self.root = Path(root)
+        self.root = check_path(root, "root", "a BOP dataset folder path")
+        if self.root.exists() and not self.root.is_dir():
+            raise NotADirectoryError(f"root: expected a BOP dataset folder, got the file {self.root}")
+        for arg, value in (("split", split), ("models_dir", models_dir)):
+            if not isinstance(value, str) or not value:
+                raise ValueError(f"{arg}: expected a folder name (str) under root, got {value!r}")
+        if targets is not None:
+            targets = check_file(targets, "targets", "BOP targets file")
         self.split = split
         self.load_depth = load_depth
         self.load_mask = load_mask
@@ -255,7 +262,7 @@ class BopDataset(Dataset):
         keep_targets = None
         if targets is not None:
             keep_targets = {
-                (int(t["scene_id"]), int(t["im_id"]), int(t["obj_id"])) for t in _read_json(Path(targets))
+                (int(t["scene_id"]), int(t["im_id"]), int(t["obj_id"])) for t in _read_json(targets)
             }
 
         split_dir = self.root / split
@@ -434,7 +441,7 @@ def write_bop_results(path: PathLike, rows: Iterable[BopResult]) -> Path:
     Raises:
         ShapeError: a row's ``T_co`` is not ``(4, 4)``. ValueError: non-finite numbers.
     """
-    path = Path(path)
+    path = check_write_path(path, "path")
     lines = [RESULTS_HEADER]
     for i, r in enumerate(rows):
         T = torch.as_tensor(r.T_co).detach().cpu().to(torch.float64)
@@ -456,9 +463,7 @@ def read_bop_results(path: PathLike, dtype: torch.dtype = torch.float32) -> list
         FileNotFoundError: no such file. ValueError: a wrong header or a malformed line (the message names
         the file and line number).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no such BOP results file: {path}")
+    path = check_file(path, "path", "BOP results file")
     rows: list[BopResult] = []
     with open(path, encoding="utf-8") as f:
         header = f.readline().strip()

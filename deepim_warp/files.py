@@ -12,7 +12,62 @@ import secrets
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["atomic_write"]
+__all__ = ["PathTypeError", "atomic_write", "check_file", "check_folder", "check_path", "check_write_path"]
+
+
+class PathTypeError(TypeError, ValueError):
+    """A path argument is not a path (None, a number, an empty string).
+
+    Both a ``TypeError`` (what ``pathlib`` raised for it before) and a ``ValueError`` (a bad argument, as the
+    package's other checks raise), so either ``except`` catches it.
+    """
+
+
+def check_path(path: object, name: str, what: str = "a file path") -> Path:
+    """``path`` as a ``Path``, or :class:`PathTypeError` naming ``name`` unless it is a non-empty ``str`` or
+    ``os.PathLike`` (``Path("")`` is the current folder, never what was meant)."""
+    if isinstance(path, os.PathLike):
+        path = os.fspath(path)
+    if not isinstance(path, str) or not path:
+        raise PathTypeError(f"{name}: expected {what} (str or os.PathLike), got {path!r}")
+    return Path(path)
+
+
+def check_file(path: object, name: str, what: str = "file") -> Path:
+    """An existing file to read, checked before any work: a path (:func:`check_path`), not a folder
+    (``IsADirectoryError``), there (``FileNotFoundError``); each message names ``name`` and the path."""
+    p = check_path(path, name)
+    if p.is_dir():
+        raise IsADirectoryError(f"{name}: expected a {what}, got the folder {p}")
+    if not p.is_file():
+        raise FileNotFoundError(f"{name}: no {what} at {p}")
+    return p
+
+
+def check_folder(path: object, name: str, what: str = "folder") -> Path:
+    """An existing folder to read, checked before any work: a path, not a file (``NotADirectoryError``), there
+    (``FileNotFoundError``); each message names ``name`` and the path."""
+    p = check_path(path, name, "a folder path")
+    if p.exists() and not p.is_dir():
+        raise NotADirectoryError(f"{name}: expected a {what}, got the file {p}")
+    if not p.is_dir():
+        raise FileNotFoundError(f"{name}: no {what} at {p}")
+    return p
+
+
+def check_write_path(path: object, name: str) -> Path:
+    """A file to write (with :func:`atomic_write`), checked before any work: a path, not a folder
+    (``IsADirectoryError``), and no file in the way of its folders (``NotADirectoryError``: folders that do not
+    exist yet are created by :func:`atomic_write`). Each message names ``name`` and the path."""
+    p = check_path(path, name)
+    if p.is_dir():
+        raise IsADirectoryError(f"{name}: expected a file to write, got the folder {p}")
+    above = p.parent
+    while not above.exists() and above != above.parent:
+        above = above.parent
+    if above.exists() and not above.is_dir():
+        raise NotADirectoryError(f"{name}: cannot write {p}: {above} is a file, not a folder")
+    return p
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[Path], object]) -> Path:
@@ -20,8 +75,12 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], object]) -> Pa
 
     Folders are created. The file gets the permissions a plain ``open`` would give it (the umask), not the
     private ones of ``tempfile.mkstemp``. Returns ``path`` as a ``Path``.
+
+    Raises:
+        PathTypeError, IsADirectoryError, NotADirectoryError: see :func:`check_write_path` (before ``write``
+            is called).
     """
-    path = Path(path)
+    path = check_write_path(path, "path")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _new_temporary(path)
     try:

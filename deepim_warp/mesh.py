@@ -233,7 +233,12 @@ def load_mesh(
         tm = source
         label = name or getattr(source, "metadata", {}).get("name") or "mesh"
     else:
+        if not isinstance(source, (str, os.PathLike)) or not os.fspath(source):
+            raise TypeError(f"source: expected a mesh file path (str or os.PathLike) or a trimesh.Trimesh / "
+                            f"trimesh.Scene, got {source!r:.80}")
         path = os.fspath(source)
+        if os.path.isdir(path):
+            raise IsADirectoryError(f"source: expected a mesh file, got the folder {path}")
         if not os.path.exists(path):
             raise FileNotFoundError(f"source: no such mesh file: {path}")
         try:

@@ -106,7 +106,7 @@ from deepim_warp.checks import (
     check_shape,
     checking_values,
 )
-from deepim_warp.files import atomic_write
+from deepim_warp.files import atomic_write, check_file, check_write_path
 from deepim_warp.fused import (
     bilinear_resize,
     conv_leaky_relu,
@@ -621,12 +621,17 @@ def save_model(model: DeepIMNet, path: str | os.PathLike, dtype: torch.dtype | N
 
     Returns:
         The path of the weights file.
+
+    Raises:
+        PathTypeError: ``path`` is not a path (None, ``""``). IsADirectoryError: ``path`` or its ``.json`` is a
+        folder. NotADirectoryError: a file is in the way of its folder. All before anything is written.
     """
     if not isinstance(model, DeepIMNet):
         raise TypeError(f"model: expected a DeepIMNet, got {type(model).__name__}")
-    path = Path(path)
+    path = check_write_path(path, "path")
     if path.suffix == ".json":
         raise ValueError(f"path: the weights file must not end in .json (the config goes there), got {path}")
+    check_write_path(path.with_suffix(".json"), "path")  # (the config beside it: both refused before either is written)
     if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
         raise ValueError(f"dtype: expected a floating-point torch.dtype or None, got {dtype!r}")
     if train_iter is not None:
@@ -673,19 +678,18 @@ def _usage(model: DeepIMNet) -> dict:
 def trained_iterations(path: str | os.PathLike) -> int | None:
     """The unrolled iterations a weights file's network was trained with (:func:`save_model`'s
     ``train_iter``), or None where the file does not record it."""
-    value = _read_metadata(Path(path)).get("train_iter")
+    value = _read_metadata(path).get("train_iter")
     return int(value) if value is not None else None
 
 
 def weights_config(path: str | os.PathLike) -> NetworkConfig:
     """The :class:`NetworkConfig` a weights file records (read from its metadata, no tensors loaded), e.g. to
     tell a depth variant before loading it."""
-    return NetworkConfig.from_dict(json.loads(_read_metadata(Path(path))["config"]))
+    return NetworkConfig.from_dict(json.loads(_read_metadata(path)["config"]))
 
 
-def _read_metadata(path: Path) -> dict:
-    if not path.is_file():
-        raise FileNotFoundError(f"path: no weights file at {path}")
+def _read_metadata(path: object) -> dict:
+    path = check_file(path, "path", "weights file")
     try:
         with safe_open(str(path), framework="pt") as f:
             metadata = f.metadata() or {}
@@ -710,11 +714,12 @@ def load_model(path: str | os.PathLike, device: torch.device | str | None = None
         device: where to put the model; None: CPU.
 
     Raises:
-        FileNotFoundError: ``path`` does not exist.
+        FileNotFoundError: ``path`` does not exist. IsADirectoryError: ``path`` is a folder.
+        PathTypeError: ``path`` is not a path (None, ``""``); a ``TypeError`` and a ``ValueError``.
         ValueError: ``path`` is not a safetensors file, or not a deepim-warp network file, or its tensors
             do not match the stored config.
     """
-    path = Path(path)
+    path = check_file(path, "path", "weights file")
     metadata = _read_metadata(path)
     config = NetworkConfig.from_dict(json.loads(metadata["config"]))
     model = DeepIMNet(config)

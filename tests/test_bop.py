@@ -191,6 +191,34 @@ def test_unknown_obj_id_in_scene_raises_even_with_filter(tmp_path):
         BopDataset(tmp_path, obj_ids=[1])
 
 
+def test_paths_that_are_not_what_is_expected_are_named(tmp_path):
+    # None came to pathlib's bare TypeError; a file as root (or a folder as targets) read as a missing
+    # models_info.json under it (or a missing targets file); a folder as the results file to read as "no such
+    # file", and to write in os.replace's IsADirectoryError naming the temporary
+    _write_handmade(tmp_path / "ds")
+    (tmp_path / "file.txt").write_text("x")
+    with pytest.raises(TypeError, match=r"^root: expected a BOP dataset folder path \(str or os.PathLike\), got None$"):
+        BopDataset(None)
+    with pytest.raises(NotADirectoryError, match="^root: expected a BOP dataset folder, got the file .*file.txt$"):
+        BopDataset(tmp_path / "file.txt")
+    with pytest.raises(IsADirectoryError, match="^targets: expected a BOP targets file, got the folder"):
+        BopDataset(tmp_path / "ds", targets=tmp_path)
+    with pytest.raises(ValueError, match="^split: expected a folder name"):
+        BopDataset(tmp_path / "ds", split=None)
+    rows = [BopResult(1, 2, 3, 0.5, torch.eye(4))]
+    for path, error, message in [
+            (None, ValueError, r"^path: expected a file path \(str or os.PathLike\), got None$"),
+            (tmp_path, IsADirectoryError, f"^path: expected a file to write, got the folder {tmp_path}$"),
+            (tmp_path / "file.txt" / "r.csv", NotADirectoryError, "^path: cannot write .*is a file, not a folder$")]:
+        with pytest.raises(error, match=message):
+            write_bop_results(path, rows)
+    with pytest.raises(IsADirectoryError, match=f"^path: expected a BOP results file, got the folder {tmp_path}$"):
+        read_bop_results(tmp_path)
+    with pytest.raises(TypeError, match="^path: expected a file path"):
+        read_bop_results(None)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "file.txt"]
+
+
 def _random_pose(gen: torch.Generator) -> torch.Tensor:
     q = torch.randn(4, generator=gen, dtype=torch.float64)
     w, x, y, z = (q / q.norm()).tolist()

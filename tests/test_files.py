@@ -93,3 +93,36 @@ def test_a_umask_without_the_owners_read_bit_still_writes(tmp_path, monkeypatch)
     finally:
         os.umask(old)
     assert stat.S_IMODE(path.stat().st_mode) == 0o222 and path.stat().st_size == 1  # as a plain open makes it
+
+
+def test_a_path_that_cannot_be_written_is_refused_before_write_is_called(tmp_path):
+    # a folder as the path ended in os.replace's IsADirectoryError naming the temporary; a file in the way of the
+    # folders in mkdir's FileExistsError naming only that file; None in pathlib's TypeError
+    (tmp_path / "file.txt").write_text("in the way")
+    called = []
+    cases = [(tmp_path, IsADirectoryError, f"^path: expected a file to write, got the folder {tmp_path}$"),
+             (tmp_path / "file.txt" / "a" / "out.txt", NotADirectoryError,
+              f"^path: cannot write .*out.txt: {tmp_path / 'file.txt'} is a file, not a folder$"),
+             (None, TypeError, r"^path: expected a file path \(str or os.PathLike\), got None$"),
+             ("", ValueError, r"^path: expected a file path \(str or os.PathLike\), got ''$")]
+    for path, error, message in cases:
+        with pytest.raises(error, match=message):
+            atomic_write(path, called.append)
+    assert not called and sorted(os.listdir(tmp_path)) == ["file.txt"]
+
+
+def test_path_checks_name_the_argument(tmp_path):
+    from deepim_warp.files import PathTypeError, check_file, check_folder
+
+    (tmp_path / "f.txt").write_text("x")
+    with pytest.raises(IsADirectoryError, match=f"^weights: expected a model file, got the folder {tmp_path}$"):
+        check_file(tmp_path, "weights", "model file")
+    with pytest.raises(FileNotFoundError, match="^weights: no model file at .*nope$"):
+        check_file(tmp_path / "nope", "weights", "model file")
+    with pytest.raises(NotADirectoryError, match="^root: expected a folder, got the file .*f.txt$"):
+        check_folder(tmp_path / "f.txt", "root")
+    with pytest.raises(FileNotFoundError, match="^root: no folder at .*nope$"):
+        check_folder(tmp_path / "nope", "root")
+    with pytest.raises(PathTypeError, match="^root: expected a folder path"):
+        check_folder(3, "root")
+    assert check_file(str(tmp_path / "f.txt"), "x") == tmp_path / "f.txt"

@@ -82,6 +82,15 @@ def test_diameter_matches_brute_force_and_points_lie_on_surface():
     assert torch.equal(load_mesh(tm, n_points=1000).points, mesh.points)
 
 
+def test_a_path_that_is_not_a_mesh_file_is_named(tmp_path):
+    # None came to os.fspath's bare TypeError; a folder to trimesh's "string is not a file" (as a ValueError
+    # saying trimesh cannot read it)
+    with pytest.raises(TypeError, match=r"^source: expected a mesh file path \(str or os.PathLike\) or a trimesh"):
+        load_mesh(None)
+    with pytest.raises(IsADirectoryError, match=f"^source: expected a mesh file, got the folder {tmp_path}$"):
+        load_mesh(tmp_path)
+
+
 def test_bad_inputs(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"no_such\.ply"):
         load_mesh(tmp_path / "no_such.ply")

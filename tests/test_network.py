@@ -570,3 +570,26 @@ def test_depth_parts_hand_worked_and_checked():
         depth_parts(rendered[:1], observed[:1], T)
     with pytest.raises(ShapeError, match="observed"):
         depth_parts(rendered, observed[..., :1], T)
+
+
+def test_weights_paths_that_are_not_files_are_named(tmp_path):
+    # None came to pathlib's bare TypeError; a folder to save to ended in os.replace's IsADirectoryError naming the
+    # temporary file, and a folder where the .json goes only after the weights had been written beside it; a file
+    # in the way of the folders in mkdir's FileExistsError
+    net = _net()
+    (tmp_path / "file.txt").write_text("in the way")
+    (tmp_path / "m.json").mkdir()  # where m.st's config goes
+    for path, error, message in [
+            (None, TypeError, r"^path: expected a file path \(str or os.PathLike\), got None$"),
+            (tmp_path, IsADirectoryError, f"^path: expected a file to write, got the folder {tmp_path}$"),
+            (tmp_path / "m.st", IsADirectoryError, "^path: expected a file to write, got the folder .*m.json$"),
+            (tmp_path / "file.txt" / "m.st", NotADirectoryError, "^path: cannot write .*is a file, not a folder$")]:
+        with pytest.raises(error, match=message):
+            save_model(net, path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file.txt", "m.json"]  # nothing written
+    for path, error, message in [
+            (None, ValueError, r"^path: expected a file path \(str or os.PathLike\), got None$"),
+            (tmp_path, IsADirectoryError, f"^path: expected a weights file, got the folder {tmp_path}$")]:
+        for read in (load_model, trained_iterations):
+            with pytest.raises(error, match=message):
+                read(path)

@@ -59,7 +59,7 @@ import trimesh
 from PIL import Image
 
 from deepim_warp.checks import check_image_size, check_int
-from deepim_warp.files import atomic_write
+from deepim_warp.files import atomic_write, check_path, check_write_path
 from deepim_warp.mesh import (
     DEFAULT_COLOR,
     Mesh,
@@ -915,6 +915,7 @@ def pack_assets(
         ValueError: bad arguments, one of ``meshes`` that cannot be packed (see :func:`user_objects`), or no
         object at all could be gathered.
     """
+    out_path = check_write_path(out_path, "out_path")  # (before the minutes of gathering, not after them)
     for s in objects:
         if s not in ("ycb", "sh3d"):
             raise ValueError(f"objects: expected 'ycb' and/or 'sh3d', got {s!r}")
@@ -1031,7 +1032,7 @@ def add_symmetries(path: str | os.PathLike, progress: bool = True) -> dict:
     Bundles written before the packer found symmetries load with none (a warning says so); this brings one
     up to date without packing it again from the packages. Returns the new manifest.
     """
-    path = Path(path)
+    path = check_path(path, "path")  # (None is no bundle here: load_assets would read the one in the package)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssetSourceWarning)  # "packed without symmetries": what this is for
         assets = load_assets(path, progress=progress)
@@ -1070,6 +1071,7 @@ def draw_symmetries(assets: Assets, path: str | os.PathLike, tile: int = 112, pe
     from deepim_warp.geometry import euler_to_rotation_matrix
     from deepim_warp.render import render
 
+    path = check_write_path(path, "path")  # (before the renders)
     chosen = [i for i, s in enumerate(assets.symmetries or []) if s is not None]
     if not chosen:
         return 0
@@ -1173,8 +1175,11 @@ def demo_assets_path() -> Path:
 
 
 @contextmanager
-def _open_bundle(path: Path):
+def _open_bundle(path: object):
     """The open ``.npz`` of a bundle and its manifest, checked: the file exists, is a bundle, of this version."""
+    path = check_path(path, "path")
+    if path.is_dir():
+        raise IsADirectoryError(f"path: expected an asset bundle file, got the folder {path}")
     if not path.is_file():
         raise FileNotFoundError(f"path: no asset bundle at {path} (write one with `deepim-warp assets pack`)")
     try:
@@ -1196,7 +1201,7 @@ def _open_bundle(path: Path):
 def check_bundle(path: str | os.PathLike) -> dict:
     """The manifest of the bundle at ``path``, read without loading its arrays (the checks of :func:`load_assets`:
     FileNotFoundError, ValueError)."""
-    with _open_bundle(Path(path)) as (_, manifest):
+    with _open_bundle(path) as (_, manifest):
         return manifest
 
 
@@ -1221,7 +1226,7 @@ def load_assets(
     Raises:
         FileNotFoundError: no such file. ValueError: not a bundle, or another bundle version.
     """
-    path = demo_assets_path() if path is None else Path(path)
+    path = demo_assets_path() if path is None else check_path(path, "path")
     with _open_bundle(path) as (z, manifest):
         a = {k: z[k] for k in z.files if k != "manifest"}
     vo, fo = a["mesh_vertex_offsets"], a["mesh_face_offsets"]
