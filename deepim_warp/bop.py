@@ -23,6 +23,7 @@ numbers), ``time`` seconds per image (-1 if unknown).
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -36,7 +37,7 @@ import torch
 from PIL import Image
 from torch.utils.data import Dataset
 
-from deepim_warp.checks import check_finite, check_int, check_int_pair, check_shape
+from deepim_warp.checks import check_finite, check_int, check_int_pair, check_rotation, check_shape, checking_values
 from deepim_warp.files import atomic_write, check_file, check_path, check_write_path
 
 if TYPE_CHECKING:
@@ -428,6 +429,40 @@ def _num(x: float) -> str:
     return repr(float(x))
 
 
+_RESULT_FIELDS = ("scene_id", "im_id", "obj_id", "score", "T_co", "time")
+
+_ROTATION_ATOL = 1e-3
+"""How far a results row's ``R`` may be from a rotation (``max |R R^T - I|``; ``det R`` within ten times it): loose
+enough for a file that rounds ``R`` to a few decimals, tight enough for a scaled, reflected or garbled matrix."""
+
+
+def _scalar(v: object) -> object:
+    """A one-element tensor or numpy array as its Python number (what ``int()``/``float()`` took before);
+    anything else as it is."""
+    if (isinstance(v, torch.Tensor) and v.numel() == 1) or (isinstance(v, np.ndarray) and v.size == 1):
+        return v.item()
+    return v
+
+
+def _result_number(v: object, where: str) -> float:
+    v = _scalar(v)
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(v):
+        raise ValueError(f"{where}: expected a finite number, got {v!r:.80}")
+    return float(v)
+
+
+def _check_pose(T: torch.Tensor, where: str) -> None:
+    """``T (4, 4)`` float64 on the CPU: finite, a rotation in ``T[:3, :3]``, last row ``(0, 0, 0, 1)``."""
+    check_finite(T, where)
+    check_rotation(T[:3, :3], f"{where}[:3, :3]", atol=_ROTATION_ATOL)
+    if checking_values():
+        last = T[3].tolist()
+        if any(abs(a - b) > 1e-6 for a, b in zip(last, (0.0, 0.0, 0.0, 1.0))):
+            raise ValueError(f"{where}: expected the last row (0, 0, 0, 1) of a rigid transform, got {last} "
+                             "(a transposed pose?)")
+
+
 def write_bop_results(path: PathLike, rows: Iterable[BopResult]) -> Path:
     """Write ``rows`` as a BOP results CSV at ``path`` (header ``scene_id,im_id,obj_id,score,R,t,time``).
 
@@ -439,20 +474,39 @@ def write_bop_results(path: PathLike, rows: Iterable[BopResult]) -> Path:
         The path written.
 
     Raises:
-        ShapeError: a row's ``T_co`` is not ``(4, 4)``. ValueError: non-finite numbers.
+        ShapeError: a row's ``T_co`` is not ``(4, 4)``. TypeError: ``rows`` is not an iterable of rows, or a
+        row's ``T_co`` is not a real tensor or array. ValueError: a row without one of the fields, an id that is
+        not an int >= 0, a score or time that is not a finite number, a ``T_co`` with non-finite entries, a
+        rotation that is not one, or a last row other than ``(0, 0, 0, 1)``. Each message names the row
+        (``rows[3].score: ...``); nothing is written.
     """
     path = check_write_path(path, "path")
+    if isinstance(rows, BopResult) or not isinstance(rows, Iterable):
+        raise TypeError(f"rows: expected an iterable of BopResult, got {type(rows).__name__}")
     lines = [RESULTS_HEADER]
     for i, r in enumerate(rows):
-        T = torch.as_tensor(r.T_co).detach().cpu().to(torch.float64)
-        check_shape(T, (4, 4), f"rows[{i}].T_co")
-        check_finite(T, f"rows[{i}].T_co")
-        for name in ("score", "time"):
-            if not math.isfinite(float(getattr(r, name))):
-                raise ValueError(f"rows[{i}].{name}: expected a finite number, got {getattr(r, name)!r}")
+        where = f"rows[{i}]"
+        missing = [k for k in _RESULT_FIELDS if not hasattr(r, k)]
+        if missing:
+            raise ValueError(f"{where}: expected a BopResult (fields {', '.join(_RESULT_FIELDS)}), got "
+                             f"{type(r).__name__} without {', '.join(missing)}")
+        ids = [check_int(_scalar(getattr(r, k)), f"{where}.{k}") for k in ("scene_id", "im_id", "obj_id")]
+        score, time = (_result_number(getattr(r, k), f"{where}.{k}") for k in ("score", "time"))
+        T = r.T_co
+        if not isinstance(T, torch.Tensor):
+            try:
+                T = torch.as_tensor(np.asarray(T))
+            except (TypeError, ValueError, RuntimeError):
+                raise TypeError(f"{where}.T_co: expected a (4, 4) tensor or array, got {type(r.T_co).__name__}") \
+                    from None
+        if T.dtype.is_complex or T.dtype == torch.bool:  # (as_tensor took them, and .to(float64) dropped imag)
+            raise TypeError(f"{where}.T_co: expected a real-valued tensor or array, got {T.dtype}")
+        T = T.detach().cpu().to(torch.float64)
+        check_shape(T, (4, 4), f"{where}.T_co")
+        _check_pose(T, f"{where}.T_co")
         R = " ".join(_num(x) for x in T[:3, :3].reshape(-1).tolist())
         t = " ".join(_num(x * 1000.0) for x in T[:3, 3].tolist())
-        lines.append(f"{int(r.scene_id)},{int(r.im_id)},{int(r.obj_id)},{_num(r.score)},{R},{t},{_num(r.time)}")
+        lines.append(f"{ids[0]},{ids[1]},{ids[2]},{_num(score)},{R},{t},{_num(time)}")
     return atomic_write(path, lambda tmp: tmp.write_text("\n".join(lines) + "\n", encoding="utf-8"))
 
 
@@ -460,44 +514,67 @@ def read_bop_results(path: PathLike, dtype: torch.dtype = torch.float32) -> list
     """Read a BOP results CSV into :class:`BopResult` rows (``T_co`` ``(4, 4)`` in ``dtype``, metres).
 
     Raises:
-        FileNotFoundError: no such file. ValueError: a wrong header or a malformed line (the message names
-        the file and line number).
+        FileNotFoundError: no such file. IsADirectoryError: a folder. ValueError: a file that is not UTF-8 text,
+        a wrong header, or a malformed line: a wrong number of fields, an id that is not an int >= 0, a number
+        that is not one or not finite, an ``R`` that is not a rotation (the message names the file and line
+        number, ``results.csv:7: ...``); a ``dtype`` that is not a floating-point one.
     """
     path = check_file(path, "path", "BOP results file")
+    if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+        raise ValueError(f"dtype: expected a floating-point torch.dtype, got {dtype!r}")
+    data = path.read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        lineno = data.count(b"\n", 0, e.start) + 1
+        raise ValueError(f"{path}:{lineno}: expected UTF-8 text (a BOP results CSV), got the byte "
+                         f"{data[e.start:e.start + 1]!r} at offset {e.start}") from None
+    lines = io.StringIO(text, newline=None).readlines()  # (the lines reading the file as text gave, \r\n or \r)
+    header = lines[0].strip() if lines else ""
+    if header.replace(" ", "") != RESULTS_HEADER:
+        raise ValueError(f"{path}: expected the header {RESULTS_HEADER!r}, got {header!r:.120}")
     rows: list[BopResult] = []
-    with open(path, encoding="utf-8") as f:
-        header = f.readline().strip()
-        if header.replace(" ", "") != RESULTS_HEADER:
-            raise ValueError(f"{path}: expected the header {RESULTS_HEADER!r}, got {header!r}")
-        for lineno, line in enumerate(f, start=2):
-            line = line.strip()
-            if not line:
-                continue
-            parts = line.split(",")
-            where = f"{path}:{lineno}"
-            if len(parts) != 7:
-                raise ValueError(f"{where}: expected 7 comma-separated fields, got {len(parts)}: {line!r:.120}")
-            try:
-                R = [float(x) for x in parts[4].split()]
-                t = [float(x) / 1000.0 for x in parts[5].split()]
-                if len(R) != 9 or len(t) != 3:
-                    raise ValueError(f"expected R with 9 numbers and t with 3, got {len(R)} and {len(t)}")
-                T = torch.eye(4, dtype=torch.float64)
-                T[:3, :3] = torch.tensor(R, dtype=torch.float64).reshape(3, 3)
-                T[:3, 3] = torch.tensor(t, dtype=torch.float64)
-                rows.append(
-                    BopResult(
-                        scene_id=int(parts[0]),
-                        im_id=int(parts[1]),
-                        obj_id=int(parts[2]),
-                        score=float(parts[3]),
-                        T_co=T.to(dtype),
-                        time=float(parts[6]),
-                    )
-                )
-            except ValueError as e:
-                raise ValueError(f"{where}: {e}") from e
+    for lineno, line in enumerate(lines[1:], start=2):
+        line = line.strip()
+        if not line:
+            continue
+        parts = line.split(",")
+        where = f"{path}:{lineno}"
+        if len(parts) != 7:
+            raise ValueError(f"{where}: expected 7 comma-separated fields, got {len(parts)}: {line!r:.120}")
+        try:
+            ids = [_parse_id(parts[k], name) for k, name in enumerate(("scene_id", "im_id", "obj_id"))]
+            score, time = _parse_numbers(parts[3], "score", 1)[0], _parse_numbers(parts[6], "time", 1)[0]
+            R, t = _parse_numbers(parts[4], "R", 9), _parse_numbers(parts[5], "t", 3)
+            T = torch.eye(4, dtype=torch.float64)
+            T[:3, :3] = torch.tensor(R, dtype=torch.float64).reshape(3, 3)
+            T[:3, 3] = torch.tensor(t, dtype=torch.float64) / 1000.0
+            check_rotation(T[:3, :3], "R", atol=_ROTATION_ATOL)
+        except ValueError as e:
+            raise ValueError(f"{where}: {e}") from None
+        rows.append(BopResult(scene_id=ids[0], im_id=ids[1], obj_id=ids[2], score=score, T_co=T.to(dtype),
+                              time=time))
     return rows
+
+
+def _parse_id(text: str, name: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise ValueError(f"{name}: expected an int >= 0, got {text.strip()!r:.40}") from None
+    return check_int(value, name)
+
+
+def _parse_numbers(text: str, name: str, n: int) -> list[float]:
+    words = text.split()
+    try:
+        values = [float(w) for w in words]
+    except ValueError:
+        values = None
+    if values is None or len(values) != n or not all(math.isfinite(v) for v in values):
+        what = "a finite number" if n == 1 else f"{n} finite numbers separated by spaces"
+        raise ValueError(f"{name}: expected {what}, got {text.strip()!r:.120}")
+    return values
 
 
 # ------------------------------------------------------------------------------------------------- export

@@ -271,6 +271,61 @@ def test_results_csv_errors(tmp_path):
         read_bop_results(bad)
 
 
+def test_results_rows_that_are_not_rows_are_named(tmp_path):
+    # a dict row or one without a field ended in an AttributeError; an id of 1.5 or True was written as 1, -1 as
+    # -1; a score of None or "x" came to float()'s bare error; a complex T_co lost its imaginary part (a warning);
+    # a scaled or reflected R and a transposed pose (t in the last row) were written as they were
+    eye, scaled, mirrored, transposed = torch.eye(4), torch.eye(4), torch.eye(4), torch.eye(4)
+    scaled[0, 0], mirrored[0, 0], transposed[3, :3] = 2.0, -1.0, torch.tensor([0.0, 0.0, 0.5])
+    good = BopResult(1, 2, 3, 0.5, eye)
+    cases = [({"scene_id": 1}, ValueError, r"rows\[1\]: expected a BopResult .* got dict without scene_id"),
+             (BopResult(1.5, 2, 3, 0.5, eye), TypeError, r"rows\[1\].scene_id: expected an int >= 0, got 1.5"),
+             (BopResult(1, True, 3, 0.5, eye), TypeError, r"rows\[1\].im_id: expected an int >= 0, got True"),
+             (BopResult(1, 2, -1, 0.5, eye), ValueError, r"rows\[1\].obj_id: expected an int >= 0, got -1"),
+             (BopResult(1, 2, 3, None, eye), ValueError, r"rows\[1\].score: expected a finite number, got None"),
+             (BopResult(1, 2, 3, 0.5, eye, "x"), ValueError, r"rows\[1\].time: expected a finite number, got 'x'"),
+             (BopResult(1, 2, 3, 0.5, None), TypeError, r"rows\[1\].T_co: expected a \(4, 4\) tensor or array"),
+             (BopResult(1, 2, 3, 0.5, eye.to(torch.complex64)), TypeError, r"rows\[1\].T_co: expected a real"),
+             (BopResult(1, 2, 3, 0.5, scaled), ValueError, r"rows\[1\].T_co\[:3, :3\]: expected rotation"),
+             (BopResult(1, 2, 3, 0.5, mirrored), ValueError, r"rows\[1\].T_co\[:3, :3\]: expected rotation"),
+             (BopResult(1, 2, 3, 0.5, transposed), ValueError, r"rows\[1\].T_co: expected the last row")]
+    for row, error, message in cases:
+        with pytest.raises(error, match=f"^{message}"):
+            write_bop_results(tmp_path / "r.csv", [good, row])
+    with pytest.raises(TypeError, match="^rows: expected an iterable of BopResult, got BopResult$"):
+        write_bop_results(tmp_path / "r.csv", good)
+    assert not list(tmp_path.iterdir())
+    # numpy ids and one-element tensors still write as they did
+    T64 = np.eye(4)
+    write_bop_results(tmp_path / "r.csv", [BopResult(np.int64(1), 2, 3, torch.tensor(0.5), T64, np.float32(0.25))])
+    assert read_bop_results(tmp_path / "r.csv")[0].score == 0.5
+
+
+def test_results_files_with_bad_lines_name_the_file_and_line(tmp_path):
+    # NaN anywhere and a non-rotation R were read as they were; a binary file ended in a bare UnicodeDecodeError
+    good = "1,2,3,0.5,1 0 0 0 1 0 0 0 1,0 0 500,-1"
+    path = tmp_path / "r.csv"
+    cases = [("1,2,3,nan,1 0 0 0 1 0 0 0 1,0 0 500,-1", "score: expected a finite number, got 'nan'"),
+             ("1,2,3,0.5,1 0 0 0 1 0 0 0 nan,0 0 500,-1", "R: expected 9 finite numbers"),
+             ("1,2,3,0.5,1 0 0 0 1 0 0 0 1,0 inf 500,-1", "t: expected 3 finite numbers"),
+             ("1,2,3,0.5,1 0 0 0 1 0 0 0 1,0 0 500,nan", "time: expected a finite number"),
+             ("1,2,3,0.5,2 0 0 0 1 0 0 0 1,0 0 500,-1", r"R: expected rotation matrices"),
+             ("1,2,3,0.5,1 0 0 0 1 0 0 0 -1,0 0 500,-1", r"R: expected rotation matrices"),
+             ("1,-2,3,0.5,1 0 0 0 1 0 0 0 1,0 0 500,-1", "im_id: expected an int >= 0, got -2"),
+             ("1,2,3.5,0.5,1 0 0 0 1 0 0 0 1,0 0 500,-1", "obj_id: expected an int >= 0, got '3.5'")]
+    for line, message in cases:
+        path.write_text(f"{RESULTS_HEADER}\n{good}\n\n{line}\n")
+        with pytest.raises(ValueError, match=f"^{re.escape(str(path))}:4: {message}"):
+            read_bop_results(path)
+    path.write_bytes(f"{RESULTS_HEADER}\n{good}\n".encode() + b"\xff\xfe\n")
+    with pytest.raises(ValueError, match=f"^{re.escape(str(path))}:3: expected UTF-8 text"):
+        read_bop_results(path)
+    path.write_text(f"{RESULTS_HEADER}\r\n{good}\r\n")  # as before: \r\n line ends read
+    assert len(read_bop_results(path)) == 1
+    with pytest.raises(ValueError, match="^dtype: expected a floating-point torch.dtype"):
+        read_bop_results(path, dtype=torch.int64)
+
+
 # ------------------------------------------------------------------------------------- export (renders)
 
 
