@@ -293,11 +293,12 @@ def model_diameter(points: torch.Tensor, max_elements: int = _DEFAULT_MAX_ELEMEN
         The diameter in metres (a Python float).
 
     Raises:
-        ShapeError / TypeError / ValueError naming ``points``.
+        ShapeError / TypeError / ValueError naming ``points`` or ``max_elements``.
     """
     check_shape(points, ("N", 3), "points")
     if not points.is_floating_point():
         raise TypeError(f"points: expected a floating-point tensor, got {points.dtype}")
+    max_elements = check_int(max_elements, "max_elements", 1)
     if points.shape[0] == 0:
         raise ShapeError(f"points: expected at least one point, got shape {tuple(points.shape)}")
     check_finite(points, "points")
@@ -486,6 +487,7 @@ def pose_errors(
     B = _check_pose_pair(T_est, T_gt)
     X = _check_model_points(points, T_est)
     K = _check_K(K, B, T_est)
+    max_elements = check_int(max_elements, "max_elements", 1)
     symmetric = False
     if syms is not None:
         check_shape(syms, ("S", 4, 4), "syms")
@@ -592,7 +594,7 @@ class Evaluator:
         _check_auc_method(auc_method, "auc_method")
         self.auc_method = auc_method
         self.auc_max_threshold = float(auc_max_threshold)
-        self.max_elements = int(max_elements)
+        self.max_elements = check_int(max_elements, "max_elements", 1)
         self._objects: dict[object, _Object] = {}
 
     def register_object(

@@ -216,7 +216,7 @@ def find_symmetries(
 
     Raises:
         TypeError: ``mesh`` is not a Mesh.
-        ValueError: a non-positive tolerance or count, or a mesh without area.
+        ValueError: a non-positive tolerance or count, a seed that is not an int >= 0, or a mesh without area.
     """
     from scipy.spatial import cKDTree
 
@@ -230,6 +230,7 @@ def find_symmetries(
     samples = check_int(samples, "samples", 1)
     reference = check_int(reference, "reference", 1)
     max_transforms = check_int(max_transforms, "max_transforms", 1)
+    seed = check_int(seed, "seed")
 
     V = mesh.vertices.detach().double().cpu().numpy()
     F = mesh.faces.detach().long().cpu().numpy()
@@ -505,10 +506,10 @@ def symmetric_pose_distances(
         ``(B, S)`` mean distances in metres, in the dtype of ``T_gt``.
 
     Raises:
-        ShapeError / TypeError / ValueError naming ``T_est``, ``T_gt``, ``syms`` or ``points``.
+        ShapeError / TypeError / ValueError naming ``T_est``, ``T_gt``, ``syms``, ``points`` or ``max_elements``.
     """
     _check_inputs(T_est, T_gt, syms, points)
-    return _symmetric_pose_distances(T_est, T_gt, syms, points, max_elements)
+    return _symmetric_pose_distances(T_est, T_gt, syms, points, check_int(max_elements, "max_elements", 1))
 
 
 @torch.no_grad()
@@ -557,7 +558,7 @@ def closest_symmetric_pose(
         ``return_index`` also ``(B,)`` int64 indices into ``syms``.
 
     Raises:
-        ShapeError / TypeError / ValueError naming ``T_est``, ``T_gt``, ``syms`` or ``points``.
+        ShapeError / TypeError / ValueError naming ``T_est``, ``T_gt``, ``syms``, ``points`` or ``max_elements``.
     """
     _check_inputs(T_est, T_gt, syms, points)
     D = _symmetric_pose_distances(T_est, T_gt, syms, points, max_elements)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -371,6 +372,19 @@ def test_to_json_keeps_the_old_file_when_the_summary_fails(tmp_path, monkeypatch
     with pytest.raises(TypeError):
         ev.to_json(path)
     assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == ["results.json"]
+
+
+def test_max_elements_is_checked_wherever_it_is_an_argument(gen):
+    # adds checked it; model_diameter, pose_errors and Evaluator ran with 0, -1, 1.5 or True (a chunk of one row
+    # each) and ended in a bare TypeError from // (Evaluator: from int()) on "x" and None
+    pts = plate_points()
+    T = random_poses(2, gen)
+    calls = (lambda me: model_diameter(pts, max_elements=me), lambda me: pose_errors(T, T, pts, K, max_elements=me),
+             lambda me: Evaluator(max_elements=me))
+    for call in calls:
+        for bad in (0, -1, 1.5, True, "x", None):
+            with pytest.raises(ValueError, match=f"^max_elements: expected an int >= 1, got {re.escape(repr(bad))}$"):
+                call(bad)
 
 
 def test_metrics_bad_input(gen):

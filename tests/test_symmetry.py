@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 import torch
@@ -375,3 +376,17 @@ def test_find_symmetries_bad_input():
         find_symmetries(make_box(), color_tol=0)
     with pytest.raises(ValueError, match="continuous_steps"):
         find_symmetries(make_box(), continuous_steps=0)
+    # seed: -1 and 1.5 came to numpy's "expected non-negative integer" / SeedSequence errors, and None took a fresh
+    # seed from the OS (a different set each call, where the finder is deterministic)
+    for seed in (-1, 1.5, None, True, "0"):
+        with pytest.raises(ValueError, match=f"^seed: expected an int >= 0, got {re.escape(repr(seed))}$"):
+            find_symmetries(make_box(), seed=seed, samples=100, reference=200)
+
+
+def test_symmetric_pose_distances_max_elements_is_checked(gen):
+    # 0, -1 and 1.5 ran (a chunk of one sample each), "x" and None ended in a bare TypeError from //
+    T = torch.eye(4, dtype=torch.float64)[None]
+    points = torch.rand(20, 3, generator=gen, dtype=torch.float64)
+    for bad in (0, -1, 1.5, True, "x", None):
+        with pytest.raises(ValueError, match=f"^max_elements: expected an int >= 1, got {re.escape(repr(bad))}$"):
+            symmetric_pose_distances(T, T, T[:1], points, max_elements=bad)
