@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from deepim_warp.checks import ShapeError, check_int, check_shape
+from deepim_warp.checks import ShapeError, check_float, check_int, check_same_device, check_shape
 from deepim_warp.geometry import check_pose
 from deepim_warp.refine import _prepare_K, refine
 
@@ -73,10 +73,30 @@ def lost_objects(rot_deg: torch.Tensor, trans_cm: torch.Tensor, count: torch.Ten
 
     Returns:
         ``(B,)`` bool.
+
+    Raises:
+        ShapeError: ``rot_deg`` not ``(B, window)``, ``trans_cm`` not that shape too, ``count`` not ``(B,)``.
+        TypeError: float updates or an integer ``count`` they are not. ValueError: a limit that is not a number
+        >= 0, tensors on different devices.
     """
+    b = check_shape(rot_deg, ("B", "window"), "rot_deg")
+    check_shape(trans_cm, (b["B"], b["window"]), "trans_cm")
+    check_shape(count, (b["B"],), "count")
+    check_float(rot_deg, "rot_deg")
+    check_float(trans_cm, "trans_cm")
+    if count.is_floating_point() or count.is_complex() or count.dtype == torch.bool:
+        raise TypeError(f"count: expected an integer tensor, got {count.dtype}")
+    check_same_device({"rot_deg": rot_deg, "trans_cm": trans_cm, "count": count})
+    _check_limits(max_rot_deg, max_trans_cm)
     window = rot_deg.shape[1]
     full = count >= window
     return full & ((rot_deg.mean(1) > max_rot_deg) | (trans_cm.mean(1) > max_trans_cm))
+
+
+def _check_limits(max_rot_deg: object, max_trans_cm: object) -> None:
+    for name, v in (("max_rot_deg", max_rot_deg), ("max_trans_cm", max_trans_cm)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v) or v < 0:
+            raise ValueError(f"{name}: expected a number >= 0 (inf: never lost), got {v!r}")
 
 
 _END = object()  # the end of a per-frame sequence
@@ -109,9 +129,7 @@ class Tracker:
             if name in refine_kwargs:
                 raise TypeError(f"{name}: not a Tracker argument (each step refines one frame; depth goes to step)")
         window = check_int(window, "window", 1)
-        for name, v in (("max_rot_deg", max_rot_deg), ("max_trans_cm", max_trans_cm)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v) or v < 0:
-                raise ValueError(f"{name}: expected a number >= 0 (inf: never lost), got {v!r}")
+        _check_limits(max_rot_deg, max_trans_cm)
         if reinit is not None and not callable(reinit):
             raise TypeError(f"reinit: expected None or a callable (frame, image, lost) -> poses, got "
                             f"{type(reinit).__name__}")

@@ -48,6 +48,25 @@ def test_lost_rule_hand_worked():
     assert lost_objects(rot, trans, count, max_rot_deg=11.0, max_trans_cm=1.1).tolist() == [False] * 4
 
 
+def test_the_lost_rule_names_inputs_of_the_wrong_shape():
+    # a 1-D rot_deg ended in an IndexError; a trans_cm of (1, W) or (B, W') broadcast or was averaged over its own
+    # window; a count of (B, 1) broadcast the answer to (B, B), one of (1,) judged every object by the first's;
+    # an integer rot_deg came to mean()'s dtype error; a limit of NaN was never exceeded
+    rot, count = torch.rand(3, 10), torch.full((3,), 10)
+    cases = [((rot[0], rot[0], count), ShapeError, r"^rot_deg: expected shape \(B, window\), got \(10,\)$"),
+             ((rot, rot[:, :5], count), ShapeError, r"^trans_cm: expected shape \(3, 10\), got \(3, 5\)$"),
+             ((rot, rot[:1], count), ShapeError, r"^trans_cm: expected shape \(3, 10\), got \(1, 10\)$"),
+             ((rot, rot, count[:, None]), ShapeError, r"^count: expected shape \(3\), got \(3, 1\)$"),
+             ((rot, rot, count[:1]), ShapeError, r"^count: expected shape \(3\), got \(1,\)$"),
+             ((rot.long(), rot, count), TypeError, "^rot_deg: expected a floating-point tensor"),
+             ((rot, rot, count.float()), TypeError, "^count: expected an integer tensor, got torch.float32$"),
+             ((rot, rot, count, float("nan")), ValueError, "^max_rot_deg: expected a number >= 0")]
+    for args, error, message in cases:
+        with pytest.raises(error, match=message):
+            lost_objects(*args)
+    assert lost_objects(rot, rot, count, 0.0, math.inf).all()
+
+
 def test_tracker_refines_each_frame_from_the_last(video, weights):
     meshes, frames, T_gt = video
     pose0 = T_gt[0].clone()
