@@ -123,8 +123,8 @@ def zoom_box(
         min_size: the smallest box width and height in pixels (a tiny object still gets a box of at least
             ``min_size`` pixels on its shorter side, never a zero-size one), finite, > 0.
         rend_bounds: ``(B, 4)`` float ``(left, top, right, bottom)`` in full-image pixels (box edges), the
-            rendered object's bounds, in place of ``mask_rend`` (exactly one of the two); the caller makes sure
-            they are finite (``fallback_points`` is not used with them).
+            rendered object's bounds, in place of ``mask_rend`` (exactly one of the two), finite (checked
+            outside :func:`~deepim_warp.checks.trusted`; ``fallback_points`` is not used with them).
 
     Returns:
         ``(B, 4)`` float (dtype of ``T_co``): boxes ``(x0, y0, x1, y1)`` in continuous pixel coordinates of
@@ -141,10 +141,12 @@ def zoom_box(
                          + ("both" if mask_rend is not None else "neither"))
     if mask_rend is not None:
         dims = check_shape(mask_rend, ("B", 1, "H", "W"), "mask_rend")
+        _check_real(mask_rend, "mask_rend")
         B, H, W = dims["B"], dims["H"], dims["W"]
     else:
         B = check_shape(rend_bounds, ("B", 4), "rend_bounds")["B"]
         check_float(rend_bounds, "rend_bounds")
+        check_finite(rend_bounds, "rend_bounds")  # (NaN / inf gave NaN / infinite boxes; skipped under trusted())
         H, W = "H", "W"  # any size for mask_obs
     check_shape(T_co, (B, 4, 4), "T_co")
     check_float(T_co, "T_co")
@@ -155,6 +157,7 @@ def zoom_box(
         check_number(value, name)  # (inf would give infinite boxes)
     if mask_obs is not None:
         check_shape(mask_obs, (B, 1, H, W), "mask_obs")
+        _check_real(mask_obs, "mask_obs")
     check_same_device({"T_co": T_co, "mask_rend": mask_rend, "mask_obs": mask_obs, "rend_bounds": rend_bounds})
     dtype, device = T_co.dtype, T_co.device
     K = K.to(dtype=dtype, device=device)
@@ -258,6 +261,11 @@ def zoom(
         images = {"image": images}
     if not isinstance(images, Mapping) or len(images) == 0:
         raise TypeError(f"images: expected a tensor or a non-empty mapping of tensors, got {images!r:.80}")
+    if modes is not None and not isinstance(modes, Mapping):  # (dict("nearest") said "dictionary update sequence")
+        raise TypeError(f"modes: expected None or a mapping of image key to one of {_MODES}, got {modes!r:.80}")
+    bad_keys = [k for k in images if not isinstance(k, str)]
+    if bad_keys:  # ("depth" in 3 came to a bare TypeError)
+        raise TypeError(f"images: expected str keys, got {bad_keys!r:.80}")
     modes = dict(modes or {})
     unknown = [k for k in modes if k not in images]
     if unknown:
@@ -271,6 +279,7 @@ def zoom(
                 f"images[{key!r}]: expected the image size (H, W) = {HW} shared by all inputs, "
                 f"got {(dims['H'], dims['W'])}"
             )
+        _check_real(x, f"images[{key!r}]")
         mode = modes.get(key, "depth" if "depth" in key else "bilinear")
         if mode not in _MODES:
             raise ValueError(f"modes[{key!r}]: expected one of {_MODES}, got {mode!r}")
@@ -414,6 +423,13 @@ def _check_boxes(boxes: torch.Tensor) -> int:
             f"boxes: expected x1 > x0 and y1 > y0, got {boxes[first].tolist()} for sample {first}"
         )
     return B
+
+
+def _check_real(x: torch.Tensor, name: str) -> None:
+    """A mask or image: float, integer or bool, never complex (grid_sample dropped the imaginary part with a
+    warning, the mask threshold failed in "gt_cpu not implemented for 'ComplexFloat'")."""
+    if x.is_complex():
+        raise TypeError(f"{name}: expected a real tensor (float, integer or bool), got {x.dtype}")
 
 
 def _check_size(out_size: tuple[int, int]) -> tuple[int, int]:

@@ -399,3 +399,35 @@ def test_zoom_refuses_an_out_size_too_large_to_allocate():
                  lambda: crop_intrinsics(torch.eye(3)[None], box, (100000, 100000))):
         with pytest.raises(ValueError, match=r"^out_size: expected \(h, w\) with each side at most 65536"):
             call()
+
+
+def test_complex_inputs_nan_bounds_and_modes_that_are_not_a_mapping_are_named():
+    # a complex image was cropped with its imaginary part dropped (a warning), a complex mask ended in "gt_cpu not
+    # implemented for 'ComplexFloat'"; NaN / inf rend_bounds gave NaN / infinite boxes; modes="nearest" came to
+    # dict()'s "dictionary update sequence element #0", an int key of images to "argument of type 'int' is not
+    # iterable"
+    from deepim_warp.checks import trusted
+
+    img = torch.rand(2, 3, 24, 32)
+    box = torch.tensor([[2.0, 2.0, 30.0, 23.0]] * 2)
+    K = torch.tensor([[40.0, 0.0, 15.5], [0.0, 40.0, 11.5], [0.0, 0.0, 1.0]])
+    T = torch.eye(4).repeat(2, 1, 1)
+    T[:, 2, 3] = 1.0
+    mask = torch.zeros(2, 1, 24, 32)
+    mask[:, :, 5:15, 5:20] = 1.0
+    bounds = torch.tensor([[4.5, 4.5, 19.5, 14.5]] * 2)
+    with pytest.raises(TypeError, match=r"^images\['image'\]: expected a real tensor .*, got torch.complex64$"):
+        zoom(img.to(torch.complex64), box)
+    with pytest.raises(TypeError, match="^mask_rend: expected a real tensor"):
+        zoom_box(mask.to(torch.complex64), T, K)
+    with pytest.raises(TypeError, match="^mask_obs: expected a real tensor"):
+        zoom_box(mask, T, K, mask_obs=mask.to(torch.complex64))
+    for bad in (math.nan, math.inf):
+        with pytest.raises(ValueError, match="^rend_bounds: expected finite values"):
+            zoom_box(None, T, K, rend_bounds=bounds * bad)
+    with trusted():  # refine's and training's own bounds (finite, clipped) are not read back
+        zoom_box(None, T, K, rend_bounds=bounds)
+    with pytest.raises(TypeError, match=r"^modes: expected None or a mapping of image key to one of \('bilinear'"):
+        zoom(img, box, modes="nearest")
+    with pytest.raises(TypeError, match=r"^images: expected str keys, got \[3\]$"):
+        zoom({3: img}, box)
