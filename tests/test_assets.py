@@ -454,6 +454,29 @@ def test_bundle_paths_that_are_not_files_are_named_before_any_work(tmp_path, mon
         add_symmetries(None)
 
 
+def test_a_single_string_where_a_list_of_names_goes_is_refused(tmp_path):
+    # ycb_names="abc" looked for the scans "a", "b" and "c" (three notes, no object), objects="ycb" said
+    # "got 'y'", wallpaper_dirs="/usr/share" searched "/", "u", "s", ... and unseen_creators="abc" held out "a"
+    out = tmp_path / "x.npz"
+    kw = dict(objects=("ycb",), backgrounds=(), progress=False)
+    for args, name in ((dict(kw, ycb_names="025_mug"), "ycb_names"), (dict(kw, objects="ycb"), "objects"),
+                       (dict(kw, backgrounds="skimage"), "backgrounds"),
+                       (dict(kw, wallpaper_dirs="/usr/share"), "wallpaper_dirs")):
+        with pytest.raises(TypeError, match=f"^{name}: expected a list of .*, got the single str .* \\(a list"):
+            pack_assets(out, **args)
+    with pytest.raises(TypeError, match=r"^ycb_names: expected a list of YCB scan names \(non-empty str\), got 25"):
+        pack_assets(out, ycb_names=[25], **kw)
+    with pytest.raises(TypeError, match="^ycb_names: expected a list of YCB scan names, got int$"):
+        pack_assets(out, ycb_names=25, **kw)
+    with pytest.raises(TypeError, match="^names: expected a list of YCB scan names, got the single str"):
+        ycb_objects("025_mug", progress=False)
+    with pytest.raises(TypeError, match="^sources: expected a list of photo sources"):
+        photo_backgrounds("skimage", progress=False)
+    with pytest.raises(TypeError, match="^unseen_creators: expected a list of creator names, got the single str"):
+        sh3d_objects(tmp_path, unseen_creators="abc", progress=False)
+    assert not out.exists()
+
+
 def test_bad_arguments_name_themselves(tmp_path):
     with pytest.raises(ValueError, match="objects"):
         pack_assets(tmp_path / "x.npz", objects=("shapenet",))
