@@ -21,8 +21,10 @@ import numpy as np
 import torch
 
 __all__ = [
+    "BoolTypeError",
     "IntTypeError",
     "ShapeError",
+    "check_bool",
     "check_finite",
     "check_float",
     "check_image_size",
@@ -49,6 +51,15 @@ class IntTypeError(TypeError, ValueError):
     Both a ``TypeError`` and a ``ValueError``: the library's integer checks raised one or the other for it
     before :func:`check_int` (most ``ValueError``, ``refine``'s ``iters`` ``TypeError``), so either
     ``except`` still catches it.
+    """
+
+
+class BoolTypeError(TypeError, ValueError):
+    """A flag argument is not a bool (an int such as 0 or 1, a string such as ``"no"``, None).
+
+    Both a ``TypeError`` and a ``ValueError``, as :class:`IntTypeError`: the library's few bool checks before
+    :func:`check_bool` raised one or the other (``NetworkConfig``'s ``TypeError``, ``SynthConfig``'s
+    ``ValueError``).
     """
 
 
@@ -97,6 +108,21 @@ def check_int(v: object, name: str, lower: int = 0, upper: int | None = None) ->
     if v < lower or (upper is not None and v > upper):
         raise ValueError(f"{name}: expected {want}, got {int(v)}")
     return int(v)
+
+
+def check_bool(v: object, name: str) -> bool:
+    """Check a flag setting and return it as a Python ``bool``.
+
+    ``v`` must be a ``bool`` or a ``numpy.bool_``; nothing else is taken for one (not ``0`` or ``1``, not a
+    string: ``"no"`` would otherwise act as True, nor None).
+
+    Raises:
+        BoolTypeError: ``v`` is not a bool (a ``TypeError`` and a ``ValueError``); the message names ``name``
+            and ``v``.
+    """
+    if not isinstance(v, (bool, np.bool_)):
+        raise BoolTypeError(f"{name}: expected a bool, got {v!r}")
+    return bool(v)
 
 
 def check_int_pair(v: object, name: str, lower: int = 0, what: str = "(H, W)",

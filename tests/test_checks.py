@@ -7,8 +7,10 @@ import pytest
 import torch
 
 from deepim_warp.checks import (
+    BoolTypeError,
     IntTypeError,
     ShapeError,
+    check_bool,
     check_finite,
     check_int,
     check_intrinsics,
@@ -91,6 +93,20 @@ def test_check_int_range_errors_name_the_argument_and_the_range():
         check_int(96, "jpeg_quality", 1, 95)
     with pytest.raises(ValueError, match=r"^jpeg_quality: expected an int in \[1, 95\], got 0$"):
         check_int(0, "jpeg_quality", 1, 95)
+
+
+def test_check_bool_accepts_bools_and_returns_a_bool():
+    for v, want in ((True, True), (False, False), (np.bool_(True), True), (np.bool_(False), False)):
+        out = check_bool(v, "amp")
+        assert out is want  # a Python bool, not numpy's
+
+
+@pytest.mark.parametrize("bad", [0, 1, np.int64(1), 1.0, "no", "yes", "", None, torch.tensor(True), [True]])
+def test_check_bool_rejects_non_bools_as_type_and_value_error(bad):
+    with pytest.raises(BoolTypeError, match=r"^amp: expected a bool, got ") as info:
+        check_bool(bad, "amp")
+    assert isinstance(info.value, TypeError) and isinstance(info.value, ValueError)
+    assert repr(bad) in str(info.value)
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32, torch.float64])
