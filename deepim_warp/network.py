@@ -99,6 +99,7 @@ from torch import nn
 
 from deepim_warp.checks import (
     ShapeError,
+    check_bool,
     check_float,
     check_image_size,
     check_int,
@@ -417,6 +418,8 @@ class DeepIMNet(nn.Module):
         """
         cfg = self.config
         h, w = cfg.input_size
+        aux = check_bool(aux, "aux")
+        centered = check_bool(centered, "centered")
         prepared = self.conv1_space_to_depth and x.dim() == 4 and x.shape[1] == 4 * cfg.in_channels
         try:
             if prepared:  # make_input's space-to-depth layout (conv1_space_to_depth)
@@ -551,6 +554,7 @@ def stack_input(parts: list[torch.Tensor], channels_last: bool = False, dtype: t
     all the parts (:func:`deepim_warp.fused.stack_channels_last`); else one torch write per part.
     ``space_to_depth=k``: that stack in the layout of :func:`deepim_warp.fused.space_to_depth_input` ``(stack,
     k)`` (the kernel writes it in the same pass; elsewhere it is rearranged after)."""
+    channels_last = check_bool(channels_last, "channels_last")
     _check_parts(parts)
     b, _, h, w = parts[0].shape
     fmt = torch.channels_last if channels_last else torch.contiguous_format
@@ -593,6 +597,8 @@ def count_parameters(model: nn.Module, include_aux: bool = True, trainable_only:
         include_aux: count the auxiliary heads' parameters (names starting with ``aux.``).
         trainable_only: count only parameters with ``requires_grad``.
     """
+    include_aux = check_bool(include_aux, "include_aux")
+    trainable_only = check_bool(trainable_only, "trainable_only")
     total = 0
     for name, p in model.named_parameters():
         if not include_aux and name.startswith("aux."):

@@ -59,6 +59,7 @@ import torch
 
 from deepim_warp.checks import (
     ShapeError,
+    check_bool,
     check_finite,
     check_image_size,
     check_int,
@@ -226,8 +227,10 @@ def refine(
         raise ValueError(f"mode: expected None or one of {get_args(DeltaMode)}, got {mode!r}")
     if light is not None and not isinstance(light, Light):
         raise TypeError(f"light: expected None or a deepim_warp.render.Light, got {type(light).__name__}")
-    if not isinstance(cuda_graph, (bool, np.bool_)):
-        raise TypeError(f"cuda_graph: expected a bool, got {type(cuda_graph).__name__}")
+    cuda_graph = check_bool(cuda_graph, "cuda_graph")
+    return_history = check_bool(return_history, "return_history")
+    if amp is not None:
+        amp = check_bool(amp, "amp")
     if profile is not None and not isinstance(profile, dict):
         raise TypeError(f"profile: expected None or a dict to add phase timings to, got {type(profile).__name__}")
     if model is None:
@@ -248,7 +251,7 @@ def refine(
     net = _load_cached(model, dev) if not isinstance(model, DeepIMNet) else model
     _check_model_device(net, dev)
     cfg = net.config
-    amp = dev.type == "cuda" if amp is None else bool(amp)
+    amp = dev.type == "cuda" if amp is None else amp
     usage = network_usage(net)  # the network's own delta_mode and zoom_lambda, checked as save_model checks them
     mode = usage["delta_mode"] if mode is None else mode
     lam = usage["zoom_lambda"]
@@ -606,6 +609,7 @@ def rendered_masks(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids
     captures a CUDA graph; :func:`refine` itself no longer rasterizes the full image, see
     :func:`projected_bounds`).
     """
+    windowed = check_bool(windowed, "windowed")
     H, W = size
     b = T.shape[0]
     dev = T.device

@@ -26,6 +26,7 @@ import warp as wp
 
 from deepim_warp.checks import (
     ShapeError,
+    check_bool,
     check_finite,
     check_float,
     check_image_size,
@@ -411,6 +412,7 @@ def rasterize(
     """
     mesh_set = as_mesh_set(meshes)
     H, W = _check_size(size)
+    cull_backfaces = check_bool(cull_backfaces, "cull_backfaces")
     _check_raster_inputs(mesh_set, verts_pix, mesh_ids)
     return _rasterize(mesh_set, verts_pix, mesh_ids, H, W, near, far, cull_backfaces)
 
@@ -475,6 +477,7 @@ def zbuffer(
     """
     mesh_set = as_mesh_set(meshes)
     H, W = _check_size(size)
+    cull_backfaces = check_bool(cull_backfaces, "cull_backfaces")
     _check_raster_inputs(mesh_set, verts_pix, mesh_ids)
     return _zbuffer(mesh_set, verts_pix, mesh_ids, H, W, near, far, cull_backfaces)
 
@@ -566,6 +569,10 @@ def render(
     """
     mesh_set = as_mesh_set(meshes)
     H, W = _check_size(size)
+    shading = check_bool(shading, "shading")
+    cull_backfaces = check_bool(cull_backfaces, "cull_backfaces")
+    if differentiable is not None:
+        differentiable = check_bool(differentiable, "differentiable")
     wanted = _check_outputs(outputs)
     X_cam, verts_pix, ids = project_vertices(mesh_set, T_co, K, mesh_ids)
     if ids.shape[1] == 0 and ids.shape[0]:  # no object in any view: one empty slot each, which draws nothing

@@ -19,7 +19,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import torch
 
-from deepim_warp.checks import ShapeError, check_int, check_rotation, check_same_device, check_shape
+from deepim_warp.checks import ShapeError, check_bool, check_int, check_rotation, check_same_device, check_shape
 from deepim_warp.geometry import check_pose
 from deepim_warp.mesh import Mesh, surface_barycentrics
 
@@ -560,6 +560,7 @@ def closest_symmetric_pose(
     Raises:
         ShapeError / TypeError / ValueError naming ``T_est``, ``T_gt``, ``syms``, ``points`` or ``max_elements``.
     """
+    return_index = check_bool(return_index, "return_index")
     _check_inputs(T_est, T_gt, syms, points)
     D = _symmetric_pose_distances(T_est, T_gt, syms, points, max_elements)
     idx = D.argmin(dim=1)

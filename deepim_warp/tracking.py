@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from deepim_warp.checks import ShapeError, check_float, check_int, check_same_device, check_shape
+from deepim_warp.checks import ShapeError, check_bool, check_float, check_int, check_same_device, check_shape
 from deepim_warp.geometry import check_pose
 from deepim_warp.refine import _prepare_K, refine
 
@@ -230,6 +230,7 @@ class Tracker:
         """
         from tqdm.auto import tqdm
 
+        progress = check_bool(progress, "progress")
         total = len(frames) if hasattr(frames, "__len__") else None
         for name, per in (("K", K), ("depth", depth)):
             if per is not None and total is not None and hasattr(per, "__len__") and len(per) != total:

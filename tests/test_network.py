@@ -553,6 +553,25 @@ def test_stack_input_rejects_parts_that_torch_cat_rejects():
         net.make_input(parts)
 
 
+@pytest.mark.parametrize("bad", ["no", 0, 1, None])
+def test_bool_flags_refuse_non_bools(gen, bad):
+    # aux="no" ran the auxiliary heads, centered="no" skipped the centring: any truthy value was True.
+    net = _net()
+    x = _input(net.config, 2, gen)
+    for name in ("aux", "centered"):
+        with pytest.raises(TypeError, match=rf"^{name}: expected a bool, got {bad!r}$") as info:
+            net(x, **{name: bad})
+        assert isinstance(info.value, ValueError)
+    with pytest.raises(TypeError, match=rf"^channels_last: expected a bool, got {bad!r}$"):
+        stack_input([x[:, :4], x[:, 4:]], channels_last=bad)
+    for name in ("include_aux", "trainable_only"):
+        with pytest.raises(TypeError, match=rf"^{name}: expected a bool, got {bad!r}$"):
+            count_parameters(net, **{name: bad})
+    # numpy bools are bools
+    assert set(net(x, aux=np.bool_(True))) == {"quat", "trans", "flow", "mask_logits"}
+    assert count_parameters(net, include_aux=np.bool_(False)) < count_parameters(net)
+
+
 def test_depth_parts_hand_worked_and_checked():
     rendered = torch.tensor([0.0, 0.9, 1.1, 1.0]).reshape(1, 1, 2, 2).repeat(2, 1, 1, 1)
     observed = torch.tensor([1.2, 0.0, 0.7, 1.0]).reshape(1, 1, 2, 2).repeat(2, 1, 1, 1)

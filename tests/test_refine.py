@@ -674,6 +674,10 @@ def _bad_cases():
         ("light", {"light": "sun"}, TypeError),
         ("profile", {"profile": []}, TypeError),
         ("cuda_graph", {"cuda_graph": "yes"}, TypeError),
+        ("cuda_graph", {"cuda_graph": 0}, TypeError),
+        ("^amp: expected a bool, got 'no'$", {"amp": "no"}, TypeError),  # was taken as True (autocast)
+        ("^amp: expected a bool, got 0$", {"amp": 0}, TypeError),
+        ("^return_history: expected a bool, got 'no'$", {"return_history": "no"}, TypeError),
         ("device", {"device": "tpu"}, ValueError),
     ], ok
 

@@ -394,6 +394,24 @@ def test_bad_input_names_the_argument(kwargs, match, exc):
         render(args.pop("meshes"), args.pop("T_co"), args.pop("K"), args.pop("size"), **args)
 
 
+@pytest.mark.parametrize("bad", ["no", 0, 1])
+@pytest.mark.parametrize("name", ["shading", "differentiable", "cull_backfaces"])
+def test_bool_flags_refuse_non_bools(name, bad):
+    # A string such as "no" (or a 0/1) was taken for its truthiness: shading="no" shaded.
+    from deepim_warp.checks import BoolTypeError
+
+    T = torch.eye(4)[None].clone()
+    T[0, 2, 3] = 0.5
+    with pytest.raises(BoolTypeError, match=rf"^{name}: expected a bool, got {bad!r}$"):
+        render(make_box(), T, K0, (H, W), **{name: bad})
+    _, vp, ids = project_vertices(make_box(), T, K0)
+    for op in (rasterize, zbuffer, coverage):
+        with pytest.raises(BoolTypeError, match=rf"^cull_backfaces: expected a bool, got {bad!r}$"):
+            op(make_box(), vp, ids, (H, W), cull_backfaces=bad)
+    # numpy bools are bools
+    assert render(make_box(), T, K0, (H, W), **{name: np.bool_(False)}).rgb.shape == (1, 3, H, W)
+
+
 def test_device_mismatch_is_reported(cuda_device):
     T = torch.eye(4)[None].to(cuda_device)
     with pytest.raises(ValueError, match="K"):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import re
 
+import numpy as np
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
@@ -193,6 +194,9 @@ def test_closest_symmetric_pose_bad_input(gen):
     bad[1, :3, :3] *= 0.5
     with pytest.raises(ValueError, match="^syms: expected rotation"):
         closest_symmetric_pose(T, T, bad, pts)
+    with pytest.raises(TypeError, match="^return_index: expected a bool, got 'no'$"):
+        closest_symmetric_pose(T, T, syms, pts, return_index="no")  # was taken as True: a tuple came back
+    assert isinstance(closest_symmetric_pose(T, T, syms, pts, return_index=np.bool_(False)), torch.Tensor)
 
 
 # --------------------------------------------------------------------------------------------------------------

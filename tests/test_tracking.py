@@ -223,6 +223,9 @@ def test_bad_arguments_name_themselves(video, weights):
     with pytest.raises(ShapeError, match="^reinit: expected poses for the 2"):
         t.step(frames[1])
     assert t.frame == 1  # the failed step changed nothing
+    with pytest.raises(TypeError, match="^progress: expected a bool, got 'no'$"):
+        t.track(frames[1:2], progress="no")  # was taken as True: the bar was drawn
+    assert t.frame == 1
 
 
 def test_a_source_without_a_pose_leaves_the_object_as_it_is(video, weights):
