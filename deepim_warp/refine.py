@@ -72,7 +72,7 @@ from deepim_warp.geometry import DeltaMode, check_pose, delta_to_pose, sanitize_
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set, check_mesh
 from deepim_warp.network import WEIGHTS_ENV, DeepIMNet, default_weights_path, depth_parts, load_model
 from deepim_warp.network import _usage as network_usage
-from deepim_warp.render import ROTATION_ATOL, Light, coverage, project_vertices, render
+from deepim_warp.render import ROTATION_ATOL, Light, check_light, coverage, project_vertices, render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
 __all__ = ["PHASES", "RefineResult", "projected_bounds", "refine", "rendered_masks"]
@@ -225,8 +225,8 @@ def refine(
         raise ValueError(f"K_per: expected 'auto', 'image' or 'object', got {K_per!r}")
     if mode is not None and mode not in get_args(DeltaMode):
         raise ValueError(f"mode: expected None or one of {get_args(DeltaMode)}, got {mode!r}")
-    if light is not None and not isinstance(light, Light):
-        raise TypeError(f"light: expected None or a deepim_warp.render.Light, got {type(light).__name__}")
+    if light is not None:
+        check_light(light)  # its type, and its tensors' values (the loop renders inside trusted())
     cuda_graph = check_bool(cuda_graph, "cuda_graph")
     return_history = check_bool(return_history, "return_history")
     if amp is not None:

@@ -17,9 +17,11 @@ The autograd boundary to warp is the rasterization alone, whose outputs are inte
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 import warp as wp
@@ -30,11 +32,13 @@ from deepim_warp.checks import (
     check_finite,
     check_float,
     check_image_size,
+    check_int,
     check_intrinsics,
     check_rotation,
     check_same_device,
     check_shape,
     checking_values,
+    finite,
 )
 from deepim_warp.kernels import raster as _raster
 from deepim_warp.kernels import shade as _shade
@@ -67,8 +71,13 @@ class Light:
         ambient: float or (B,): ambient term.
         diffuse: float or (B,): Lambertian term.
         specular: float or (B,): Blinn-Phong specular term (0 turns it off).
-        shininess: Blinn-Phong exponent.
+        shininess: Blinn-Phong exponent, a number >= 0.
         color: (3,) or (B, 3): light colour in [0, 1].
+
+    Each entry is checked when the light is made: its type and shape, and, for Python numbers and sequences,
+    its values (finite; ``ambient``, ``diffuse``, ``specular`` and ``color`` >= 0; ``direction`` not zero). The
+    values of tensor entries are checked by :meth:`per_view` (so by :func:`render`), outside
+    :func:`~deepim_warp.checks.trusted`, with one read back to the host for all of them.
     """
 
     direction: torch.Tensor | Sequence[float] = (0.0, 0.0, -1.0)
@@ -78,6 +87,26 @@ class Light:
     shininess: float = 20.0
     color: torch.Tensor | Sequence[float] = (1.0, 1.0, 1.0)
 
+    def __post_init__(self) -> None:
+        for name, shape in _LIGHT_SHAPES.items():
+            value = getattr(self, name)
+            t = _light_tensor(value, name)
+            if t.dim() not in (len(shape), len(shape) + 1) or tuple(t.shape[t.dim() - len(shape):]) != shape:
+                per = "(B, 3)" if shape else "(B,)"
+                raise ShapeError(f"light.{name}: expected shape {shape} or {per}, got {tuple(t.shape)}")
+            if not isinstance(value, torch.Tensor):  # Python numbers: their values now (no device to read)
+                _check_light_values({name: t})
+        v = self.shininess
+        if isinstance(v, torch.Tensor) and v.numel() == 1 and not (v.is_complex() or v.dtype == torch.bool):
+            v = float(v)  # (render reads it as a Python float too)
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                or not math.isfinite(v) or v < 0:
+            raise ValueError(f"light.shininess: expected a finite number >= 0, got {self.shininess!r}")
+
+    def _check_tensor_values(self) -> None:
+        """The values of the tensor entries (those of the others were checked when the light was made)."""
+        _check_light_values({n: getattr(self, n) for n in _LIGHT_SHAPES if isinstance(getattr(self, n), torch.Tensor)})
+
     def per_view(self, batch: int, device: torch.device | str, dtype: torch.dtype = torch.float32
                  ) -> dict[str, torch.Tensor]:
         """The light as tensors with one entry per view, as :func:`render` uses it.
@@ -85,7 +114,15 @@ class Light:
         Returns ``direction`` (batch, 3) normalised, ``ambient``, ``diffuse``, ``specular`` (batch,) and
         ``color`` (batch, 3) on ``device`` in ``dtype`` (``shininess`` stays a Python number). A shared entry
         is expanded (a view, not a copy); a per-view entry must have ``batch`` rows, else a ShapeError names it.
+        Outside :func:`~deepim_warp.checks.trusted`, the values of the tensor entries are checked first (a
+        ValueError names a non-finite or negative entry, or a zero direction).
         """
+        if checking_values():
+            self._check_tensor_values()
+        return self._per_view(batch, device, dtype)
+
+    def _per_view(self, batch: int, device: torch.device | str, dtype: torch.dtype) -> dict[str, torch.Tensor]:
+        """:meth:`per_view` without the value checks (for a light :func:`check_light` has checked)."""
         def entry(x, shape, name):
             t = to_device(torch.as_tensor(x, dtype=dtype), device)  # Python numbers: no wait for the device
             if t.dim() == len(shape):
@@ -104,6 +141,61 @@ class Light:
         }
 
 
+_LIGHT_SHAPES = {"direction": (3,), "ambient": (), "diffuse": (), "specular": (), "color": (3,)}
+"""A :class:`Light`'s tensor entries and the shape of one view's entry."""
+
+
+def _light_tensor(value: object, name: str) -> torch.Tensor:
+    """A light entry as a tensor (a tensor as it is), refusing what is no real number: a bool, a string, None."""
+    try:
+        t = value if isinstance(value, torch.Tensor) else torch.as_tensor(value)
+    except (TypeError, ValueError, RuntimeError):
+        t = None
+    if t is None or t.dtype == torch.bool or t.is_complex() or isinstance(value, (bool, np.bool_)):
+        got = f"a {t.dtype} tensor" if isinstance(value, torch.Tensor) else repr(value)
+        raise TypeError(f"light.{name}: expected a number, a sequence of numbers or a real tensor, got {got}")
+    return t
+
+
+def _check_light_values(entries: dict[str, torch.Tensor]) -> None:
+    """``entries`` (light entry name -> tensor of any shape and device) are finite, ``direction``'s rows non-zero and
+    the others >= 0. One read back to the host per device (CPU entries need no wait); details only on a failure."""
+    flags: dict[torch.device, list[torch.Tensor]] = {}
+    for name, t in entries.items():
+        t = t.detach()
+        good = finite(t).all() & ((t != 0).any(-1).all() if name == "direction" else (t >= 0).all())
+        flags.setdefault(t.device, []).append(good)
+    if all(bool(torch.stack(f).all()) for f in flags.values()):
+        return
+    for name, t in entries.items():
+        t = t.detach()
+        bad = ~finite(t)
+        want = "finite values"
+        if not bool(bad.any()):
+            if name == "direction":
+                bad, want = ~(t != 0).any(-1, keepdim=True).expand_as(t), "non-zero directions"
+            else:
+                bad, want = t < 0, "values >= 0"
+        if bool(bad.any()):
+            first = tuple(int(i) for i in bad.nonzero()[0])
+            at = f" at index {first[:-1] if name == 'direction' else first}" if t.dim() > (name == "direction") else ""
+            got = t[first[:-1]].tolist() if name == "direction" else f"{t[first].item():.6g}"
+            raise ValueError(f"light.{name}: expected {want}, got {got}{at}")
+
+
+def check_light(light: object) -> Light:
+    """``light`` as :func:`render` and :func:`~deepim_warp.refine.refine` take it: None (the default
+    :class:`Light`) or a :class:`Light`, whose tensor entries' values are checked here outside
+    :func:`~deepim_warp.checks.trusted` (refine's loop renders inside it)."""
+    if light is None:
+        return Light()
+    if not isinstance(light, Light):
+        raise TypeError(f"light: expected None or a deepim_warp.render.Light, got {type(light).__name__}")
+    if checking_values():
+        light._check_tensor_values()
+    return light
+
+
 def random_lights(batch: int, generator: torch.Generator | None = None, device: torch.device | str = "cpu") -> Light:
     """One random light per view, as DeepIM's synthetic data uses (paper 4.1).
 
@@ -111,6 +203,15 @@ def random_lights(batch: int, generator: torch.Generator | None = None, device: 
     [0.2, 0.6], diffuse in [0.3, 0.9], specular in [0, 0.3], colour near white (each channel in [0.8, 1]).
     Draws from ``generator`` (CPU), so a seed reproduces the lights.
     """
+    batch = check_int(batch, "batch", 1)
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(f"generator: expected None or a torch.Generator, got {type(generator).__name__}")
+    if generator is not None and generator.device.type != "cpu":
+        raise ValueError(f"generator: expected a CPU torch.Generator, got one on {generator.device}")
+    try:
+        device = torch.device(device)
+    except (TypeError, RuntimeError) as e:
+        raise ValueError(f"device: expected a torch device such as 'cpu' or 'cuda', got {device!r}") from e
     g = generator
     theta = torch.rand(batch, generator=g) * torch.deg2rad(torch.tensor(80.0))
     phi = torch.rand(batch, generator=g) * 2 * torch.pi
@@ -582,7 +683,8 @@ def render(
     T = T_co if T_co.dim() == 4 else T_co[:, None]
     B = ids.shape[0]
     device, dtype = T.device, T.dtype
-    lt = (light or Light()).per_view(B, device, dtype)
+    light = check_light(light)
+    lt = light._per_view(B, device, dtype)  # (its values were checked by check_light)
     if differentiable is None:
         differentiable = dtype != torch.float32 or (torch.is_grad_enabled() and _wants_grad(mesh_set, T_co, K, lt))
     if zbuffer is not None:
@@ -599,7 +701,7 @@ def render(
         return _select(_with_background(_empty_output(H, W, device, dtype), background, H, W), wanted)
     if not differentiable:
         out = _render_fused(mesh_set, X_cam, verts_pix, T, ids, (H, W), lt,
-                            float((light or Light()).shininess), shading, near, far, cull_backfaces, wanted,
+                            float(light.shininess), shading, near, far, cull_backfaces, wanted,
                             zbuffer)
         return _select(_with_background(out, background, H, W), wanted)
     ras = _rasterize(mesh_set, verts_pix, ids, H, W, near, far, cull_backfaces)  # ids checked above
@@ -643,7 +745,7 @@ def render(
         L = lt["direction"][b]
         diffuse = (n * L).sum(-1).clamp(min=0)
         h = F.normalize(L + view, dim=-1)
-        spec = (n * h).sum(-1).clamp(min=0) ** float((light or Light()).shininess)
+        spec = (n * h).sum(-1).clamp(min=0) ** float(light.shininess)
         shade = lt["ambient"][b] + lt["diffuse"][b] * diffuse
         color = (albedo * shade[:, None] + lt["specular"][b][:, None] * spec[:, None]) * lt["color"][b]
         color = color.clamp(0.0, 1.0)

@@ -629,6 +629,12 @@ def test_cuda_graph_of_the_space_to_depth_conv1_is_its_own_and_agrees(cuda_devic
 # bad input
 
 
+def _nan_light():
+    from deepim_warp.render import Light
+
+    return Light(ambient=torch.tensor([0.5, float("nan"), 0.5]))
+
+
 def _bad_cases():
     ok = {"image": torch.rand(3, H, W), "K": _K(), "mesh": None, "pose0": _poses([(0, 0, 0.5)] * 3), "iters": 1}
     K0 = _K().clone()
@@ -672,6 +678,7 @@ def _bad_cases():
         ("image_ids", {"image_ids": torch.zeros(3)}, TypeError),
         ("mode", {"mode": "euler"}, ValueError),
         ("light", {"light": "sun"}, TypeError),
+        ("^light.ambient: expected finite values", {"light": _nan_light()}, ValueError),  # rendered NaN
         ("profile", {"profile": []}, TypeError),
         ("cuda_graph", {"cuda_graph": "yes"}, TypeError),
         ("cuda_graph", {"cuda_graph": 0}, TypeError),

@@ -276,6 +276,86 @@ def test_light_per_view_expands_normalises_and_names_bad_entries():
         render(make_sphere(0.05), T, K0, (H, W), light=Light(ambient=torch.ones(2)))
 
 
+NAN = float("nan")
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "exc", "match"),
+    [
+        (dict(direction=(0.0, 1.0)), ShapeError, r"^light\.direction: expected shape \(3,\) or \(B, 3\), got \(2,\)$"),
+        (dict(direction=torch.rand(2, 4)), ShapeError, r"^light\.direction: .*got \(2, 4\)$"),
+        (dict(color=(1.0, 1.0)), ShapeError, r"^light\.color: expected shape \(3,\) or \(B, 3\), got \(2,\)$"),
+        (dict(ambient=torch.rand(2, 3)), ShapeError, r"^light\.ambient: expected shape \(\) or \(B,\)"),
+        (dict(direction="up"), TypeError, r"^light\.direction: expected a number, .*got 'up'$"),
+        (dict(ambient=None), TypeError, r"^light\.ambient: .*got None$"),
+        (dict(diffuse=True), TypeError, r"^light\.diffuse: .*got True$"),
+        (dict(specular=torch.tensor([True])), TypeError, r"^light\.specular: .*torch\.bool tensor$"),
+        (dict(direction=(NAN, 0.0, -1.0)), ValueError, r"^light\.direction: expected finite values, got \[nan"),
+        (dict(direction=(0, 0, 0)), ValueError, r"^light\.direction: expected non-zero directions"),
+        (dict(color=(1.0, NAN, 1.0)), ValueError, r"^light\.color: expected finite values, got nan at index \(1,\)$"),
+        (dict(color=(1.0, -0.5, 1.0)), ValueError, r"^light\.color: expected values >= 0, got -0\.5 at index \(1,\)$"),
+        (dict(ambient=NAN), ValueError, r"^light\.ambient: expected finite values, got nan$"),
+        (dict(ambient=-1.0), ValueError, r"^light\.ambient: expected values >= 0, got -1$"),
+        (dict(diffuse=-0.1), ValueError, r"^light\.diffuse: expected values >= 0"),
+        (dict(specular=float("inf")), ValueError, r"^light\.specular: expected finite values, got inf$"),
+        (dict(shininess=NAN), ValueError, r"^light\.shininess: expected a finite number >= 0, got nan$"),
+        (dict(shininess=-5.0), ValueError, r"^light\.shininess: expected a finite number >= 0, got -5\.0$"),
+        (dict(shininess="x"), ValueError, r"^light\.shininess: .*got 'x'$"),
+    ],
+)
+def test_light_refuses_bad_entries_when_made(kwargs, exc, match):
+    # Before: a wrong length was torch's expand error at render time, NaN rendered NaN (torch path) or went
+    # unnoticed (fused path), negative terms darkened the image, a string shininess was float()'s error.
+    with pytest.raises(exc, match=match):
+        Light(**kwargs)
+
+
+@pytest.mark.parametrize("differentiable", [False, True])
+def test_light_tensor_values_are_checked_by_render_outside_trusted(differentiable):
+    from deepim_warp.checks import trusted
+
+    T = random_poses(2, seed=0)
+    bad = [
+        (Light(direction=torch.tensor([[0.0, 0.0, -1.0], [NAN, 0.0, -1.0]])),
+         r"^light\.direction: expected finite values, got \[nan, 0\.0, -1\.0\] at index \(1,\)$"),
+        (Light(direction=torch.tensor([[0.0, 0.0, -1.0], [0.0, 0.0, 0.0]])),
+         r"^light\.direction: expected non-zero directions, got \[0\.0, 0\.0, 0\.0\] at index \(1,\)$"),
+        (Light(ambient=torch.tensor([0.5, -0.25])),
+         r"^light\.ambient: expected values >= 0, got -0\.25 at index \(1,\)$"),
+        (Light(color=torch.tensor([[1.0, 1.0, 1.0], [1.0, NAN, 1.0]])),
+         r"^light\.color: expected finite values, got nan at index \(1, 1\)$"),
+        (Light(specular=torch.tensor(float("inf"))), r"^light\.specular: expected finite values, got inf$"),
+    ]
+    for light, match in bad:
+        with pytest.raises(ValueError, match=match):
+            render(make_box(), T, K0, (H, W), light=light, differentiable=differentiable)
+        with pytest.raises(ValueError, match=match):
+            light.per_view(2, "cpu")
+        with trusted():  # no value checks (no host reads) inside trusted()
+            light.per_view(2, "cpu")
+    with pytest.raises(TypeError, match=r"^light: expected None or a deepim_warp\.render\.Light, got str$"):
+        render(make_box(), T, K0, (H, W), light="sun")
+    # valid lights render as before: per-view tensors, integer tensors, numpy entries, a 0-d shininess
+    ok = Light(direction=np.array([0.0, 1.0, -1.0]), ambient=torch.tensor([1, 0]), color=torch.rand(2, 3),
+               shininess=torch.tensor(5.0), specular=np.float32(0.2))
+    assert render(make_box(), T, K0, (H, W), light=ok, differentiable=differentiable).rgb.shape == (2, 3, H, W)
+
+
+def test_random_lights_checks_its_arguments():
+    for bad in (0, -1):
+        with pytest.raises(ValueError, match=rf"^batch: expected an int >= 1, got {bad}$"):
+            random_lights(bad)
+    for bad in (2.0, "2", True, None):
+        with pytest.raises(TypeError, match=r"^batch: expected an int >= 1, got "):
+            random_lights(bad)
+    with pytest.raises(TypeError, match=r"^generator: expected None or a torch\.Generator, got str$"):
+        random_lights(2, generator="seed")
+    with pytest.raises(ValueError, match=r"^device: expected a torch device .*got 'tpu'$"):
+        random_lights(2, device="tpu")
+    lt = random_lights(3, torch.Generator().manual_seed(0))
+    assert lt.per_view(3, "cpu")["direction"].shape == (3, 3)
+
+
 def _interior(mask: torch.Tensor, margin: int = 2) -> torch.Tensor:
     m = mask[:, 0].cpu().numpy() > 0
     er = np.stack([ndimage.binary_erosion(x, iterations=margin) for x in m])
