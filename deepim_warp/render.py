@@ -354,6 +354,27 @@ def _check_size(size) -> tuple[int, int]:
     return check_image_size(size, "size", 1)
 
 
+_MAX_FAR = 2.0 ** (63 - 32 - _raster.DEPTH_BITS)  # metres: the depth field of the z-buffer keys (DEPTH_BITS fractional)
+
+
+def _check_depth_range(near: object, far: object) -> tuple[float, float]:
+    """``near`` and ``far`` as Python floats: real numbers (a bool is not; a one-element tensor is read) with
+    ``0 < near < far < _MAX_FAR``."""
+    out = []
+    for name, v in (("near", near), ("far", far)):
+        if isinstance(v, torch.Tensor) and v.numel() == 1 and v.dtype != torch.bool and not v.is_complex():
+            v = v.item()
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise TypeError(f"{name}: expected a number of metres, got {v!r}")
+        out.append(float(v))
+    near, far = out
+    if not (0 < near < far):  # (false for NaN; an infinite far is past _MAX_FAR)
+        raise ValueError(f"near, far: expected 0 < near < far, got near={near}, far={far}")
+    if far >= _MAX_FAR:
+        raise ValueError(f"far: expected less than {_MAX_FAR:g} m, got {far}")
+    return near, far
+
+
 def _camera_vertices(mesh_set: MeshSet, T_co: torch.Tensor, mesh_ids: torch.Tensor) -> torch.Tensor:
     """(B, N, Vmax, 3) vertices of each slot's mesh in the camera frame (differentiable in T_co)."""
     verts = mesh_set.padded("vertices", T_co.device, T_co.dtype)[mesh_ids.clamp(min=0)]  # (B, N, V, 3)
@@ -414,10 +435,7 @@ def _zbuffer(
 
     ``queue_cap``, ``groups`` and ``spread`` override the large-triangle queue's capacity and the launch of
     its kernel (``benchmarks/raster_queue.py`` compares settings); None: the defaults below."""
-    if not (0 < near < far):
-        raise ValueError(f"near, far: expected 0 < near < far, got near={near}, far={far}")
-    if far >= 2.0 ** (63 - 32 - _raster.DEPTH_BITS):
-        raise ValueError(f"far: expected less than {2.0 ** (63 - 32 - _raster.DEPTH_BITS):g} m, got {far}")
+    near, far = _check_depth_range(near, far)
     B, N = mesh_ids.shape  # checked by the public entry points (_check_raster_inputs) or built by render()
     device = verts_pix.device
     zbuf = torch.full((B, H, W), _raster.EMPTY_KEY, dtype=torch.int64, device=device)
@@ -513,6 +531,7 @@ def rasterize(
     """
     mesh_set = as_mesh_set(meshes)
     H, W = _check_size(size)
+    near, far = _check_depth_range(near, far)
     cull_backfaces = check_bool(cull_backfaces, "cull_backfaces")
     _check_raster_inputs(mesh_set, verts_pix, mesh_ids)
     return _rasterize(mesh_set, verts_pix, mesh_ids, H, W, near, far, cull_backfaces)
@@ -578,6 +597,7 @@ def zbuffer(
     """
     mesh_set = as_mesh_set(meshes)
     H, W = _check_size(size)
+    near, far = _check_depth_range(near, far)
     cull_backfaces = check_bool(cull_backfaces, "cull_backfaces")
     _check_raster_inputs(mesh_set, verts_pix, mesh_ids)
     return _zbuffer(mesh_set, verts_pix, mesh_ids, H, W, near, far, cull_backfaces)
@@ -670,6 +690,7 @@ def render(
     """
     mesh_set = as_mesh_set(meshes)
     H, W = _check_size(size)
+    near, far = _check_depth_range(near, far)
     shading = check_bool(shading, "shading")
     cull_backfaces = check_bool(cull_backfaces, "cull_backfaces")
     if differentiable is not None:

@@ -463,6 +463,13 @@ def test_direct_barycentrics_op_gradcheck():
         (dict(meshes=[]), "meshes", ValueError),
         (dict(meshes="box.ply"), "meshes", TypeError),
         (dict(near=-1.0), "near", ValueError),
+        (dict(near=float("nan")), r"^near, far: expected 0 < near < far, got near=nan", ValueError),
+        (dict(far=float("nan")), r"^near, far: expected 0 < near < far, got near=0.01, far=nan$", ValueError),
+        (dict(near=1.0, far=0.5), r"^near, far: expected 0 < near < far", ValueError),
+        (dict(far=float("inf")), r"^far: expected less than 512 m, got inf$", ValueError),
+        (dict(near="0.1"), r"^near: expected a number of metres, got '0.1'$", TypeError),  # was '<' not supported
+        (dict(near=None), r"^near: expected a number of metres, got None$", TypeError),
+        (dict(far=True), r"^far: expected a number of metres, got True$", TypeError),  # rendered with far = 1 m
     ],
 )
 def test_bad_input_names_the_argument(kwargs, match, exc):
@@ -691,6 +698,21 @@ def test_outputs_subset_gives_the_same_fields_and_none_for_the_rest(device, diff
 def test_bad_outputs_are_named(outputs, exc):
     with pytest.raises(exc, match="outputs"):
         render(make_box((0.05, 0.05, 0.05)), random_poses(1, seed=0), K0, (H, W), outputs=outputs)
+
+
+def test_depth_range_is_checked_before_a_given_zbuffer_is_shaded():
+    box = make_box((0.05, 0.05, 0.05))
+    T = random_poses(1, seed=0)
+    _, vp, ids = project_vertices(box, T, K0)
+    keys = zbuffer(box, vp, ids, (H, W))
+    with pytest.raises(ValueError, match="^near, far:"):  # near was not looked at when a zbuffer was given
+        render(box, T, K0, (H, W), zbuffer=keys, near=float("nan"), differentiable=False)
+    for op in (rasterize, zbuffer, coverage):
+        with pytest.raises(TypeError, match="^near: expected a number of metres, got '0.1'$"):
+            op(box, vp, ids, (H, W), near="0.1")
+    # numbers of any real type, and one-element tensors, as before
+    for near, far in ((np.float32(0.1), 10), (torch.tensor(0.1), np.float64(10.0)), (1, 10)):
+        render(box, T, K0, (H, W), near=near, far=far)
 
 
 def test_warp_setup_drops_only_the_no_driver_line(capfd):
