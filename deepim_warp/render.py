@@ -819,7 +819,12 @@ def _empty_output(H: int, W: int, device: torch.device, dtype: torch.dtype) -> R
 def _check_outputs(outputs) -> frozenset[str]:
     if outputs is None:
         return frozenset(OUTPUTS)
-    if isinstance(outputs, str) or not all(isinstance(o, str) for o in outputs):
+    if not isinstance(outputs, str):
+        try:
+            outputs = tuple(outputs)  # (an iterator is read once: the checks below must see the same names)
+        except TypeError:
+            pass
+    if not isinstance(outputs, tuple) or not all(isinstance(o, str) for o in outputs):
         raise TypeError(f"outputs: expected a sequence of field names from {OUTPUTS}, got {outputs!r}")
     unknown = sorted(set(outputs) - set(OUTPUTS))
     if unknown or not outputs:

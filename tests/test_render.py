@@ -694,10 +694,20 @@ def test_outputs_subset_gives_the_same_fields_and_none_for_the_rest(device, diff
 
 
 @pytest.mark.parametrize(("outputs", "exc"), [(("rgb", "normals"), ValueError), ((), ValueError),
-                                              ("rgb", TypeError), ((1,), TypeError)])
+                                              ("rgb", TypeError), ((1,), TypeError), (5, TypeError),
+                                              (iter(()), ValueError)])
 def test_bad_outputs_are_named(outputs, exc):
-    with pytest.raises(exc, match="outputs"):
+    with pytest.raises(exc, match=r"^outputs: expected .*\('rgb', 'depth', 'mask', 'instance', 'tri_id', 'bary', "):
         render(make_box((0.05, 0.05, 0.05)), random_poses(1, seed=0), K0, (H, W), outputs=outputs)
+
+
+def test_outputs_may_be_any_iterable_of_names():
+    # An iterator was read up by the name check, and then no field at all was returned.
+    args = (make_box((0.05, 0.05, 0.05)), random_poses(1, seed=0), K0, (H, W))
+    want = render(*args, outputs=["rgb", "mask"])
+    for outputs in (iter(["rgb", "mask"]), {"rgb", "mask"}, (n for n in ("rgb", "mask"))):
+        got = render(*args, outputs=outputs)
+        assert torch.equal(got.rgb, want.rgb) and torch.equal(got.mask, want.mask) and got.depth is None
 
 
 def test_depth_range_is_checked_before_a_given_zbuffer_is_shaded():
