@@ -704,6 +704,7 @@ def render(
     T = T_co if T_co.dim() == 4 else T_co[:, None]
     B = ids.shape[0]
     device, dtype = T.device, T.dtype
+    _check_background(background, B, H, W)
     light = check_light(light)
     lt = light._per_view(B, device, dtype)  # (its values were checked by check_light)
     if differentiable is None:
@@ -840,17 +841,29 @@ def _select(out: RenderOutput, wanted: frozenset[str]) -> RenderOutput:
     return out
 
 
-def _with_background(out: RenderOutput, background: torch.Tensor | None, H: int, W: int) -> RenderOutput:
-    """Put ``background`` (B, 3, H, W), (1, 3, H, W) or (3, H, W) behind the objects."""
+def _check_background(background: torch.Tensor | None, B: int, H: int, W: int) -> None:
+    """``background`` is None or a float (B, 3, H, W), (1, 3, H, W) or (3, H, W) image; outside
+    :func:`~deepim_warp.checks.trusted`, finite (a NaN would show through every empty pixel)."""
     if background is None:
-        return out
+        return
     check_float(background, "background")
     bg = background if background.dim() == 4 else background[None]
-    check_shape(bg, ("*", 3, H, W), "background")
-    B = out.mask.shape[0]
+    try:
+        check_shape(bg, ("*", 3, H, W), "background")
+    except ShapeError:
+        raise ShapeError(f"background: expected shape (3, {H}, {W}), (1, 3, {H}, {W}) or (B, 3, {H}, {W}), got "
+                         f"{tuple(background.shape)}") from None
     if bg.shape[0] not in (1, B):
         raise ShapeError(f"background: expected shape (3, {H}, {W}), (1, 3, {H}, {W}) or (B, 3, {H}, {W}) with "
                          f"B = {B} views, got {tuple(background.shape)}")
+    check_finite(background, "background")  # (skipped inside trusted())
+
+
+def _with_background(out: RenderOutput, background: torch.Tensor | None, H: int, W: int) -> RenderOutput:
+    """Put ``background`` (checked by :func:`_check_background`) behind the objects."""
+    if background is None:
+        return out
+    bg = background if background.dim() == 4 else background[None]
     # One pass (the mask is 0 or 1, and the objects' RGB is 0 where it is 0); gradients reach both images.
     out.rgb = torch.where(out.mask > 0, out.rgb, bg.to(device=out.rgb.device, dtype=out.rgb.dtype))
     return out

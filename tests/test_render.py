@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -723,6 +724,27 @@ def test_depth_range_is_checked_before_a_given_zbuffer_is_shaded():
     # numbers of any real type, and one-element tensors, as before
     for near, far in ((np.float32(0.1), 10), (torch.tensor(0.1), np.float64(10.0)), (1, 10)):
         render(box, T, K0, (H, W), near=near, far=far)
+
+
+@pytest.mark.parametrize("differentiable", [False, True])
+def test_background_with_nan_is_named_outside_trusted(differentiable):
+    # A NaN background went through every empty pixel.
+    from deepim_warp.checks import trusted
+
+    box = make_box((0.08, 0.1, 0.06))
+    T = random_poses(2, seed=3)
+    bg = torch.rand(3, H, W)
+    bg[1, 5, 7] = float("nan")
+    with pytest.raises(ValueError, match=r"^background: expected finite values, got 1 non-finite entries "
+                                         r"\(first at index \(1, 5, 7\): nan\)$"):
+        render(box, T, K0, (H, W), background=bg, differentiable=differentiable)
+    with trusted():  # no host read inside trusted()
+        out = render(box, T, K0, (H, W), background=bg, differentiable=differentiable)
+    assert bool(out.rgb.isnan().any())
+    for bad in (torch.rand(3, H // 2, W // 2), torch.rand(H, W, 3), torch.rand(1, 1, 3, H, W)):
+        with pytest.raises(ShapeError, match=r"^background: expected shape \(3, 120, 160\), \(1, 3, 120, 160\) or "
+                                             rf"\(B, 3, 120, 160\), got {re.escape(str(tuple(bad.shape)))}$"):
+            render(box, T, K0, (H, W), background=bad, differentiable=differentiable)
 
 
 def test_warp_setup_drops_only_the_no_driver_line(capfd):
