@@ -27,6 +27,7 @@ __all__ = [
     "check_bool",
     "check_finite",
     "check_float",
+    "check_has_data",
     "check_image_size",
     "check_int",
     "check_int_pair",
@@ -219,6 +220,15 @@ def check_finite(x: torch.Tensor, name: str) -> None:
             f"{name}: expected finite values, got {int(bad.sum())} non-finite entries "
             f"(first at index {first}: {x[first].item()})"
         )
+
+
+def check_has_data(x: object, name: str) -> None:
+    """Raise ``ValueError`` if ``x`` is a tensor on the ``meta`` device, which holds shapes but no data: the
+    value checks could not read it (torch's ``Tensor.item() cannot be called on meta tensors``), nor warp render
+    from it. Anything else passes (the other checks name it)."""
+    if isinstance(x, torch.Tensor) and x.device.type == "meta":
+        raise ValueError(f"{name}: expected a tensor on the CPU or a CUDA device, got one on the meta device "
+                         f"(shape {tuple(x.shape)}, no data)")
 
 
 def check_same_device(tensors: dict[str, torch.Tensor], device: torch.device | None = None) -> torch.device:

@@ -61,6 +61,7 @@ from deepim_warp.checks import (
     ShapeError,
     check_bool,
     check_finite,
+    check_has_data,
     check_image_size,
     check_int,
     check_intrinsics,
@@ -247,6 +248,8 @@ def refine(
 
     if not isinstance(model, DeepIMNet) and not os.path.isfile(model):
         raise FileNotFoundError(f"model: no weights file at {os.fspath(model)!r}")
+    for name, x in (("image_ids", image_ids), ("obj_idx", obj_idx)):
+        check_has_data(x, name)
     dev = _resolve_device(device, {"image": image, "pose0": pose0, "K": K, "depth": depth}, model)
     net = _load_cached(model, dev) if not isinstance(model, DeepIMNet) else model
     _check_model_device(net, dev)
@@ -788,11 +791,18 @@ def _to_tensor(x, name: str) -> torch.Tensor:
 
 
 def _resolve_device(device, inputs: dict, model) -> torch.device:
+    for n, x in inputs.items():
+        check_has_data(x, n)
+    if isinstance(model, DeepIMNet) and next(model.parameters()).device.type == "meta":
+        raise ValueError("model: its weights are on the meta device (shapes, no values); load them, or build it on "
+                         "the CPU or a CUDA device")
     if device is not None:
         try:
             dev = torch.device(device)
         except (RuntimeError, TypeError) as e:
             raise ValueError(f"device: expected a torch device such as 'cpu' or 'cuda', got {device!r} ({e})") from None
+        if dev.type == "meta":
+            raise ValueError(f"device: expected the CPU or a CUDA device (refine renders and reads values), got {dev}")
     else:
         found = {n: x.device for n, x in inputs.items() if isinstance(x, torch.Tensor) and x.device.type != "cpu"}
         if len({str(_normalise(d)) for d in found.values()}) > 1:

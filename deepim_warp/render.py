@@ -31,6 +31,7 @@ from deepim_warp.checks import (
     check_bool,
     check_finite,
     check_float,
+    check_has_data,
     check_image_size,
     check_int,
     check_intrinsics,
@@ -97,6 +98,7 @@ class Light:
             if not isinstance(value, torch.Tensor):  # Python numbers: their values now (no device to read)
                 _check_light_values({name: t})
         v = self.shininess
+        check_has_data(v, "light.shininess")
         if isinstance(v, torch.Tensor) and v.numel() == 1 and not (v.is_complex() or v.dtype == torch.bool):
             v = float(v)  # (render reads it as a Python float too)
         if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)) \
@@ -154,6 +156,7 @@ def _light_tensor(value: object, name: str) -> torch.Tensor:
     if t is None or t.dtype == torch.bool or t.is_complex() or isinstance(value, (bool, np.bool_)):
         got = f"a {t.dtype} tensor" if isinstance(value, torch.Tensor) else repr(value)
         raise TypeError(f"light.{name}: expected a number, a sequence of numbers or a real tensor, got {got}")
+    check_has_data(t, f"light.{name}")
     return t
 
 
@@ -288,6 +291,9 @@ def _broadcast_inputs(
     Outside :func:`~deepim_warp.checks.trusted`, the rotation blocks of the slots that draw a mesh must be
     rotations (to :data:`ROTATION_ATOL`) and ``mesh_ids`` must lie in [-1, M)."""
     check_float(T_co, "T_co")
+    check_has_data(T_co, "T_co")
+    check_has_data(K, "K")
+    check_has_data(mesh_ids, "mesh_ids")
     if T_co.dim() == 3:
         T_co = T_co[:, None]
     if T_co.dim() != 4:
@@ -491,6 +497,8 @@ def _check_raster_inputs(mesh_set: MeshSet, verts_pix: torch.Tensor, mesh_ids: t
         raise ShapeError(f"verts_pix: expected shape (B, N, {vmax}, 3) (max_vertices = {vmax} for these meshes; "
                          f"see project_vertices), got {got}")
     check_float(verts_pix, "verts_pix")
+    check_has_data(verts_pix, "verts_pix")
+    check_has_data(mesh_ids, "mesh_ids")
     if not isinstance(mesh_ids, torch.Tensor) or mesh_ids.dtype not in (torch.int32, torch.int64):
         got = getattr(mesh_ids, "dtype", type(mesh_ids).__name__)
         raise TypeError(f"mesh_ids: expected an int32 or int64 tensor (B, N), got {got}")
@@ -847,6 +855,7 @@ def _check_background(background: torch.Tensor | None, B: int, H: int, W: int) -
     if background is None:
         return
     check_float(background, "background")
+    check_has_data(background, "background")
     bg = background if background.dim() == 4 else background[None]
     try:
         check_shape(bg, ("*", 3, H, W), "background")

@@ -12,6 +12,7 @@ from deepim_warp.checks import (
     ShapeError,
     check_bool,
     check_finite,
+    check_has_data,
     check_int,
     check_intrinsics,
     check_number,
@@ -107,6 +108,14 @@ def test_check_bool_rejects_non_bools_as_type_and_value_error(bad):
         check_bool(bad, "amp")
     assert isinstance(info.value, TypeError) and isinstance(info.value, ValueError)
     assert repr(bad) in str(info.value)
+
+
+def test_check_has_data_refuses_meta_tensors_only():
+    for ok in (torch.zeros(2), None, "x", np.zeros(2)):
+        check_has_data(ok, "T_co")
+    with pytest.raises(ValueError, match=r"^T_co: expected a tensor on the CPU or a CUDA device, got one on the meta "
+                                         r"device \(shape \(1, 4, 4\), no data\)$"):
+        check_has_data(torch.zeros(1, 4, 4, device="meta"), "T_co")
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32, torch.float64])

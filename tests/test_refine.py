@@ -686,6 +686,18 @@ def _bad_cases():
         ("^amp: expected a bool, got 0$", {"amp": 0}, TypeError),
         ("^return_history: expected a bool, got 'no'$", {"return_history": "no"}, TypeError),
         ("device", {"device": "tpu"}, ValueError),
+        # the meta device: torch's "Tensor.item() cannot be called on meta tensors", or for an input on it a
+        # model "on cpu but refine computes on meta; move it with model.to('meta')"
+        ("^device: expected the CPU or a CUDA device", {"device": "meta"}, ValueError),
+        ("^image: expected a tensor on the CPU or a CUDA device, got one on the meta device",
+         {"image": torch.rand(3, H, W, device="meta")}, ValueError),
+        ("^pose0: expected a tensor on the CPU or a CUDA device, got one on the meta device",
+         {"pose0": ok["pose0"].to("meta")}, ValueError),
+        ("^K: expected a tensor on the CPU or a CUDA device, got one on the meta device",
+         {"K": _K().to("meta")}, ValueError),
+        ("^obj_idx: expected a tensor on the CPU or a CUDA device, got one on the meta device",
+         {"obj_idx": torch.zeros(3, dtype=torch.long, device="meta")}, ValueError),
+        ("^model: its weights are on the meta device", {"model": "meta"}, ValueError),
     ], ok
 
 
@@ -696,8 +708,9 @@ def test_bad_inputs_raise_naming_the_argument(index, box):
     kwargs = {**ok, "mesh": box, **change}
     if isinstance(kwargs["mesh"], str) and kwargs["mesh"] == "two boxes":
         kwargs["mesh"] = [box, box]
+    kwargs["model"] = _net().to("meta") if kwargs.get("model") == "meta" else _net()
     with pytest.raises(exc, match=name):
-        refine(model=_net(), **kwargs)
+        refine(**kwargs)
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -500,6 +500,30 @@ def test_bool_flags_refuse_non_bools(name, bad):
     assert render(make_box(), T, K0, (H, W), **{name: np.bool_(False)}).rgb.shape == (1, 3, H, W)
 
 
+def test_meta_tensors_are_named():
+    # torch's "Tensor.item() cannot be called on meta tensors" (from a value check) before.
+    T = torch.eye(4)[None].clone()
+    T[0, 2, 3] = 0.5
+    meta = lambda x: x.to("meta")
+    msg = r": expected a tensor on the CPU or a CUDA device, got one on the meta device \(shape "
+    for kw, name in ((dict(T_co=meta(T)), "T_co"), (dict(K=meta(K0)), "K"), (dict(T_co=meta(T), K=meta(K0)), "T_co"),
+                     (dict(mesh_ids=meta(torch.zeros(1, 1, dtype=torch.long))), "mesh_ids"),
+                     (dict(background=meta(torch.rand(3, H, W))), "background")):
+        args = dict(T_co=T, K=K0) | kw
+        with pytest.raises(ValueError, match="^" + name + msg):
+            render(make_box(), args.pop("T_co"), args.pop("K"), (H, W), **args)
+    with pytest.raises(ValueError, match=r"^light\.ambient" + msg):
+        Light(ambient=meta(torch.ones(1)))
+    with pytest.raises(ValueError, match=r"^light\.shininess" + msg):
+        Light(shininess=meta(torch.tensor(5.0)))
+    _, vp, ids = project_vertices(make_box(), T, K0)
+    for op in (rasterize, zbuffer, coverage):
+        with pytest.raises(ValueError, match="^verts_pix" + msg):
+            op(make_box(), meta(vp), ids, (H, W))
+        with pytest.raises(ValueError, match="^mesh_ids" + msg):
+            op(make_box(), vp, meta(ids), (H, W))
+
+
 def test_device_mismatch_is_reported(cuda_device):
     T = torch.eye(4)[None].to(cuda_device)
     with pytest.raises(ValueError, match="K"):
