@@ -101,6 +101,7 @@ from deepim_warp.checks import (
     ShapeError,
     check_bool,
     check_float,
+    check_has_data,
     check_image_size,
     check_int,
     check_number,
@@ -290,6 +291,19 @@ class _HeadBank(nn.Module):
         return torch.einsum("bi,boi->bo", h, self.weight[idx]) + self.bias[idx]
 
 
+_AUTOCAST_DTYPES = {torch.float16, torch.bfloat16, torch.float32}
+
+
+def _autocast_casts(x: torch.Tensor, w: torch.Tensor) -> bool:
+    """Whether autocast is on for ``x``'s device and casts both ``x`` and the weights ``w`` for the convolutions
+    and linear layers (it casts float16, bfloat16 and float32 tensors, never float64)."""
+    try:
+        on = torch.is_autocast_enabled(x.device.type)
+    except RuntimeError:  # a device type autocast does not know (meta)
+        return False
+    return on and {x.dtype, w.dtype} <= _AUTOCAST_DTYPES
+
+
 class DeepIMNet(nn.Module):
     """DeepIM's pose-matching network (FlowNetSimple encoder, FC256 x 2, quaternion and translation heads).
 
@@ -413,8 +427,10 @@ class DeepIMNet(nn.Module):
 
         Raises:
             ShapeError: ``x`` or ``obj_idx`` has the wrong shape.
-            TypeError: ``x`` is not floating point, ``obj_idx`` not an integer tensor.
-            ValueError: ``obj_idx`` is missing when needed or out of range; ``aux`` without aux heads.
+            TypeError: ``x`` is not floating point, or (outside autocast) not of the weights' dtype; ``obj_idx``
+                not an integer tensor.
+            ValueError: ``x`` is not on the weights' device; ``obj_idx`` is missing when needed, out of range
+                or on the meta device; ``aux`` without aux heads.
         """
         cfg = self.config
         h, w = cfg.input_size
@@ -436,6 +452,13 @@ class DeepIMNet(nn.Module):
                    f"{self._s2d_size()[1]})" if self.conv1_space_to_depth else "")
             ) from None
         check_float(x, "x")
+        wt = self.encoder["conv1"].weight  # (torch's own error for either mismatch names a conv's bias)
+        if x.device != wt.device or (x.dtype != wt.dtype and not _autocast_casts(x, wt)):
+            want, got = str(wt.dtype).removeprefix("torch."), str(x.dtype).removeprefix("torch.")
+            raise (ValueError if x.device != wt.device else TypeError)(
+                f"x: expected {want} on {wt.device}, the network's weights (under autocast float16, bfloat16 or "
+                f"float32), got {got} on {x.device}"
+            )
         idx = self._check_obj_idx(obj_idx, B, x.device)
         if aux and self.aux is None:
             raise ValueError("aux: this network was built with aux_heads=False, so aux=True is not available")
@@ -517,7 +540,10 @@ class DeepIMNet(nn.Module):
         check_shape(obj_idx, (B,), "obj_idx")
         if obj_idx.is_floating_point() or obj_idx.is_complex() or obj_idx.dtype == torch.bool:
             raise TypeError(f"obj_idx: expected an integer tensor, got {obj_idx.dtype}")
-        if checking_values() and B and (int(obj_idx.min()) < 0 or int(obj_idx.max()) >= cfg.num_objects):
+        if device.type != "meta":  # (a network on the meta device, for shapes, takes meta indices, unread)
+            check_has_data(obj_idx, "obj_idx")
+        readable = B and obj_idx.device.type != "meta"
+        if checking_values() and readable and (int(obj_idx.min()) < 0 or int(obj_idx.max()) >= cfg.num_objects):
             raise ValueError(
                 f"obj_idx: expected values in [0, {cfg.num_objects}), got min {int(obj_idx.min())}, "
                 f"max {int(obj_idx.max())}"

@@ -572,6 +572,36 @@ def test_bool_flags_refuse_non_bools(gen, bad):
     assert count_parameters(net, include_aux=np.bool_(False)) < count_parameters(net)
 
 
+def test_forward_names_an_input_of_another_dtype_or_device(gen):
+    # torch's "Input type (double) and bias type (float) should be the same" /
+    # "Tensor on device cpu is not on the expected device meta!" before.
+    net = _net().eval()
+    x = _input(net.config, 2, gen)
+    for bad in (x.double(), x.half(), x.bfloat16()):
+        name = str(bad.dtype).removeprefix("torch.")
+        with pytest.raises(TypeError, match=rf"^x: expected float32 on cpu, the network's weights \(under autocast "
+                                            rf"float16, bfloat16 or float32\), got {name} on cpu$"):
+            net(bad)
+    with pytest.raises(ValueError, match=r"^x: expected float32 on cpu, .*got float32 on meta$"):
+        net(x.to("meta"))
+    with pytest.raises(ValueError, match=r"^obj_idx: expected a tensor on the CPU or a CUDA device, got one on the"):
+        net(x, obj_idx=torch.zeros(2, dtype=torch.long, device="meta"))
+    # under autocast (refine's and training's bf16 input) the 16-bit and float32 inputs still run; float64, which
+    # autocast does not cast, is named
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        for ok in (x.bfloat16(), x, x.half()):
+            assert net(ok)["quat"].shape == (2, 4)
+        with pytest.raises(TypeError, match=r"^x: expected float32 on cpu, .*got float64 on cpu$"):
+            net(x.double())
+    # a float64 network takes float64
+    assert net.double()(x.double())["quat"].dtype == torch.float64
+    with pytest.raises(TypeError, match=r"^x: expected float64 on cpu, .*got float32 on cpu$"):
+        net(x)
+    # a network on the meta device (shapes only) still runs on meta inputs
+    meta = _net().to("meta")
+    assert meta(x.to("meta"), obj_idx=torch.zeros(2, dtype=torch.long, device="meta"))["quat"].shape == (2, 4)
+
+
 def test_depth_parts_hand_worked_and_checked():
     rendered = torch.tensor([0.0, 0.9, 1.1, 1.0]).reshape(1, 1, 2, 2).repeat(2, 1, 1, 1)
     observed = torch.tensor([1.2, 0.0, 0.7, 1.0]).reshape(1, 1, 2, 2).repeat(2, 1, 1, 1)
