@@ -368,6 +368,7 @@ def _check_depth_range(near: object, far: object) -> tuple[float, float]:
     ``0 < near < far < _MAX_FAR``."""
     out = []
     for name, v in (("near", near), ("far", far)):
+        check_has_data(v, name)
         if isinstance(v, torch.Tensor) and v.numel() == 1 and v.dtype != torch.bool and not v.is_complex():
             v = v.item()
         if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):

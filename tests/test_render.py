@@ -508,7 +508,8 @@ def test_meta_tensors_are_named():
     msg = r": expected a tensor on the CPU or a CUDA device, got one on the meta device \(shape "
     for kw, name in ((dict(T_co=meta(T)), "T_co"), (dict(K=meta(K0)), "K"), (dict(T_co=meta(T), K=meta(K0)), "T_co"),
                      (dict(mesh_ids=meta(torch.zeros(1, 1, dtype=torch.long))), "mesh_ids"),
-                     (dict(background=meta(torch.rand(3, H, W))), "background")):
+                     (dict(background=meta(torch.rand(3, H, W))), "background"),
+                     (dict(near=meta(torch.tensor(0.1))), "near")):
         args = dict(T_co=T, K=K0) | kw
         with pytest.raises(ValueError, match="^" + name + msg):
             render(make_box(), args.pop("T_co"), args.pop("K"), (H, W), **args)
