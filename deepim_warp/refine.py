@@ -73,7 +73,16 @@ from deepim_warp.geometry import DeltaMode, check_pose, delta_to_pose, sanitize_
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set, check_mesh
 from deepim_warp.network import WEIGHTS_ENV, DeepIMNet, default_weights_path, depth_parts, load_model
 from deepim_warp.network import _usage as network_usage
-from deepim_warp.render import ROTATION_ATOL, Light, check_light, coverage, project_vertices, render
+from deepim_warp.render import (
+    _LIGHT_SHAPES,
+    ROTATION_ATOL,
+    Light,
+    _light_tensor,
+    check_light,
+    coverage,
+    project_vertices,
+    render,
+)
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
 __all__ = ["PHASES", "RefineResult", "projected_bounds", "refine", "rendered_masks"]
@@ -185,7 +194,8 @@ def refine(
         obj_idx: ``(B,)`` int object index for a network with separate per-object heads.
         layout: ``"auto"`` (tell CHW from HWC by the shape), ``"CHW"`` or ``"HWC"``.
         K_per: ``"auto"`` (tell per-image from per-object ``K`` by its length), ``"image"`` or ``"object"``.
-        light: the light used to render (default: :class:`~deepim_warp.render.Light`'s headlight).
+        light: the light used to render (default: :class:`~deepim_warp.render.Light`'s headlight). Each object
+            is rendered as its own view, so a per-view entry has one row per object of ``pose0``.
         mode: the delta parameterisation to apply; None: the one the network was trained with
             (:attr:`~deepim_warp.network.DeepIMNet.delta_mode`, recorded in its weights file; by default
             ``"disentangled"``, paper 3.3). The zoom box's lambda is likewise the network's
@@ -277,6 +287,8 @@ def refine(
             "translations in millimetres?",
             stacklevel=2,
         )
+    if light is not None:
+        _check_light_rows(light, B)
     _sync(dev, profile)
     _add(profile, "prepare", time.perf_counter() - t_start)
 
@@ -295,8 +307,9 @@ def refine(
             run = _refine_graphed if cuda_graph else _refine_chunk
             for s in range(0, B, step):
                 sl = slice(s, min(B, s + step))
+                part = ctx if light is None or sl == slice(0, B) else replace(ctx, light=_light_rows(light, sl))
                 chunks.append(
-                    run(ctx, T[sl], K_obj[sl], mesh_ids[sl], ids_img[sl], None if obj is None else obj[sl], iters)
+                    run(part, T[sl], K_obj[sl], mesh_ids[sl], ids_img[sl], None if obj is None else obj[sl], iters)
                 )
     finally:
         net.train(was_training)
@@ -583,6 +596,25 @@ def _static_context(ctx: _Context, inputs: dict[str, torch.Tensor], shininess: f
                   diffuse=inputs["light_diffuse"], specular=inputs["light_specular"], shininess=shininess,
                   color=inputs["light_color"])
     return replace(ctx, images=inputs["images"], depth=inputs.get("depth"), light=light, profile=None)
+
+
+def _check_light_rows(light: Light, b: int) -> None:
+    """A light's per-view entries must have one row per object (refine renders each object as its own view)."""
+    for name, shape in _LIGHT_SHAPES.items():
+        t = _light_tensor(getattr(light, name), name)
+        if t.dim() == len(shape) + 1 and t.shape[0] != b:
+            raise ShapeError(f"light.{name}: expected shape {shape} (shared) or {(b, *shape)} (one row per object "
+                             f"of pose0), got {tuple(t.shape)}")
+
+
+def _light_rows(light: Light, rows: slice) -> Light:
+    """The light of the objects ``rows`` (its per-view entries sliced; shared entries as they are)."""
+    per = {}
+    for name, shape in _LIGHT_SHAPES.items():
+        t = _light_tensor(getattr(light, name), name)
+        if t.dim() == len(shape) + 1:
+            per[name] = t[rows]
+    return replace(light, **per)
 
 
 def _light_inputs(light: Light | None, b: int, device: torch.device) -> dict[str, torch.Tensor]:

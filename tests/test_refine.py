@@ -21,7 +21,7 @@ from deepim_warp.geometry import delta_to_pose, euler_to_rotation_matrix
 from deepim_warp.mesh import as_mesh_set, make_box, make_sphere
 from deepim_warp.network import DeepIMNet, NetworkConfig, save_model
 from deepim_warp.refine import PHASES, RefineResult, projected_bounds, refine, rendered_masks
-from deepim_warp.render import project_vertices, render
+from deepim_warp.render import Light, project_vertices, render
 from deepim_warp.zoom import crop_intrinsics, zoom, zoom_box
 
 H, W = 120, 160
@@ -403,6 +403,28 @@ def test_batch_size_chunks_give_the_same_result(gen, box, sphere):
     torch.testing.assert_close(chunked, whole, rtol=0, atol=1e-5)
 
 
+def test_a_light_per_object_matches_refining_each_under_its_own(gen, box, sphere):
+    # Rows of a per-view light are objects; with batch_size splitting them, each chunk takes its own rows (it
+    # was given all of them: a ShapeError naming the chunk's size).
+    net = _sensitive(_net())
+    T0 = _poses([(0.0, 0.0, 0.5), (0.03, 0.01, 0.5), (-0.03, 0.0, 0.6)])
+    img, meshes = _image(gen), [box, sphere, box]
+    dirs = torch.tensor([[0.0, 0.0, -1.0], [0.5, -0.3, -1.0], [-0.4, 0.2, -1.0]])
+    amb = torch.tensor([0.5, 0.3, 0.7])
+    light = Light(direction=dirs, ambient=amb, color=[(1.0, 1.0, 1.0), (1.0, 0.8, 0.6), (0.7, 0.9, 1.0)])
+    alone = torch.stack([
+        refine(img, _K(), meshes[i], T0[i], iters=2, model=net,
+               light=Light(direction=dirs[i], ambient=amb[i], color=light.color[i]))
+        for i in range(3)
+    ])
+    for batch_size in (None, 2, 1):
+        got = refine(img, _K(), meshes, T0, iters=2, model=net, light=light, batch_size=batch_size)
+        torch.testing.assert_close(got, alone, rtol=0, atol=1e-5)
+    with pytest.raises(ShapeError, match=r"^light.direction: expected shape \(3,\) \(shared\) or \(3, 3\) \(one row "
+                                         r"per object of pose0\), got \(2, 3\)"):
+        refine(img, _K(), meshes, T0, iters=1, model=net, light=Light(direction=dirs[:2]), batch_size=2)
+
+
 def test_objects_in_several_images_match_refining_each_alone(gen, box, sphere):
     net = _sensitive(_net())
     imgs = _image(gen, n=2)
@@ -588,7 +610,6 @@ def test_cuda_graph_replays_new_inputs_and_sees_weight_changes(cuda_device, gen,
     T1 = T0.clone()
     T1[:, 0, 3] += 0.01
     img1 = _image(gen, device=cuda_device)
-    from deepim_warp.render import Light
 
     light = Light(direction=(0.3, -0.2, -1.0), ambient=0.4)
     _assert_same_refinement(refine(img1, K, meshes, T1, cuda_graph=True, light=light, **kw),
