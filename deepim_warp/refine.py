@@ -75,6 +75,7 @@ from deepim_warp.network import WEIGHTS_ENV, DeepIMNet, default_weights_path, de
 from deepim_warp.network import _usage as network_usage
 from deepim_warp.render import (
     _LIGHT_SHAPES,
+    HEADLIGHT,
     ROTATION_ATOL,
     Light,
     _light_tensor,
@@ -536,7 +537,7 @@ def _refine_graphed(ctx: _Context, T: torch.Tensor, K: torch.Tensor, mesh_ids: t
               **({"depth": ctx.depth} if ctx.depth is not None else {}),
               **({"obj": obj} if obj is not None else {}),
               **{f"light_{k}": v for k, v in light.items()}}
-    shininess = float((ctx.light or Light()).shininess)
+    shininess = float((ctx.light or HEADLIGHT).shininess)
     if ctx.device.type != "cuda":
         return _refine_static(_static_context(ctx, inputs, shininess), T, K, mesh_ids, ids_img, obj, iters)
     sources = _mesh_sources(ctx.mesh_set)
@@ -619,7 +620,7 @@ def _light_rows(light: Light, rows: slice) -> Light:
 
 def _light_inputs(light: Light | None, b: int, device: torch.device) -> dict[str, torch.Tensor]:
     """The light as per-view float32 tensors on ``device`` (a graph cannot copy Python numbers in)."""
-    return {k: v.contiguous() for k, v in (light or Light()).per_view(b, device).items()}
+    return {k: v.contiguous() for k, v in (light or HEADLIGHT).per_view(b, device).items()}
 
 
 def _mesh_sources(mesh_set: MeshSet) -> tuple:

@@ -186,12 +186,17 @@ def _check_light_values(entries: dict[str, torch.Tensor]) -> None:
             raise ValueError(f"light.{name}: expected {want}, got {got}{at}")
 
 
+HEADLIGHT = Light()
+"""The default light (``Light()``), made once: a light's Python entries are checked when it is made, which
+every render without a light would otherwise repeat (20 small checks in a 4-iteration refine)."""
+
+
 def check_light(light: object) -> Light:
     """``light`` as :func:`render` and :func:`~deepim_warp.refine.refine` take it: None (the default
     :class:`Light`) or a :class:`Light`, whose tensor entries' values are checked here outside
     :func:`~deepim_warp.checks.trusted` (refine's loop renders inside it)."""
     if light is None:
-        return Light()
+        return HEADLIGHT
     if not isinstance(light, Light):
         raise TypeError(f"light: expected None or a deepim_warp.render.Light, got {type(light).__name__}")
     if checking_values():

@@ -425,6 +425,25 @@ def test_a_light_per_object_matches_refining_each_under_its_own(gen, box, sphere
         refine(img, _K(), meshes, T0, iters=1, model=net, light=Light(direction=dirs[:2]), batch_size=2)
 
 
+def test_the_loop_checks_no_light_values(gen, box, monkeypatch):
+    # A light's values are checked when it is made (Python entries) or once at refine's boundary (tensors):
+    # rendering with the default light made and checked a new Light() in every iteration (20 checks, 224 aten
+    # calls in a 4-iteration call).
+    import importlib
+
+    render_mod = importlib.import_module("deepim_warp.render")  # (the package's `render` is the function)
+    checked = []
+    real = render_mod._check_light_values
+    monkeypatch.setattr(render_mod, "_check_light_values", lambda e: (checked.append(sorted(e)), real(e)))
+    net, img = _net(), _image(gen)
+    refine(img, _K(), box, _pose(), iters=4, model=net)
+    assert checked == []
+    light = Light(direction=torch.tensor([0.3, -0.2, -1.0]), ambient=0.4)  # Python entries: checked here
+    checked.clear()
+    refine(img, _K(), box, _pose(), iters=4, model=net, light=light)
+    assert checked == [["direction"]]  # its tensor, once, before the loop
+
+
 def test_objects_in_several_images_match_refining_each_alone(gen, box, sphere):
     net = _sensitive(_net())
     imgs = _image(gen, n=2)

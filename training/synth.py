@@ -49,7 +49,7 @@ from torch.profiler import record_function
 
 from deepim_warp.checks import check_float, check_image_size, check_int, check_int_pair, check_shape, trusted
 from deepim_warp.geometry import angular_distance, euler_to_rotation_matrix, rotation_matrix_to_euler
-from deepim_warp.render import Light, project_vertices, random_lights, render, zbuffer
+from deepim_warp.render import HEADLIGHT, project_vertices, random_lights, render, zbuffer
 from deepim_warp.transfer import to_device
 
 __all__ = ["MissingObjectsError", "SynthBatch", "SynthConfig", "check_objects", "draw_euler_noise",
@@ -824,7 +824,7 @@ def _draw_and_render(
         if len(rows_proc):
             procedural = _procedural_backgrounds(kinds[~photo], (H, W), g, gd, device)
             bg.index_copy_(0, to_device(rows_proc, device), procedural)
-        light = random_lights(B, g, device) if config.random_light else Light()
+        light = random_lights(B, g, device) if config.random_light else HEADLIGHT
     with record_function("synth:render"):
         out = render(mesh_set, T, K, (H, W), mesh_ids=ids_d, light=light, background=bg, differentiable=False,
                      outputs=("rgb", "depth", "instance"), zbuffer=final_keys)
