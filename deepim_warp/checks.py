@@ -25,6 +25,7 @@ __all__ = [
     "IntTypeError",
     "ShapeError",
     "check_bool",
+    "check_device",
     "check_finite",
     "check_float",
     "check_has_data",
@@ -225,10 +226,31 @@ def check_finite(x: torch.Tensor, name: str) -> None:
 def check_has_data(x: object, name: str) -> None:
     """Raise ``ValueError`` if ``x`` is a tensor on the ``meta`` device, which holds shapes but no data: the
     value checks could not read it (torch's ``Tensor.item() cannot be called on meta tensors``), nor warp render
-    from it. Anything else passes (the other checks name it)."""
-    if isinstance(x, torch.Tensor) and x.device.type == "meta":
-        raise ValueError(f"{name}: expected a tensor on the CPU or a CUDA device, got one on the meta device "
-                         f"(shape {tuple(x.shape)}, no data)")
+    from it; or on any other device than the CPU or a CUDA one (``mps``, ``xpu``, ...), which warp cannot
+    render from (its ``Unsupported Torch device type``). Anything else passes (the other checks name it)."""
+    if isinstance(x, torch.Tensor) and x.device.type not in ("cpu", "cuda"):
+        if x.device.type == "meta":
+            raise ValueError(f"{name}: expected a tensor on the CPU or a CUDA device, got one on the meta device "
+                             f"(shape {tuple(x.shape)}, no data)")
+        raise ValueError(f"{name}: expected a tensor on the CPU or a CUDA device, got one on {x.device}")
+
+
+def check_device(device: object, name: str = "device") -> torch.device:
+    """Check a device argument (a ``torch.device`` or a string such as ``"cuda:1"``) and return it as a
+    ``torch.device``: the library renders with warp, on the CPU or a CUDA device only (not ``mps``, ``xpu``,
+    ``meta``, ...), and this names such a device before torch or warp fails on it. A ``"cpu:N"`` comes back
+    as ``cpu`` (torch puts every CPU tensor there). Whether a CUDA device is present is not checked here.
+
+    Raises:
+        ValueError: ``device`` is no device, or one of another type; the message names ``name`` and ``device``.
+    """
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise ValueError(f"{name}: expected a torch device such as 'cpu' or 'cuda', got {device!r} ({e})") from None
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"{name}: expected the CPU or a CUDA device, got {dev}")
+    return torch.device("cpu") if dev.type == "cpu" else dev
 
 
 def check_same_device(tensors: dict[str, torch.Tensor], device: torch.device | None = None) -> torch.device:

@@ -540,8 +540,8 @@ class DeepIMNet(nn.Module):
         check_shape(obj_idx, (B,), "obj_idx")
         if obj_idx.is_floating_point() or obj_idx.is_complex() or obj_idx.dtype == torch.bool:
             raise TypeError(f"obj_idx: expected an integer tensor, got {obj_idx.dtype}")
-        if device.type != "meta":  # (a network on the meta device, for shapes, takes meta indices, unread)
-            check_has_data(obj_idx, "obj_idx")
+        if device.type != "meta" and obj_idx.device.type == "meta":  # (a network on the meta device, for shapes,
+            check_has_data(obj_idx, "obj_idx")  # takes meta indices, unread; one on mps takes them there)
         readable = B and obj_idx.device.type != "meta"
         if checking_values() and readable and (int(obj_idx.min()) < 0 or int(obj_idx.max()) >= cfg.num_objects):
             raise ValueError(

@@ -60,6 +60,7 @@ import torch
 from deepim_warp.checks import (
     ShapeError,
     check_bool,
+    check_device,
     check_finite,
     check_has_data,
     check_image_size,
@@ -830,21 +831,18 @@ def _resolve_device(device, inputs: dict, model) -> torch.device:
         raise ValueError("model: its weights are on the meta device (shapes, no values); load them, or build it on "
                          "the CPU or a CUDA device")
     if device is not None:
-        try:
-            dev = torch.device(device)
-        except (RuntimeError, TypeError) as e:
-            raise ValueError(f"device: expected a torch device such as 'cpu' or 'cuda', got {device!r} ({e})") from None
-        if dev.type == "meta":
-            raise ValueError(f"device: expected the CPU or a CUDA device (refine renders and reads values), got {dev}")
+        dev = check_device(device, "device")
     else:
         found = {n: x.device for n, x in inputs.items() if isinstance(x, torch.Tensor) and x.device.type != "cpu"}
         if len({str(_normalise(d)) for d in found.values()}) > 1:
             listing = ", ".join(f"{n} on {d}" for n, d in found.items())
             raise ValueError(f"device: the inputs are on different devices ({listing}); pass device= or move them")
         if found:
-            dev = next(iter(found.values()))
+            dev = next(iter(found.values()))  # CUDA (check_has_data named any other)
         elif isinstance(model, DeepIMNet):
             dev = next(model.parameters()).device
+            if dev.type not in ("cpu", "cuda"):
+                raise ValueError(f"model: its weights are on {dev}; refine computes on the CPU or a CUDA device")
         else:
             dev = torch.device("cpu")
     dev = _normalise(dev)

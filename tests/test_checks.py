@@ -118,6 +118,36 @@ def test_check_has_data_refuses_meta_tensors_only():
         check_has_data(torch.zeros(1, 4, 4, device="meta"), "T_co")
 
 
+class _OnMps(torch.Tensor):
+    """A CPU tensor that says it is on ``mps`` (no tensor can be made there on this machine)."""
+
+    @property
+    def device(self):
+        return torch.device("mps")
+
+
+def test_check_has_data_refuses_tensors_warp_cannot_render_from():
+    # an input on mps or xpu reached warp's "Unsupported Torch device type mps"
+    fake = torch.zeros(1, 4, 4).as_subclass(_OnMps)
+    assert fake.device.type == "mps"
+    with pytest.raises(ValueError, match=r"^T_co: expected a tensor on the CPU or a CUDA device, got one on mps$"):
+        check_has_data(fake, "T_co")
+
+
+def test_check_device():
+    from deepim_warp.checks import check_device
+
+    assert check_device("cpu") == torch.device("cpu")
+    assert check_device("cpu:0") == torch.device("cpu")  # where torch puts CPU tensors (refine compared them)
+    assert check_device(torch.device("cuda", 1)) == torch.device("cuda", 1)  # presence is not checked here
+    for bad in ("mps", torch.device("mps"), "xpu", "meta"):
+        with pytest.raises(ValueError, match=rf"^device: expected the CPU or a CUDA device, got {torch.device(bad)}$"):
+            check_device(bad)
+    for bad in ("tpu", 3.5, None):
+        with pytest.raises(ValueError, match=r"^where: expected a torch device such as 'cpu' or 'cuda', got "):
+            check_device(bad, "where")
+
+
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32, torch.float64])
 def test_finite_is_isfinite(dtype):
     from deepim_warp.checks import finite

@@ -729,6 +729,10 @@ def _bad_cases():
         # the meta device: torch's "Tensor.item() cannot be called on meta tensors", or for an input on it a
         # model "on cpu but refine computes on meta; move it with model.to('meta')"
         ("^device: expected the CPU or a CUDA device", {"device": "meta"}, ValueError),
+        # another device torch knows of: torch's or warp's own error (load_model's "PyTorch is not linked with
+        # support for mps devices" here; warp's "Unsupported Torch device type mps" on a Mac)
+        ("^device: expected the CPU or a CUDA device, got mps$", {"device": "mps"}, ValueError),
+        ("^device: expected the CPU or a CUDA device, got xpu$", {"device": torch.device("xpu")}, ValueError),
         ("^image: expected a tensor on the CPU or a CUDA device, got one on the meta device",
          {"image": torch.rand(3, H, W, device="meta")}, ValueError),
         ("^pose0: expected a tensor on the CPU or a CUDA device, got one on the meta device",
@@ -739,6 +743,14 @@ def _bad_cases():
          {"obj_idx": torch.zeros(3, dtype=torch.long, device="meta")}, ValueError),
         ("^model: its weights are on the meta device", {"model": "meta"}, ValueError),
     ], ok
+
+
+def test_device_cpu_0_is_the_cpu(box):
+    # was "model: its weights are on cpu but refine computes on cpu:0; move it with model.to('cpu:0')"
+    ok = {"image": torch.rand(3, H, W), "K": _K(), "mesh": box, "pose0": _pose(), "iters": 1, "model": _net()}
+    want = refine(**ok)
+    for dev in ("cpu:0", torch.device("cpu", 0)):
+        torch.testing.assert_close(refine(**ok, device=dev), want, rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("index", range(len(_bad_cases()[0])))
