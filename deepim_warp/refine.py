@@ -229,37 +229,12 @@ def refine(
         TypeError: an argument has the wrong type or dtype.
     """
     t_start = time.perf_counter()
-    iters = check_int(iters, "iters", 1)
-    if batch_size is not None:
-        batch_size = check_int(batch_size, "batch_size", 1)
-    if layout not in ("auto", "CHW", "HWC"):
-        raise ValueError(f"layout: expected 'auto', 'CHW' or 'HWC', got {layout!r}")
-    if K_per not in ("auto", "image", "object"):
-        raise ValueError(f"K_per: expected 'auto', 'image' or 'object', got {K_per!r}")
-    if mode is not None and mode not in get_args(DeltaMode):
-        raise ValueError(f"mode: expected None or one of {get_args(DeltaMode)}, got {mode!r}")
+    iters, batch_size, cuda_graph, return_history, amp = _check_options(
+        iters=iters, batch_size=batch_size, layout=layout, K_per=K_per, mode=mode, cuda_graph=cuda_graph,
+        return_history=return_history, amp=amp, profile=profile)
     if light is not None:
         check_light(light)  # its type, and its tensors' values (the loop renders inside trusted())
-    cuda_graph = check_bool(cuda_graph, "cuda_graph")
-    return_history = check_bool(return_history, "return_history")
-    if amp is not None:
-        amp = check_bool(amp, "amp")
-    if profile is not None and not isinstance(profile, dict):
-        raise TypeError(f"profile: expected None or a dict to add phase timings to, got {type(profile).__name__}")
-    if model is None:
-        model = default_weights_path()
-        if not model.is_file():
-            raise FileNotFoundError(
-                f"model: none given, and no weights file at {model} (the bundled weights, or ${WEIGHTS_ENV}); "
-                "pass model= a DeepIMNet or the path of a .safetensors file written by deepim_warp.save_model"
-            )
-    if not isinstance(model, (DeepIMNet, str, os.PathLike)):
-        raise TypeError(
-            f"model: expected a DeepIMNet or a path to a .safetensors file, got {type(model).__name__}"
-        )
-
-    if not isinstance(model, DeepIMNet) and not os.path.isfile(model):
-        raise FileNotFoundError(f"model: no weights file at {os.fspath(model)!r}")
+    model = _check_model(model)
     for name, x in (("image_ids", image_ids), ("obj_idx", obj_idx)):
         check_has_data(x, name)
     dev = _resolve_device(device, {"image": image, "pose0": pose0, "K": K, "depth": depth}, model)
@@ -345,6 +320,48 @@ def refine(
         image_layout=img_layout,
     )
     return T_ret, result
+
+
+def _check_options(*, iters=4, batch_size=None, layout="auto", K_per="auto", mode=None, cuda_graph=False,
+                   return_history=False, amp=None, profile=None) -> tuple[int, int | None, bool, bool, bool | None]:
+    """refine's checks of its settings (its defaults for those not given; :class:`~deepim_warp.tracking.Tracker`
+    runs them when it is made): ``(iters, batch_size, cuda_graph, return_history, amp)`` as Python values."""
+    iters = check_int(iters, "iters", 1)
+    if batch_size is not None:
+        batch_size = check_int(batch_size, "batch_size", 1)
+    if layout not in ("auto", "CHW", "HWC"):
+        raise ValueError(f"layout: expected 'auto', 'CHW' or 'HWC', got {layout!r}")
+    if K_per not in ("auto", "image", "object"):
+        raise ValueError(f"K_per: expected 'auto', 'image' or 'object', got {K_per!r}")
+    if mode is not None and mode not in get_args(DeltaMode):
+        raise ValueError(f"mode: expected None or one of {get_args(DeltaMode)}, got {mode!r}")
+    cuda_graph = check_bool(cuda_graph, "cuda_graph")
+    return_history = check_bool(return_history, "return_history")
+    if amp is not None:
+        amp = check_bool(amp, "amp")
+    if profile is not None and not isinstance(profile, dict):
+        raise TypeError(f"profile: expected None or a dict to add phase timings to, got {type(profile).__name__}")
+    return iters, batch_size, cuda_graph, return_history, amp
+
+
+def _check_model(model):
+    """refine's ``model`` argument: a DeepIMNet, or the path of an existing weights file (None: the bundled
+    weights' path, which must exist)."""
+    if model is None:
+        model = default_weights_path()
+        if not model.is_file():
+            raise FileNotFoundError(
+                f"model: none given, and no weights file at {model} (the bundled weights, or ${WEIGHTS_ENV}); "
+                "pass model= a DeepIMNet or the path of a .safetensors file written by deepim_warp.save_model"
+            )
+    if not isinstance(model, (DeepIMNet, str, os.PathLike)):
+        raise TypeError(
+            f"model: expected a DeepIMNet or a path to a .safetensors file, got {type(model).__name__}"
+        )
+
+    if not isinstance(model, DeepIMNet) and not os.path.isfile(model):
+        raise FileNotFoundError(f"model: no weights file at {os.fspath(model)!r}")
+    return model
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -21,6 +21,7 @@ no pose for goes on from its last pose but stays lost, and ``reinit`` is asked a
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
@@ -28,9 +29,17 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from deepim_warp.checks import ShapeError, check_bool, check_float, check_int, check_same_device, check_shape
+from deepim_warp.checks import (
+    ShapeError,
+    check_bool,
+    check_float,
+    check_int,
+    check_same_device,
+    check_shape,
+)
 from deepim_warp.geometry import check_pose
-from deepim_warp.refine import _prepare_K, refine
+from deepim_warp.network import DeepIMNet
+from deepim_warp.refine import _check_model, _check_model_device, _check_options, _prepare_K, _resolve_device, refine
 
 __all__ = ["TrackFrame", "Tracker", "lost_objects"]
 
@@ -133,12 +142,24 @@ class Tracker:
         if reinit is not None and not callable(reinit):
             raise TypeError(f"reinit: expected None or a callable (frame, image, lost) -> poses, got "
                             f"{type(reinit).__name__}")
-        iters = check_int(iters, "iters", 1)
+        passed_on = set(inspect.signature(refine).parameters) - {"image", "K", "mesh", "pose0", "iters", "model",
+                                                                 "device", "return_history", "image_ids",
+                                                                 "depth", "batch_size"}
+        for name in refine_kwargs:
+            if name not in passed_on:
+                raise TypeError(f"{name}: not a Tracker argument, nor one of refine's it passes on "
+                                f"({', '.join(sorted(passed_on))})")
+        # refine's own checks of its settings, model and device, here rather than at the first frame
+        options = {k: v for k, v in refine_kwargs.items() if k in inspect.signature(_check_options).parameters}
+        iters = _check_options(iters=iters, **options)[0]
+        dev = _resolve_device(device, {}, _check_model(model))  # (the frames' images may move it at a step)
+        if device is not None and isinstance(model, DeepIMNet):
+            _check_model_device(model, dev)
         T = self._poses(pose0, "pose0")
         self._single = T.ndim == 2
         self.pose = T.reshape(-1, 4, 4)
         B = self.pose.shape[0]
-        # refine's own checks of K, here rather than at the first frame
+        # and of K
         _prepare_K(K, 1, B, torch.zeros(B, dtype=torch.long), torch.device("cpu"), refine_kwargs.get("K_per", "auto"))
         self.mesh, self.K, self.model, self.iters, self.device = mesh, K, model, iters, device
         self.reinit, self.window = reinit, window

@@ -228,6 +228,33 @@ def test_bad_arguments_name_themselves(video, weights):
     assert t.frame == 1
 
 
+@pytest.mark.parametrize("kw, error, message", [
+    # refine's settings, model and device, passed on to every step: checked only when the first frame was
+    # refined ('no' even ran, as True)
+    (dict(amp="no"), TypeError, r"^amp: expected a bool, got 'no'$"),
+    (dict(cuda_graph=1), TypeError, r"^cuda_graph: expected a bool, got 1$"),
+    (dict(layout="NCHW"), ValueError, r"^layout: expected 'auto', 'CHW' or 'HWC', got 'NCHW'$"),
+    (dict(K_per="x"), ValueError, r"^K_per: expected 'auto', 'image' or 'object', got 'x'$"),
+    (dict(mode="bad"), ValueError, r"^mode: expected None or one of"),
+    (dict(profile=[]), TypeError, r"^profile: expected None or a dict"),
+    (dict(iters=2.0), TypeError, r"^iters: expected an int >= 1, got 2.0$"),
+    (dict(model=3), TypeError, r"^model: expected a DeepIMNet or a path"),
+    (dict(model="/no/such/weights.safetensors"), FileNotFoundError, r"^model: no weights file at"),
+    (dict(device="mps"), ValueError, r"^device: expected the CPU or a CUDA device, got mps$"),
+    (dict(device="tpu"), ValueError, r"^device: expected a torch device such as 'cpu' or 'cuda', got 'tpu'"),
+    (dict(foo=1), TypeError, r"^foo: not a Tracker argument, nor one of refine's it passes on \(K_per, amp, "),
+])
+def test_refines_settings_are_checked_when_the_tracker_is_made(kw, error, message, weights):
+    from deepim_warp.mesh import make_box
+
+    pose = torch.eye(4, dtype=torch.float64)
+    pose[2, 3] = 0.5
+    with pytest.raises(error, match=message):
+        Tracker(make_box(n_points=100), K, pose, **{"model": weights, **kw})
+    Tracker(make_box(n_points=100), K, pose, model=weights, amp=np.bool_(False), cuda_graph=False, layout="HWC",
+            K_per="image", mode="camera", profile={}, device="cpu")  # good ones pass
+
+
 def test_a_source_without_a_pose_leaves_the_object_as_it_is(video, weights):
     meshes, frames, T_gt = video
 
