@@ -313,11 +313,20 @@ class DeepIMNet(nn.Module):
     See the module docstring for layers, initialisation and parameter counts.
     """
 
-    conv1_space_to_depth: bool = False
-    """Compute conv1 (7x7/2) as the equal stride-1 4x4 convolution over 4x the channels
-    (:func:`deepim_warp.fused.space_to_depth_conv`): the same result to rounding, from the same weights (so
-    nothing saved changes); a choice of speed on CUDA, where cuDNN runs the few-channel strided form slowly
-    (``benchmarks/conv1.py``). Set it on an instance."""
+    _conv1_space_to_depth: bool = False
+
+    @property
+    def conv1_space_to_depth(self) -> bool:
+        """Compute conv1 (7x7/2) as the equal stride-1 4x4 convolution over 4x the channels
+        (:func:`deepim_warp.fused.space_to_depth_conv`): the same result to rounding, from the same weights (so
+        nothing saved changes); a choice of speed on CUDA, where cuDNN runs the few-channel strided form slowly
+        (``benchmarks/conv1.py``). False by default; set it on an instance, to a bool (a ``BoolTypeError``
+        otherwise: ``"no"`` was taken as True)."""
+        return self._conv1_space_to_depth
+
+    @conv1_space_to_depth.setter
+    def conv1_space_to_depth(self, value: bool) -> None:
+        self._conv1_space_to_depth = check_bool(value, "conv1_space_to_depth")
 
     def __init__(self, config: NetworkConfig | None = None) -> None:
         super().__init__()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy as copy_module
 import dataclasses
 import json
 import math
@@ -12,7 +13,7 @@ import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix, quaternion_to_rotation_matrix
 from safetensors.torch import save_file
 
-from deepim_warp.checks import ShapeError
+from deepim_warp.checks import BoolTypeError, ShapeError
 from deepim_warp.losses import deepim_loss, point_matching_loss
 from deepim_warp.network import (
     INPUT_CHANNELS,
@@ -476,7 +477,24 @@ def test_space_to_depth_conv1_gives_the_same_outputs_and_gradients(device, gen, 
     for a, b in zip(s2d_grads, grads, strict=True):
         assert b.abs().max() > 0  # the gradient reaches conv1
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
-    assert not DeepIMNet.conv1_space_to_depth  # set on the instance, not the class
+    assert not DeepIMNet(net.config).conv1_space_to_depth  # set on the instance, not the class
+
+
+def test_conv1_space_to_depth_takes_bools_only():
+    net = _net()
+    assert net.conv1_space_to_depth is False
+    keys = set(net.state_dict())
+    for v, want in ((True, True), (np.bool_(False), False), (np.bool_(True), True), (False, False)):
+        net.conv1_space_to_depth = v
+        assert net.conv1_space_to_depth is want  # a Python bool
+    for bad in ("no", 0, 1, None):  # 'no' and 1 were taken as True, 0 and None as False
+        with pytest.raises(BoolTypeError, match=rf"^conv1_space_to_depth: expected a bool, got {bad!r}$"):
+            net.conv1_space_to_depth = bad
+        assert net.conv1_space_to_depth is False
+    net.conv1_space_to_depth = True
+    assert set(net.state_dict()) == keys  # not saved
+    copy = copy_module.deepcopy(net)
+    assert copy.conv1_space_to_depth is True and _net().conv1_space_to_depth is False
 
 
 @pytest.mark.parametrize("use_depth", [False, True])
