@@ -223,9 +223,8 @@ class NetworkConfig:
     runs (benchmarks/RESULTS.md) it reached the same pose loss about 200 steps earlier and ended 4% lower."""
 
     def __post_init__(self) -> None:
-        for name in ("use_depth", "aux_heads", "center_input"):
-            if not isinstance(getattr(self, name), bool):
-                raise TypeError(f"{name}: expected a bool, got {getattr(self, name)!r}")
+        for name in ("use_depth", "aux_heads", "center_input"):  # (a numpy.bool_ stored as a bool: JSON takes it)
+            object.__setattr__(self, name, check_bool(getattr(self, name), name))
         check_number(self.width_mult, "width_mult")
         size = check_image_size(self.input_size, "input_size", 1)
         if any(s % 32 for s in size):

@@ -782,3 +782,29 @@ def test_cli_train_in_chunks_then_export(tmp_path, bundle, capsys):
     assert main(["train", "--out-dir", run, "--export-only", "--export-to", str(tmp_path / "w.safetensors")]) == 0
     assert "exported step 2" in capsys.readouterr().out
     assert load_model(tmp_path / "w.safetensors").config.input_size == (64, 64)
+
+
+def test_config_flags_take_numpy_bools_and_save_them_as_json_bools():
+    # NetworkConfig's, TrainConfig's and SynthConfig's own bool checks refused numpy.bool_ (np.True_ from an
+    # array of settings), which check_bool and every function's flags take
+    import numpy as np
+    from deepim_warp.training.synth import SynthConfig
+
+    from deepim_warp.checks import BoolTypeError
+    from deepim_warp.network import NetworkConfig
+
+    net = NetworkConfig(use_depth=np.bool_(True), aux_heads=np.bool_(True), center_input=np.bool_(False))
+    synth = SynthConfig(random_light=np.bool_(False))
+    cfg = TrainConfig(network=net, synth=synth, channels_last=np.bool_(False), conv1_space_to_depth=np.bool_(True))
+    flags = (net.use_depth, net.aux_heads, net.center_input, synth.random_light, cfg.channels_last,
+             cfg.conv1_space_to_depth)
+    assert flags == (True, True, False, False, False, True) and all(type(v) is bool for v in flags)
+    back = TrainConfig.from_json(cfg.to_json())  # json.dumps took no np.bool_ ("not JSON serializable")
+    assert back == cfg and json.loads(cfg.to_json())["network"]["use_depth"] is True
+    assert json.dumps(net.to_dict()) and NetworkConfig.from_dict(net.to_dict()) == net
+    for make, name in ((lambda v: NetworkConfig(use_depth=v), "use_depth"),
+                       (lambda v: SynthConfig(random_light=v), "random_light"),
+                       (lambda v: TrainConfig(channels_last=v), "channels_last")):
+        for bad in (1, "no", None):  # the same message and error everywhere (a TypeError and a ValueError)
+            with pytest.raises(BoolTypeError, match=rf"^{name}: expected a bool, got {bad!r}$"):
+                make(bad)

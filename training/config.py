@@ -30,7 +30,7 @@ from typing import Any, Literal
 
 from deepim_warp.training.synth import SynthConfig
 
-from deepim_warp.checks import check_int, check_number
+from deepim_warp.checks import check_bool, check_int, check_number
 from deepim_warp.files import atomic_write
 from deepim_warp.geometry import DeltaMode
 from deepim_warp.losses import LossConfig
@@ -182,9 +182,8 @@ class TrainConfig:
         _check_choice(self.observed_mask_input, "observed_mask_input", ("rendered", "observed"))
         _check_choice(self.amp, "amp", ("auto", "bf16", "off"))
         _check_choice(self.export_dtype, "export_dtype", ("auto", "float32", "bfloat16"))
-        for name in ("channels_last", "conv1_space_to_depth"):
-            if not isinstance(getattr(self, name), bool):
-                raise TypeError(f"{name}: expected a bool, got {getattr(self, name)!r}")
+        for name in ("channels_last", "conv1_space_to_depth"):  # (a numpy.bool_ stored as a bool: JSON takes it)
+            object.__setattr__(self, name, check_bool(getattr(self, name), name))
         if self.init_weights is not None and (not isinstance(self.init_weights, str) or not self.init_weights):
             raise ValueError(f"init_weights: expected None or a non-empty path string, got {self.init_weights!r}")
         if not isinstance(self.out_dir, str) or not self.out_dir:

@@ -47,7 +47,15 @@ from deepim_warp.kernels.raster import EMPTY_KEY
 from deepim_warp.training.assets import Assets
 from torch.profiler import record_function
 
-from deepim_warp.checks import check_float, check_image_size, check_int, check_int_pair, check_shape, trusted
+from deepim_warp.checks import (
+    check_bool,
+    check_float,
+    check_image_size,
+    check_int,
+    check_int_pair,
+    check_shape,
+    trusted,
+)
 from deepim_warp.geometry import angular_distance, euler_to_rotation_matrix, rotation_matrix_to_euler
 from deepim_warp.render import HEADLIGHT, project_vertices, random_lights, render, zbuffer
 from deepim_warp.transfer import to_device
@@ -215,8 +223,8 @@ class SynthConfig:
         object.__setattr__(self, "num_objects", n)
         _triple(self.cluster_std, "cluster_std", nonneg=True)
         _unit(self.min_visible_fraction, "min_visible_fraction")
-        if not isinstance(self.random_light, bool):
-            raise ValueError(f"random_light: expected a bool, got {self.random_light!r}")
+        # (a numpy.bool_ stored as a bool: JSON takes it)
+        object.__setattr__(self, "random_light", check_bool(self.random_light, "random_light"))
         _unit(self.photo_background_prob, "photo_background_prob")
         _unit(self.brightness, "brightness")
         _unit(self.contrast, "contrast")
