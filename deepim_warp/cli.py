@@ -96,7 +96,7 @@ def _load_meshes(paths: list[str] | None, units: str):
     for path in paths:
         try:
             meshes.append(load_mesh(path, units=units))
-        except (FileNotFoundError, ValueError) as e:
+        except (FileNotFoundError, IsADirectoryError, ValueError) as e:  # (a folder: load_mesh's IsADirectoryError)
             raise SystemExit(f"--mesh: {path}: {e}") from None
     return meshes
 
@@ -124,7 +124,7 @@ def _assets_file(arg: str | None, flag: str = "--assets") -> str | None:
 
     try:
         check_bundle(arg)
-    except (FileNotFoundError, ValueError) as e:
+    except (FileNotFoundError, IsADirectoryError, ValueError) as e:  # (a folder: "expected an asset bundle file")
         raise SystemExit(f"{flag}: {str(e).removeprefix('path: ')}") from None
     return arg
 
@@ -375,10 +375,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
             sources.append(bop_source(args.bop, args.bop_split, obj_ids=args.obj_ids, results_csv=args.bop_results,
                                       max_items=args.bop_max, seed=args.seed, targets=args.bop_targets,
                                       noise=synth, load_depth=use_depth))
-        except (FileNotFoundError, ValueError) as e:  # the dataset's files, named by path ("no such BOP file")
+        # the dataset's files, named by path ("no such BOP file"); a folder where a file goes, or a file as --bop,
+        # is IsADirectoryError / NotADirectoryError
+        except (FileNotFoundError, IsADirectoryError, NotADirectoryError, ValueError) as e:
             flag = next((f for f, v in (("--bop-results", args.bop_results), ("--bop-targets", args.bop_targets))
                          if v and v in str(e)), "--bop")
-            raise SystemExit(f"{flag}: {e}") from None
+            raise SystemExit(f"{flag}: {str(e).removeprefix('path: ')}") from None
     if not sources:
         raise SystemExit("--splits / --bop: nothing to evaluate")
     with _flags_named({"iters": "--iters"}):

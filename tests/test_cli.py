@@ -670,3 +670,28 @@ def test_track_command_whose_first_frame_fails_leaves_no_output_behind(tmp_path,
               str(tmp_path / "out" / "t.jsonl"), "--overlay-dir", str(tmp_path / "ov"), "--device", "cpu",
               "--no-progress"])
     assert not (tmp_path / "out").exists() and not (tmp_path / "ov").exists()
+
+
+def test_a_folder_or_file_in_the_wrong_place_ends_the_command_naming_its_flag(tmp_path, weights):
+    # the library's path checks raise IsADirectoryError / NotADirectoryError there (OSErrors the commands did
+    # not catch): each ended in main's bare 'deepim-warp: path: ...' without the flag, where it had named it
+    folder, file = tmp_path / "folder", tmp_path / "file.txt"
+    folder.mkdir()
+    file.write_text("not a dataset")
+    root = tmp_path / "bop"
+    assert main(["bop-export", str(root), "--device", "cpu", "--height", "48", "--width", "64", "--images", "1"]) == 0
+    ev = ["eval", "--device", "cpu", "--weights", weights, "--out-dir", str(tmp_path / "ev"), "--no-progress"]
+    cases = [([*ev, "--bop", str(file)], "--bop: root: expected a BOP dataset folder, got the file"),
+             ([*ev, "--bop", str(root), "--bop-results", str(folder)], "--bop-results: expected a BOP results file, "
+              "got the folder"),
+             ([*ev, "--bop", str(root), "--bop-targets", str(folder)], "--bop-targets: targets: expected a BOP "
+              "targets file, got the folder"),
+             ([*ev, "--n", "1", "--assets", str(folder)], "--assets: expected an asset bundle file, got the folder"),
+             (["demo", "--device", "cpu", "--out", str(tmp_path / "d.png"), "--assets", str(folder)],
+              "--assets: expected an asset bundle file, got the folder"),
+             (["assets", "symmetries", "--out", str(folder)], "--out: expected an asset bundle file, got the folder"),
+             (["render", "--device", "cpu", "--mesh", str(folder), "--out", str(tmp_path / "r.png")],
+              "--mesh: .*folder: source: expected a mesh file, got the folder")]
+    for argv, message in cases:
+        with pytest.raises(SystemExit, match=f"^{message}"):
+            main(argv)
