@@ -17,6 +17,7 @@ The autograd boundary to warp is the rasterization alone, whose outputs are inte
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -91,12 +92,14 @@ class Light:
     def __post_init__(self) -> None:
         for name, shape in _LIGHT_SHAPES.items():
             value = getattr(self, name)
+            if value is _LIGHT_DEFAULTS[name]:  # (the default Light() is made on every render of refine's loop)
+                continue
             t = _light_tensor(value, name)
             if t.dim() not in (len(shape), len(shape) + 1) or tuple(t.shape[t.dim() - len(shape):]) != shape:
                 per = "(B, 3)" if shape else "(B,)"
                 raise ShapeError(f"light.{name}: expected shape {shape} or {per}, got {tuple(t.shape)}")
-            if not isinstance(value, torch.Tensor):  # Python numbers: their values now (no device to read)
-                _check_light_values({name: t})
+            if not isinstance(value, torch.Tensor) and not _host_values_ok(t, name):  # Python numbers: now
+                _check_light_values({name: t})  # (names the entry; passes where _host_values_ok could not tell)
         v = self.shininess
         check_has_data(v, "light.shininess")
         if isinstance(v, torch.Tensor) and v.numel() == 1 and not (v.is_complex() or v.dtype == torch.bool):
@@ -146,6 +149,9 @@ class Light:
 _LIGHT_SHAPES = {"direction": (3,), "ambient": (), "diffuse": (), "specular": (), "color": (3,)}
 """A :class:`Light`'s tensor entries and the shape of one view's entry."""
 
+_LIGHT_DEFAULTS = {f.name: f.default for f in dataclasses.fields(Light)}
+"""A :class:`Light`'s defaults, valid: an entry that is one (the same object) is not checked again."""
+
 
 def _light_tensor(value: object, name: str) -> torch.Tensor:
     """A light entry as a tensor (a tensor as it is), refusing what is no real number: a bool, a string, None."""
@@ -158,6 +164,17 @@ def _light_tensor(value: object, name: str) -> torch.Tensor:
         raise TypeError(f"light.{name}: expected a number, a sequence of numbers or a real tensor, got {got}")
     check_has_data(t, f"light.{name}")
     return t
+
+
+def _host_values_ok(t: torch.Tensor, name: str) -> bool:
+    """Whether a light entry made from Python numbers (a CPU tensor) holds the values :func:`_check_light_values`
+    takes, read with numpy: a few microseconds, where the torch ops cost about 25 each. The default ``Light()`` is
+    made on every render of refine's and training's loops. False where numpy cannot read it (the torch check
+    decides)."""
+    if t.device.type != "cpu" or t.dtype == torch.bfloat16:
+        return False
+    a = t.numpy()
+    return bool(np.isfinite(a).all() and ((a != 0).any(-1).all() if name == "direction" else (a >= 0).all()))
 
 
 def _check_light_values(entries: dict[str, torch.Tensor]) -> None:

@@ -311,6 +311,23 @@ def test_light_refuses_bad_entries_when_made(kwargs, exc, match):
         Light(**kwargs)
 
 
+def test_making_a_light_of_python_numbers_runs_no_torch_value_check(monkeypatch):
+    # refine's loop and the training step render with a fresh default Light() on every call: its checks read five
+    # torch reductions back (five Tensor.__bool__, about 130 us a Light against 2 us before the checks). The
+    # default is not checked again, and Python entries are checked with numpy.
+    reads = []
+    real = torch.Tensor.__bool__
+    monkeypatch.setattr(torch.Tensor, "__bool__", lambda t: reads.append(1) or real(t))
+    for make in (Light, lambda: Light(ambient=0.3, direction=[0, 1, -1], color=[[1.0, 0.9, 0.8]] * 2),
+                 lambda: Light(diffuse=np.float32(0.5), specular=np.array([0.1, 0.2]))):
+        make()
+    assert reads == []
+    with pytest.raises(ValueError, match=r"^light\.ambient: expected values >= 0, got -1$"):  # still refused
+        Light(ambient=-1)
+    with pytest.raises(ValueError, match=r"^light\.direction: expected non-zero directions, got \[0, 0, 0\]$"):
+        Light(direction=(0, 0, 0))
+
+
 @pytest.mark.parametrize("differentiable", [False, True])
 def test_light_tensor_values_are_checked_by_render_outside_trusted(differentiable):
     from deepim_warp.checks import trusted
