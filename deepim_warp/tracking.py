@@ -96,16 +96,26 @@ def lost_objects(rot_deg: torch.Tensor, trans_cm: torch.Tensor, count: torch.Ten
     if count.is_floating_point() or count.is_complex() or count.dtype == torch.bool:
         raise TypeError(f"count: expected an integer tensor, got {count.dtype}")
     check_same_device({"rot_deg": rot_deg, "trans_cm": trans_cm, "count": count})
-    _check_limits(max_rot_deg, max_trans_cm)
+    max_rot_deg, max_trans_cm = _check_limits(max_rot_deg, max_trans_cm)
     window = rot_deg.shape[1]
     full = count >= window
     return full & ((rot_deg.mean(1) > max_rot_deg) | (trans_cm.mean(1) > max_trans_cm))
 
 
-def _check_limits(max_rot_deg: object, max_trans_cm: object) -> None:
+def _check_limits(max_rot_deg: object, max_trans_cm: object) -> tuple[float, float]:
+    """The limits as Python floats: real numbers >= 0 (inf: never lost), numpy numbers and one-element tensors
+    read as lost_objects compared with them before (a bool is not one)."""
+    out = []
     for name, v in (("max_rot_deg", max_rot_deg), ("max_trans_cm", max_trans_cm)):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v) or v < 0:
-            raise ValueError(f"{name}: expected a number >= 0 (inf: never lost), got {v!r}")
+        given = v
+        if isinstance(v, torch.Tensor) and v.numel() == 1 and v.device.type != "meta" \
+                and not (v.dtype == torch.bool or v.is_complex()):
+            v = v.item()
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                or math.isnan(v) or v < 0:
+            raise ValueError(f"{name}: expected a number >= 0 (inf: never lost), got {given!r}")
+        out.append(float(v))
+    return out[0], out[1]
 
 
 _END = object()  # the end of a per-frame sequence

@@ -67,6 +67,21 @@ def test_the_lost_rule_names_inputs_of_the_wrong_shape():
     assert lost_objects(rot, rot, count, 0.0, math.inf).all()
 
 
+def test_the_lost_rule_takes_numpy_and_one_element_tensor_limits():
+    # the limits' check (Tracker's) refused np.float32(10.0), np.int64(1) and torch.tensor(10.0), which the rule had
+    # compared with as numbers
+    rot = torch.tensor([[1.0, 2.0, 3.0], [20.0, 9.0, 2.0], [0.0, 0.0, 0.0], [12.0, 12.0, 12.0]])
+    trans = torch.tensor([[0.5, 1.5, 1.2], [0.1, 0.1, 0.1], [0.9, 1.0, 1.1], [0.0, 0.0, 0.0]])
+    count = torch.tensor([3, 5, 3, 2])
+    limits_given = ((np.float32(10.0), np.float64(1.0)), (np.int64(10), np.int32(1)),
+                    (torch.tensor(10.0), torch.tensor([1])))
+    for limits in limits_given:
+        assert lost_objects(rot, trans, count, *limits).tolist() == [True, True, False, False], limits
+    for bad in (np.bool_(True), torch.tensor([1.0, 2.0]), torch.tensor(-1.0), np.float32("nan")):
+        with pytest.raises(ValueError, match="^max_rot_deg: expected a number >= 0"):
+            lost_objects(rot, trans, count, bad)
+
+
 def test_tracker_refines_each_frame_from_the_last(video, weights):
     meshes, frames, T_gt = video
     pose0 = T_gt[0].clone()
