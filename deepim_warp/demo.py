@@ -29,7 +29,7 @@ import torch.nn.functional as F
 
 from deepim_warp.checks import check_int
 from deepim_warp.evaluate import GREEN, RED, contours, rigid_float64
-from deepim_warp.files import atomic_write
+from deepim_warp.files import atomic_write, check_write_path
 from deepim_warp.mesh import as_mesh_set
 from deepim_warp.metrics import Evaluator, pose_errors
 from deepim_warp.network import (
@@ -213,7 +213,9 @@ def run_demo(
 
     Raises:
         MissingWeightsError: the weights file does not exist (nothing is computed).
-        ValueError: ``out`` does not end in ``.png`` (nothing is computed).
+        ValueError: ``out`` does not end in ``.png`` (nothing is computed). IsADirectoryError /
+        NotADirectoryError: ``out`` or ``json_path`` is a folder, or a file is in the way of its folder (nothing is
+        computed).
     """
     from PIL import Image
 
@@ -221,6 +223,10 @@ def run_demo(
 
     if Path(out).suffix.lower() != ".png":
         raise ValueError(f"out: expected a path ending in .png for the overlay picture, got {str(out)!r}")
+    # (before the work, and named: atomic_write's own check says 'path:' after the refinement)
+    check_write_path(out, "out")
+    if json_path is not None:
+        check_write_path(json_path, "json_path")
     path = Path(weights) if weights is not None else default_weights_path()
     if not path.is_file():
         raise MissingWeightsError(

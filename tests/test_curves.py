@@ -83,6 +83,13 @@ def test_bad_logs_are_named(tmp_path):
     assert not (tmp_path / "c.png").exists()
 
 
+def test_an_out_path_that_cannot_be_written_is_named(tmp_path):
+    # a folder as out_path was atomic_write's 'path: expected a file to write', after the drawing
+    _write_log(tmp_path / "log.csv", _rows())
+    with pytest.raises(IsADirectoryError, match="^out_path: expected a file to write, got the folder"):
+        plot_curves(tmp_path / "log.csv", tmp_path)
+
+
 def test_cli_plot_only(tmp_path, capsys):
     run = tmp_path / "run"
     run.mkdir()

@@ -81,6 +81,21 @@ def test_demo_out_must_be_a_png(tmp_path, bundle, weights):
     assert not (tmp_path / "demo_dir").exists()
 
 
+def test_demo_outputs_that_cannot_be_written_are_named_before_any_work(tmp_path, bundle, weights, monkeypatch):
+    # a folder as out (named x.png) or json_path ran the whole demo, then atomic_write refused it as 'path: ...'
+    import deepim_warp.demo as demo
+
+    monkeypatch.setattr(demo, "load_model", lambda *a, **k: pytest.fail("the demo ran"))
+    (tmp_path / "x.png").mkdir()
+    (tmp_path / "file").write_text("")
+    with pytest.raises(IsADirectoryError, match="^out: expected a file to write, got the folder"):
+        run_demo(weights, tmp_path / "x.png", assets_path=bundle)
+    with pytest.raises(IsADirectoryError, match="^json_path: expected a file to write, got the folder"):
+        run_demo(weights, tmp_path / "d.png", assets_path=bundle, json_path=tmp_path)
+    with pytest.raises(NotADirectoryError, match="^json_path: cannot write .*: .*file is a file, not a folder"):
+        run_demo(weights, tmp_path / "d.png", assets_path=bundle, json_path=tmp_path / "file" / "m.json")
+
+
 def test_demo_scores_a_symmetric_object_against_its_closest_equivalent_pose(tmp_path, sym_bundle, weights):
     """A bundle whose second object has 36 turns: the demo's evaluator scores it with ADD-S, and its printed
     and written errors are those against the closest turn of the ground truth."""

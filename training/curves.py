@@ -20,7 +20,7 @@ from pathlib import Path
 
 from PIL import Image, ImageDraw, ImageFont
 
-from deepim_warp.files import atomic_write
+from deepim_warp.files import atomic_write, check_write_path
 
 __all__ = ["CURVES_NAME", "INIT_COLOR", "PANELS", "iteration_color", "plot_curves", "read_log"]
 
@@ -171,6 +171,7 @@ def plot_curves(log_path: str | os.PathLike, out_path: str | os.PathLike,
     Raises:
         FileNotFoundError / ValueError: see :func:`read_log`.
     """
+    check_write_path(out_path, "out_path")  # (named: atomic_write's own check says 'path:')
     cols = read_log(log_path)
     steps = cols["step"]
     iters = sorted((k for k in cols if k.startswith("pose_it") and k[7:].isdigit()), key=lambda k: int(k[7:]))
