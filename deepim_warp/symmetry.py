@@ -562,7 +562,7 @@ def closest_symmetric_pose(
     """
     return_index = check_bool(return_index, "return_index")
     _check_inputs(T_est, T_gt, syms, points)
-    D = _symmetric_pose_distances(T_est, T_gt, syms, points, max_elements)
+    D = _symmetric_pose_distances(T_est, T_gt, syms, points, check_int(max_elements, "max_elements", 1))
     idx = D.argmin(dim=1)
     T_closest = T_gt @ syms.to(T_gt.dtype)[idx]
     if return_index:

@@ -394,3 +394,6 @@ def test_symmetric_pose_distances_max_elements_is_checked(gen):
     for bad in (0, -1, 1.5, True, "x", None):
         with pytest.raises(ValueError, match=f"^max_elements: expected an int >= 1, got {re.escape(repr(bad))}$"):
             symmetric_pose_distances(T, T, T[:1], points, max_elements=bad)
+        # (closest_symmetric_pose, whose docstring names it too, took them unchecked: "x" a bare TypeError)
+        with pytest.raises(ValueError, match=f"^max_elements: expected an int >= 1, got {re.escape(repr(bad))}$"):
+            closest_symmetric_pose(T, T, T[:1], points, max_elements=bad)
