@@ -431,9 +431,11 @@ def _num(x: float) -> str:
 
 _RESULT_FIELDS = ("scene_id", "im_id", "obj_id", "score", "T_co", "time")
 
-_ROTATION_ATOL = 1e-3
+_ROTATION_ATOL = 1e-2
 """How far a results row's ``R`` may be from a rotation (``max |R R^T - I|``; ``det R`` within ten times it): loose
-enough for a file that rounds ``R`` to a few decimals, tight enough for a scaled, reflected or garbled matrix."""
+enough for a file that rounds ``R`` to a few decimals (three decimals are up to about 1.7e-3 off) and for a row
+written from a bfloat16 ``T_co`` (about 6e-3 off), tight enough for a scaled (by 2 % or more), reflected or garbled
+matrix."""
 
 
 def _scalar(v: object) -> object:

@@ -326,6 +326,33 @@ def test_results_files_with_bad_lines_name_the_file_and_line(tmp_path):
         read_bop_results(path, dtype=torch.int64)
 
 
+def test_results_with_r_rounded_to_three_decimals_or_from_16_bit_poses_read_and_write(tmp_path):
+    # the rotation check (1e-3) refused a file whose R another tool rounded to three decimals (up to about 1.7e-3
+    # off; the file had read), and a bfloat16 T_co (about 6e-3 off; it had been written)
+    from deepim_warp.geometry import euler_to_rotation_matrix
+
+    g = torch.Generator().manual_seed(0)
+    R = euler_to_rotation_matrix((torch.rand(500, 3, generator=g, dtype=torch.float64) - 0.5) * 6.3)
+    path = tmp_path / "r.csv"
+    lines = [f"1,{i},3,0.5,{' '.join(f'{v:.3f}' for v in r.reshape(-1).tolist())},0 0 500,-1" for i, r in enumerate(R)]
+    path.write_text("\n".join([RESULTS_HEADER, *lines]) + "\n")
+    rows = read_bop_results(path, dtype=torch.float64)
+    assert len(rows) == 500 and (rows[7].T_co[:3, :3] - R[7]).abs().max() <= 5e-4
+    for dtype in (torch.float16, torch.bfloat16):
+        T = torch.eye(4, dtype=torch.float64).repeat(500, 1, 1)
+        T[:, :3, :3] = R
+        write_bop_results(path, [BopResult(1, i, 3, 0.5, t.to(dtype)) for i, t in enumerate(T)])
+        assert len(read_bop_results(path)) == 500
+    scaled = torch.eye(4)
+    scaled[:3, :3] *= 1.02  # still no rotation, from a file or a 16-bit pose
+    R_text = " ".join(map(str, scaled[:3, :3].reshape(-1).tolist()))
+    path.write_text(f"{RESULTS_HEADER}\n1,2,3,0.5,{R_text},0 0 500,-1\n")
+    with pytest.raises(ValueError, match="R: expected rotation matrices"):
+        read_bop_results(path)
+    with pytest.raises(ValueError, match=r"rows\[0\].T_co\[:3, :3\]: expected rotation matrices"):
+        write_bop_results(path, [BopResult(1, 2, 3, 0.5, scaled.to(torch.bfloat16))])
+
+
 # ------------------------------------------------------------------------------------- export (renders)
 
 
