@@ -16,7 +16,7 @@ import torch
 import trimesh
 from tqdm import tqdm
 
-from deepim_warp.checks import check_int
+from deepim_warp.checks import check_device, check_int
 from deepim_warp.mesh import as_mesh_set, make_box, mesh_from_trimesh
 from deepim_warp.raycast import MeshBVH, raycast
 from deepim_warp.render import project_vertices, rasterize, render
@@ -142,7 +142,7 @@ def bench_render(
         check_int(b, "batches", 1)
     for n in objects:
         check_int(n, "objects", 1)
-    device = torch.device(device)
+    device = check_device(device)
     Kd = K.to(device)
     rows = []
     combos = [(m, n, b) for m in meshes for n in objects for b in batches]

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from deepim_warp.checks import check_int
+from deepim_warp.checks import check_device, check_int
 from deepim_warp.evaluate import GREEN, RED, contours, rigid_float64
 from deepim_warp.files import atomic_write, check_write_path
 from deepim_warp.mesh import as_mesh_set
@@ -113,7 +113,7 @@ def demo_scene(
     from deepim_warp.training.synth import SynthConfig, sample_pose_noise
 
     max_objects = check_int(max_objects, "max_objects", 1)  # (0 gave one object, -2 all but the last two)
-    dev = torch.device(device)
+    dev = check_device(device)
     if assets is None:
         assets = load_assets(None, dev)
     idx = [i for i, s in enumerate(assets.splits) if s == "train"][:max_objects] or list(range(len(assets)))[:1]
@@ -234,7 +234,7 @@ def run_demo(
             f"(deepim-warp train --preset h100_20min) and copy model.safetensors and model.json to "
             f"{DEFAULT_WEIGHTS}, or point --weights / ${WEIGHTS_ENV} at a file written by save_model"
         )
-    dev = torch.device(device)
+    dev = check_device(device)
     model = load_model(path, device=dev)
     if iters is None:
         iters = trained_iterations(path) or 4

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from deepim_warp.checks import ShapeError, check_int
+from deepim_warp.checks import ShapeError, check_device, check_int
 from deepim_warp.files import atomic_write
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.metrics import Evaluator
@@ -174,7 +174,7 @@ def synthetic_source(
     base = synth_config if synth_config is not None else SynthConfig()
     cfg = benchmark_config(base, split)
     check_objects(assets, cfg)
-    dev = torch.device(device)
+    dev = check_device(device)
 
     def chunks() -> Iterator[EvalChunk]:
         for c in range(math.ceil(n / chunk)):
@@ -507,7 +507,7 @@ def evaluate_source(
 
     if not isinstance(model, DeepIMNet):
         raise TypeError(f"model: expected a DeepIMNet, got {type(model).__name__}")
-    dev = torch.device(device) if device is not None else next(model.parameters()).device
+    dev = check_device(device) if device is not None else next(model.parameters()).device
     ev = Evaluator()
     registered: set[int] = set()
     tiles: list[torch.Tensor] = []
@@ -607,7 +607,7 @@ def run_evaluation(
     """
     from PIL import Image
 
-    dev = torch.device(device)
+    dev = check_device(device)
     weights = None
     if not isinstance(model, DeepIMNet):
         weights = str(model)

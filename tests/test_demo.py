@@ -127,3 +127,23 @@ def test_colorize_instances_keeps_only_the_background_black():
     black = (rgb == 0).all(dim=1)
     assert black.tolist() == [i == 0 for i in ids.flatten().tolist()]
     assert torch.equal(rgb[1], colorize_instances(torch.ones(1, 1, 1, 1, dtype=torch.long))[0, :, 0, 0])
+
+
+def test_a_device_warp_cannot_render_on_is_named(tmp_path):
+    # torch.device('mps') passed torch.device() and failed later in torch ('PyTorch is not linked with support
+    # for mps devices', after the weights were read) or in warp; refine named it, the demo, evaluation and
+    # bench entry points did not.
+    from deepim_warp.bench import bench_render
+    from deepim_warp.demo import demo_scene, run_demo
+    from deepim_warp.evaluate import run_evaluation
+
+    calls = [
+        lambda: run_demo(device="mps", out=str(tmp_path / "d.png")),
+        lambda: demo_scene(device="mps"),
+        lambda: run_evaluation("no.safetensors", [], tmp_path / "eval", device="mps"),
+        lambda: bench_render("mps", [1]),
+    ]
+    for call in calls:
+        with pytest.raises(ValueError, match=r"^device: expected the CPU or a CUDA device, got mps$"):
+            call()
+    assert not (tmp_path / "eval").exists()
