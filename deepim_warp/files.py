@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import secrets
+import stat
 from collections.abc import Callable
 from pathlib import Path
 
@@ -83,8 +84,12 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], object]) -> Pa
     path = check_write_path(path, "path")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _new_temporary(path)
+    mode = stat.S_IMODE(os.stat(tmp).st_mode)
     try:
         write(tmp)
+        # (a writer that makes its own file, as safetensors' save_file does, leaves it 0o600: the umask's again)
+        if stat.S_IMODE(os.stat(tmp).st_mode) != mode:
+            os.chmod(tmp, mode)
         # (opened for writing, as it was written: under a umask without the owner's read bit it has none)
         _fsync(tmp, os.O_RDWR if os.name == "nt" else os.O_WRONLY)
         os.replace(tmp, path)

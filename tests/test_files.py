@@ -4,6 +4,7 @@ import os
 import stat
 
 import pytest
+import torch
 
 from deepim_warp.files import atomic_write
 
@@ -36,6 +37,19 @@ def test_permissions_follow_the_umask_not_mkstemp(tmp_path):
     finally:
         os.umask(old)
     assert stat.S_IMODE(path.stat().st_mode) == 0o644  # mkstemp alone would give 0o600
+
+
+def test_a_writer_that_makes_its_own_file_still_gets_the_umask(tmp_path):
+    # safetensors' save_file (0.8) replaces the file it is given with a 0o600 one of its own: exported weights
+    # and snapshots came out unreadable to anyone else (a shared GPU node, a container) while log.csv was 0o644.
+    from safetensors.torch import save_file
+
+    old = os.umask(0o022)
+    try:
+        path = atomic_write(tmp_path / "w.safetensors", lambda tmp: save_file({"a": torch.zeros(2)}, str(tmp)))
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644
 
 
 def test_the_process_umask_is_never_loosened(tmp_path, monkeypatch):
