@@ -97,8 +97,15 @@ def _load_meshes(paths: list[str] | None, units: str):
         try:
             meshes.append(load_mesh(path, units=units))
         except (FileNotFoundError, IsADirectoryError, ValueError) as e:  # (a folder: load_mesh's IsADirectoryError)
-            raise SystemExit(f"--mesh: {path}: {e}") from None
+            raise SystemExit(f"--mesh: {path}: {_units_flag(str(e).removeprefix('source: '))}") from None
     return meshes
+
+
+def _units_flag(message: str) -> str:
+    """A library message's ``units='mm'`` advice as the command's flag (``--units mm``)."""
+    for u in ("mm", "cm", "m"):
+        message = message.replace(f"units='{u}'", f"--units {u}")
+    return message
 
 
 def _weights_file(arg: str | None, hint: str = "") -> Path:
@@ -253,8 +260,7 @@ def cmd_assets(args: argparse.Namespace) -> int:
         except ValueError as e:
             if not str(e).startswith("paths:"):  # one of --meshes (user_objects names its files)
                 raise
-            message = (str(e).removeprefix("paths: ").replace("units='mm'", "--units mm")
-                       .replace("units='m'", "--units m"))
+            message = _units_flag(str(e).removeprefix("paths: "))
             raise SystemExit(f"--meshes: {message}") from None
     c = manifest["counts"]
     size = Path(args.out).stat().st_size / 2**20

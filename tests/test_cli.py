@@ -22,6 +22,20 @@ def test_render_writes_png(tmp_path, capsys):
     assert "visible instance ids" in capsys.readouterr().out
 
 
+def test_a_millimetre_mesh_is_told_the_units_flag(tmp_path):
+    # render / bop-export / refine / track load --mesh with --units; the advice named load_mesh's argument instead
+    # ("--mesh: obj.ply: source: mesh 'obj' ... Pass units='mm' to convert it"), which no command takes.
+    import trimesh
+
+    path = tmp_path / "obj.ply"
+    trimesh.creation.box(extents=(80.0, 60.0, 50.0)).export(path)
+    with pytest.raises(SystemExit) as e:
+        main(["render", "--device", "cpu", "--mesh", str(path), "--out", str(tmp_path / "r.png")])
+    message = str(e.value)
+    assert message.startswith(f"--mesh: {path}: mesh 'obj' has a diameter of"), message
+    assert "Pass --units mm to convert it, or --units m if" in message and "units='" not in message
+
+
 def test_bench_writes_json(tmp_path):
     path = tmp_path / "bench.json"
     assert main(["bench", "--device", "cpu", "--meshes", "1k", "--objects", "1", "--repeat", "1",
