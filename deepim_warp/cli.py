@@ -445,13 +445,18 @@ def _flat(value, flag: str, text: str) -> list[float]:
 
 
 def _intrinsics(text: str) -> torch.Tensor:
-    """``--K``: fx,fy,cx,cy or the 9 entries of K (row-major), inline or in a file (BOP ``cam_K`` read too)."""
+    """``--K``: fx,fy,cx,cy or the 9 entries of K (row-major), inline or in a file (BOP ``cam_K``, and a BOP
+    dataset's ``camera.json`` with fx, fy, cx and cy, read too)."""
     v = _numbers(text, "--K")
     if isinstance(v, dict):
         key = next((k for k in ("cam_K", "K") if k in v), None)
-        if key is None:
-            raise SystemExit(f"--K: the JSON in {text!r} has no 'cam_K' or 'K' entry (keys: {sorted(v)})")
-        v = _flat(v[key], "--K", text)
+        if key is None and all(k in v for k in ("fx", "fy", "cx", "cy")):  # a BOP dataset's camera.json
+            v = _flat([v["fx"], v["fy"], v["cx"], v["cy"]], "--K", text)
+        elif key is None:
+            raise SystemExit(f"--K: the JSON in {text!r} has no 'cam_K' or 'K' entry, nor fx, fy, cx and cy as in a "
+                             f"BOP camera.json (keys: {sorted(v)})")
+        else:
+            v = _flat(v[key], "--K", text)
     if len(v) == 4:
         fx, fy, cx, cy = v
         return torch.tensor([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=torch.float64)
@@ -822,7 +827,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     def objects(sp, pose_help):  # refine's and track's camera, meshes and poses
         sp.add_argument("--K", required=True, nargs="+",
-                        help="intrinsics: fx fy cx cy (or fx,fy,cx,cy) or the 9 entries of K, or a file (BOP cam_K)")
+                        help="intrinsics: fx fy cx cy (or fx,fy,cx,cy) or the 9 entries of K, or a file (BOP cam_K, "
+                             "or a BOP dataset's camera.json)")
         sp.add_argument("--mesh", nargs="+", required=True, help="mesh files (trimesh-readable), one per object")
         sp.add_argument("--units", default="auto", choices=["auto", "m", "mm", "cm"], help="units of the mesh files")
         sp.add_argument("--pose", nargs="+", required=True, help=pose_help)

@@ -126,6 +126,23 @@ def _refine_inputs(tmp_path):
     return meshes, K, T0, GREEN
 
 
+def test_refine_reads_K_from_a_bop_camera_json(tmp_path, weights):
+    # A BOP dataset keeps its camera in camera.json as fx, fy, cx, cy (bop-export writes one): --K refused it
+    # ("has no 'cam_K' or 'K' entry"), though its help says a file of BOP's is read.
+    K = _refine_inputs(tmp_path)[1]
+    camera = {"cx": K[0, 2].item(), "cy": K[1, 2].item(), "depth_scale": 1.0, "fx": K[0, 0].item(),
+              "fy": K[1, 1].item(), "height": 120, "width": 160}
+    (tmp_path / "camera.json").write_text(json.dumps(camera))
+    args = ["refine", "--image", str(tmp_path / "image.png"), "--K", str(tmp_path / "camera.json"),
+            "--mesh", str(tmp_path / "box.ply"), "--pose", str(tmp_path / "box_pose.txt"), "--iters", "1",
+            "--weights", weights, "--out", str(tmp_path / "r.json"), "--overlay", "", "--device", "cpu"]
+    assert main(args) == 0
+    assert json.loads((tmp_path / "r.json").read_text())["K"] == K.tolist()
+    (tmp_path / "camera.json").write_text(json.dumps({"fx": 1.0}))
+    with pytest.raises(SystemExit, match="nor fx, fy, cx and cy as in a BOP camera.json"):
+        main(args)
+
+
 def test_refine_command_matches_the_library_call(tmp_path, weights, capsys):
     import torch
 
