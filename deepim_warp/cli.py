@@ -225,8 +225,25 @@ def cmd_assets(args: argparse.Namespace) -> int:
     them (add ``--objects ycb`` for the YCB scans too, as occluders); each keeps its file's frame and is
     named ``user/<file stem>``. Train on them with ``deepim-warp train --assets mine.npz``.
     """
-    from deepim_warp.training.assets import DEMO_OBJECTS, add_symmetries, draw_symmetries, load_assets, pack_assets
+    import warnings
 
+    from deepim_warp.training.assets import (
+        DEMO_OBJECTS,
+        AssetSourceWarning,
+        add_symmetries,
+        draw_symmetries,
+        load_assets,
+        pack_assets,
+    )
+
+    def draw_png() -> None:
+        if draw_symmetries(load_assets(args.out), args.png):
+            print(f"wrote {args.png} (per object: the identity, three of its symmetries, then a 10-degree turn)")
+        else:
+            print(f"--png: no object of {args.out} has a symmetry: nothing to draw, {args.png} not written")
+
+    if args.png is not None:
+        _out_path(args.png, "--png", suffix=".png")
     if args.action == "symmetries":
         _assets_file(args.out, "--out")
         t0 = time.perf_counter()
@@ -236,8 +253,8 @@ def cmd_assets(args: argparse.Namespace) -> int:
               "objects look the same under more than the identity")
         for name, n in found:
             print(f"  {name}: {n} transforms")
-        if args.png and draw_symmetries(load_assets(args.out), args.png):
-            print(f"wrote {args.png} (per object: the identity, three of its symmetries, then a 10-degree turn)")
+        if args.png is not None:
+            draw_png()
         return 0
     if args.demo and args.meshes:
         raise SystemExit("--demo: packs the bundled demo objects; pack --meshes without it")
@@ -256,7 +273,9 @@ def cmd_assets(args: argparse.Namespace) -> int:
              "background_size": "--bg-height / --bg-width", "jpeg_quality": "--jpeg-quality"}
     with _flags_named(flags):
         try:
-            manifest = pack_assets(args.out, **kw)
+            with warnings.catch_warnings():  # (each is a note of the manifest, printed below: not twice)
+                warnings.simplefilter("ignore", AssetSourceWarning)
+                manifest = pack_assets(args.out, **kw)
         except ValueError as e:
             if not str(e).startswith("paths:"):  # one of --meshes (user_objects names its files)
                 raise
@@ -270,6 +289,8 @@ def cmd_assets(args: argparse.Namespace) -> int:
           f"{len(manifest['backgrounds'])} background photos {c['backgrounds_by_source']}")
     for note in manifest["notes"]:
         print(f"note: {note}")
+    if args.png is not None:
+        draw_png()
     return 0
 
 
@@ -883,7 +904,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--jpeg-quality", type=int, default=85, help="JPEG quality of the stored photos")
     a.add_argument("--demo", action="store_true", help="the small demo bundle (a few YCB objects and photos)")
     a.add_argument("--png", default=None,
-                   help="symmetries: also draw each symmetric object at the identity and under its symmetries")
+                   help="also draw each symmetric object of the bundle at the identity and under its symmetries")
     a.add_argument("--quiet", action="store_true", help="no progress bars")
     a.set_defaults(func=cmd_assets)
     from deepim_warp.training.config import PRESETS, TrainConfig, add_config_arguments, preset

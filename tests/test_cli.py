@@ -361,6 +361,33 @@ def test_assets_pack_meshes_packs_your_own_meshes_as_pack_assets_does(tmp_path, 
     assert load_assets(out).splits == ["unseen"]
 
 
+def test_assets_pack_says_each_note_once_and_draws_png(tmp_path, user_mesh_files, capsys):
+    # Each degraded source came out twice: a raw warning with assets.py's source line, then the same "note:";
+    # and --png (its help: "symmetries: ...") was ignored by pack without a word, as it was by symmetries where
+    # the bundle has no symmetric object.
+    import warnings
+
+    out, png = tmp_path / "b.npz", tmp_path / "sym.png"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(["assets", "pack", "--out", str(out), "--meshes", *user_mesh_files, "--units", "mm", "--faces",
+                     "500", "--max-backgrounds", "0", "--quiet", "--png", str(png)]) == 0
+    assert [str(w.message) for w in caught] == []
+    printed = capsys.readouterr().out
+    assert printed.count("knob.obj has no colours") == 1 and "note: no background photos" in printed
+    assert f"wrote {png}" in printed and Image.open(png).size[0] > 0
+    import trimesh
+
+    lump = tmp_path / "lump.ply"  # a convex hull of random points: no turn maps it onto itself
+    trimesh.convex.convex_hull(np.random.default_rng(0).normal(size=(12, 3)) * [30.0, 20.0, 10.0]).export(lump)
+    png.unlink()
+    for action in ("pack", "symmetries"):
+        extra = ["--meshes", str(lump), "--units", "mm", "--max-backgrounds", "0"] if action == "pack" else []
+        assert main(["assets", action, "--out", str(out), *extra, "--quiet", "--png", str(png)]) == 0
+        assert f"--png: no object of {out} has a symmetry: nothing to draw" in capsys.readouterr().out
+        assert not png.exists()
+
+
 def test_assets_pack_meshes_takes_other_sources_only_when_asked(tmp_path, user_mesh_files, monkeypatch):
     import deepim_warp.training.assets as assets_mod
 
