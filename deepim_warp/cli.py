@@ -111,11 +111,13 @@ def _units_flag(message: str) -> str:
 def _weights_file(arg: str | None, hint: str = "") -> Path:
     """``--weights``: the file given, else the default (``$DEEPIM_WARP_WEIGHTS`` or the bundled weights); a missing
     file, or one that is not a deepim-warp weights file (its header read), ends the command."""
-    from deepim_warp.network import default_weights_path, weights_config
+    from deepim_warp.network import WEIGHTS_ENV, default_weights_path, weights_config
 
     weights = Path(arg) if arg else default_weights_path()
     if not weights.is_file():
-        raise SystemExit(f"--weights: no weights file at {weights}{hint}")
+        whence = "" if arg else (f" (none given, so ${WEIGHTS_ENV}'s)" if os.environ.get(WEIGHTS_ENV)
+                                 else " (none given, so the bundled weights)")
+        raise SystemExit(f"--weights: no weights file at {weights}{whence}{hint}")
     try:
         weights_config(weights)
     except (ValueError, TypeError) as e:  # "path: ... is not a safetensors file (...)" and the like

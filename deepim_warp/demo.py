@@ -229,10 +229,13 @@ def run_demo(
         check_write_path(json_path, "json_path")
     path = Path(weights) if weights is not None else default_weights_path()
     if not path.is_file():
+        whence = "" if weights is not None else (f" (${WEIGHTS_ENV}'s)" if os.environ.get(WEIGHTS_ENV)
+                                                 else " (the bundled weights)")
         raise MissingWeightsError(
-            f"weights: no weights file at {path}. The demo refines with trained weights only: train them "
-            f"(deepim-warp train --preset h100_20min) and copy model.safetensors and model.json to "
-            f"{DEFAULT_WEIGHTS}, or point --weights / ${WEIGHTS_ENV} at a file written by save_model"
+            f"weights: no weights file at {path}{whence}. The demo refines with trained weights only: train them "
+            f"(deepim-warp train --preset h100_20min) and copy the run's model.safetensors to {DEFAULT_WEIGHTS} "
+            f"(its model.json beside it as {DEFAULT_WEIGHTS.with_suffix('.json').name}), or point --weights / "
+            f"${WEIGHTS_ENV} at a file written by save_model"
         )
     dev = check_device(device)
     model = load_model(path, device=dev)

@@ -143,6 +143,19 @@ def test_refine_reads_K_from_a_bop_camera_json(tmp_path, weights):
         main(args)
 
 
+def test_a_missing_default_weights_file_says_where_it_came_from(tmp_path, monkeypatch):
+    # Without --weights, a $DEEPIM_WARP_WEIGHTS naming no file was "--weights: no weights file at ...": a flag
+    # the user never gave.
+    _refine_inputs(tmp_path)
+    missing = tmp_path / "gone.safetensors"
+    monkeypatch.setenv("DEEPIM_WARP_WEIGHTS", str(missing))
+    args = ["refine", "--image", str(tmp_path / "image.png"), "--K", str(tmp_path / "K.json"),
+            "--mesh", str(tmp_path / "box.ply"), "--pose", str(tmp_path / "box_pose.txt"), "--device", "cpu"]
+    with pytest.raises(SystemExit, match=r"^--weights: no weights file at .*gone\.safetensors \(none given, so "
+                                         r"\$DEEPIM_WARP_WEIGHTS's\)$"):
+        main(args)
+
+
 def test_refine_command_matches_the_library_call(tmp_path, weights, capsys):
     import torch
 

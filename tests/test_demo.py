@@ -70,6 +70,9 @@ def test_missing_weights_fail_clearly(tmp_path, bundle, monkeypatch, capsys):
     assert main(["demo", "--assets", bundle, "--out", str(png), "--device", "cpu"]) == 2
     err = capsys.readouterr().err
     assert "no weights file" in err and str(missing) in err
+    # it says where that path came from, and that model.json goes beside the weights, not onto their path
+    assert f"{missing} (${WEIGHTS_ENV}'s)" in err and "model.json to" not in err, err
+    assert "(its model.json beside it as deepim_warp.json)" in err
     assert not png.exists()
     with pytest.raises(MissingWeightsError, match="weights"):
         run_demo(missing, tmp_path / "x.png", assets_path=bundle)
