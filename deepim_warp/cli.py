@@ -577,6 +577,30 @@ def _depth_file(path: str, scale: float, size: tuple[int, int]) -> torch.Tensor:
     return torch.from_numpy(d)
 
 
+def _depth_scale_note(depth: torch.Tensor, K: torch.Tensor, T0: torch.Tensor, scale: float, where: str) -> None:
+    """A note where ``depth`` (metres, read with ``--depth-scale``) is far from every initial pose's distance at
+    the pixels those poses' centres project to: a wrong ``--depth-scale`` (a BOP depth_scale of 0.1 read as
+    millimetres puts the scene 10x too far) is otherwise refined with silently."""
+    H, W = depth.shape
+    ratios = []
+    for T in T0.double():
+        z = float(T[2, 3])
+        if z <= 0:
+            continue
+        u, v = (K.double() @ T[:3, 3]).tolist()[:2]
+        u, v = round(u / z), round(v / z)
+        if not (0 <= u < W and 0 <= v < H):
+            continue
+        patch = depth[max(v - 10, 0):v + 11, max(u - 10, 0):u + 11]
+        patch = patch[patch > 0]
+        if patch.numel():
+            ratios.append(float(patch.median()) / z)
+    if ratios and all(not (1 / 3 < r < 3) for r in ratios):
+        r = sorted(ratios)[len(ratios) // 2]
+        print(f"note: --depth {where} reads {r:.3g}x the initial poses' distance at their centres (--depth-scale "
+              f"{scale:g} metres per unit): is --depth-scale right? (a BOP scene's is its depth_scale x 0.001)")
+
+
 def cmd_refine(args: argparse.Namespace) -> int:
     """Refine initial poses of objects in one image of yours: prints the update per object, writes the refined
     poses as JSON and the image with the initial (red) and refined (green) contours.
@@ -606,6 +630,8 @@ def cmd_refine(args: argparse.Namespace) -> int:
     meshes = _load_meshes(args.mesh, args.units)
     device = _device(args.device)
     iters = args.iters if args.iters is not None else (trained_iterations(weights) or 4)
+    if depth is not None and not args.depth.endswith(".npy"):  # (a .npy is metres, no scale)
+        _depth_scale_note(depth, K, T0, args.depth_scale, args.depth)
     try:
         model = load_model(weights, device)
         _check_depth_given(model, weights, depth is not None, "the observed depth image")
@@ -798,6 +824,8 @@ def cmd_track(args: argparse.Namespace) -> int:
         for f, path in enumerate(tqdm(frames, desc="track", unit="frame", disable=args.no_progress)):
             image = _read_rgb(path, "--frames")
             depth = None if depth_files is None else _depth_file(str(depth_files[f]), args.depth_scale, image.shape[:2])
+            if f == 0 and depth is not None and depth_files[0].suffix != ".npy":
+                _depth_scale_note(depth, K, T0, args.depth_scale, str(depth_files[0]))
             try:
                 step = tracker.step(image, depth=depth)
             except (ValueError, TypeError) as e:  # refine and the tracker name the argument in their messages

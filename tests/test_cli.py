@@ -226,7 +226,7 @@ def _depth_weights(tmp_path) -> str:
     return str(save_model(net, tmp_path / "depth.safetensors"))
 
 
-def test_refine_command_with_a_depth_variant_reads_the_depth_image(tmp_path):
+def test_refine_command_with_a_depth_variant_reads_the_depth_image(tmp_path, capsys):
     import torch
 
     from deepim_warp.network import load_model
@@ -240,6 +240,12 @@ def test_refine_command_with_a_depth_variant_reads_the_depth_image(tmp_path):
     with pytest.raises(SystemExit, match="--depth: depth.safetensors is a depth variant"):
         main(args)
     assert main([*args, "--depth", str(tmp_path / "depth.png")]) == 0
+    assert "note: --depth" not in capsys.readouterr().out  # millimetres at the default 0.001: right
+    # A BOP scene's depth_scale 0.1 (bop-export's) read as millimetres puts the scene 10x too far: said, not silent
+    assert main([*args, "--depth", str(tmp_path / "depth.png"), "--depth-scale", "0.01",
+                 "--out", str(tmp_path / "r10.json")]) == 0
+    note = "note: --depth " + str(tmp_path / "depth.png") + " reads 9.5x the initial poses' distance"
+    assert note in capsys.readouterr().out  # (the surface, a little nearer than the centre)
     got = json.loads((tmp_path / "r.json").read_text())["objects"][0]["pose_refined"]
     depth = torch.from_numpy(np.asarray(Image.open(tmp_path / "depth.png")).astype(np.float32) / 1000)
     image = np.asarray(Image.open(tmp_path / "image.png").convert("RGB"))
@@ -538,7 +544,7 @@ def test_track_command_orders_numbered_frames_by_value_and_refuses_clashing_name
     assert not (tmp_path / "ov").exists()
 
 
-def test_track_command_with_a_depth_variant_reads_each_frames_depth(tmp_path, weights):
+def test_track_command_with_a_depth_variant_reads_each_frames_depth(tmp_path, weights, capsys):
     import torch
 
     from deepim_warp.network import load_model
@@ -568,8 +574,13 @@ def test_track_command_with_a_depth_variant_reads_each_frames_depth(tmp_path, we
         torch.testing.assert_close(torch.tensor(line["objects"][0]["pose"], dtype=torch.float64), step.T_co[0],
                                    atol=1e-6, rtol=0)
     # and the depth matters: read at the wrong scale, the poses move
+    assert "note: --depth" not in capsys.readouterr().out
     assert main([*args, "--depth", str(tmp_path / "depth"), "--depth-scale", "0.002",
                  "--out", str(tmp_path / "scaled.jsonl")]) == 0
+    assert "note: --depth" not in capsys.readouterr().out  # (2x: within what a note is for)
+    assert main([*args, "--depth", str(tmp_path / "depth"), "--depth-scale", "1",
+                 "--out", str(tmp_path / "metres.jsonl")]) == 0
+    assert capsys.readouterr().out.count("is --depth-scale right?") == 1  # once, at the first frame
     scaled = [json.loads(x) for x in (tmp_path / "scaled.jsonl").read_text().splitlines()]
     moved = [np.abs(np.subtract(a["objects"][0]["pose"], b["objects"][0]["pose"])).max() for a, b in zip(scaled, lines)]
     assert min(moved) > 1e-5
