@@ -296,6 +296,8 @@ def run_demo(
                "summary": summary}
         text = json.dumps(_finite(doc), indent=1) + "\n"
         atomic_write(json_path, lambda tmp: tmp.write_text(text))
+        if print_fn is not None:
+            print_fn(f"wrote {json_path} (the errors per object and the metrics per iteration)")
     return DemoResult(scene=scene, T_refined=poses[-1].float(), summary=summary, png=png, seconds=seconds,
                       weights=path)
 

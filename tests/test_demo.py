@@ -42,6 +42,7 @@ def test_demo_runs_with_a_weights_file_from_the_environment(tmp_path, bundle, we
     assert main(["demo", "--assets", bundle, "--out", str(png), "--json", str(js), "--device", "cpu"]) == 0
     text = capsys.readouterr().out
     assert "rot err deg" in text and "Accuracy (%) per iteration" in text and str(png) in text
+    assert f"wrote {js} " in text  # as it says of the PNG (it said nothing of the JSON)
     img = np.asarray(Image.open(png))
     assert img.shape == (480, 3 * 640, 3)
     assert (img[:, 640:1280, 0] > 200).any() and (img[:, 1280:, 1] > 200).any()  # red, then green contours
