@@ -773,7 +773,7 @@ def test_a_folder_or_file_in_the_wrong_place_ends_the_command_naming_its_flag(tm
               "--assets: expected an asset bundle file, got the folder"),
              (["assets", "symmetries", "--out", str(folder)], "--out: expected an asset bundle file, got the folder"),
              (["render", "--device", "cpu", "--mesh", str(folder), "--out", str(tmp_path / "r.png")],
-              "--mesh: .*folder: source: expected a mesh file, got the folder")]
+              "--mesh: .*folder: expected a mesh file, got the folder")]
     for argv, message in cases:
         with pytest.raises(SystemExit, match=f"^{message}"):
             main(argv)
