@@ -407,9 +407,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
         # the dataset's files, named by path ("no such BOP file"); a folder where a file goes, or a file as --bop,
         # is IsADirectoryError / NotADirectoryError
         except (FileNotFoundError, IsADirectoryError, NotADirectoryError, ValueError) as e:
+            message = str(e).removeprefix("path: ")
+            arg_flags = {"obj_ids": "--obj-ids", "max_items": "--bop-max", "split": "--bop-split"}
+            name, sep, rest = message.partition(": ")
+            if sep and name in arg_flags:  # bop_source's own argument, named as the flag the user gave
+                raise SystemExit(f"{arg_flags[name]}: {rest}") from None
             flag = next((f for f, v in (("--bop-results", args.bop_results), ("--bop-targets", args.bop_targets))
                          if v and v in str(e)), "--bop")
-            raise SystemExit(f"{flag}: {str(e).removeprefix('path: ')}") from None
+            raise SystemExit(f"{flag}: {message}") from None
     if not sources:
         raise SystemExit("--splits / --bop: nothing to evaluate")
     with _flags_named({"iters": "--iters"}):

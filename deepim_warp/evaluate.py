@@ -217,7 +217,7 @@ def bop_source(
             nearest to its ground truth; instances without an estimate are skipped and counted. None: the
             paper's noise around the ground truth (:func:`deepim_warp.training.synth.sample_pose_noise` with
             ``noise``'s settings, seeded by ``seed``).
-        max_items: evaluate at most this many instances (the first ones; default all).
+        max_items: evaluate at most this many instances (the first ones; default all); an int >= 1.
         seed: seed of the initial-pose noise.
         targets: a BOP targets file (``test_targets_bop19.json``) to restrict the instances.
         min_visib_fract: skip instances less visible than this.
@@ -232,6 +232,8 @@ def bop_source(
     from deepim_warp.training.synth import SynthConfig, sample_pose_noise
 
     noise = noise if noise is not None else SynthConfig()
+    if max_items is not None:  # (0 or -1 evaluated nothing and wrote an eval.json of 0 instances)
+        max_items = check_int(max_items, "max_items", 1)
 
     ds = BopDataset(root, split, obj_ids=obj_ids, targets=targets, min_visib_fract=min_visib_fract,
                     load_depth=load_depth, load_mask=False)

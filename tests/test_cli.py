@@ -772,6 +772,9 @@ def test_a_folder_or_file_in_the_wrong_place_ends_the_command_naming_its_flag(tm
              (["demo", "--device", "cpu", "--out", str(tmp_path / "d.png"), "--assets", str(folder)],
               "--assets: expected an asset bundle file, got the folder"),
              (["assets", "symmetries", "--out", str(folder)], "--out: expected an asset bundle file, got the folder"),
+             # bop_source's own arguments by their flags (were '--bop: obj_ids: ...'; --bop-max 0 evaluated nothing)
+             ([*ev, "--bop", str(root), "--obj-ids", "9"], r"--obj-ids: expected ids listed in .*models_info\.json"),
+             ([*ev, "--bop", str(root), "--bop-max", "0"], "--bop-max: expected an int >= 1, got 0"),
              (["render", "--device", "cpu", "--mesh", str(folder), "--out", str(tmp_path / "r.png")],
               "--mesh: .*folder: expected a mesh file, got the folder")]
     for argv, message in cases:
