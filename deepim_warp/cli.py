@@ -640,8 +640,9 @@ def cmd_refine(args: argparse.Namespace) -> int:
     try:
         model = load_model(weights, device)
         _check_depth_given(model, weights, depth is not None, "the observed depth image")
-        T, res = refine(image, K, meshes, T0, iters=iters, model=model, device=device, return_history=True,
-                        depth=depth)
+        with _flags_named({"iters": "--iters"}):
+            T, res = refine(image, K, meshes, T0, iters=iters, model=model, device=device, return_history=True,
+                            depth=depth)
     except (ValueError, TypeError) as e:  # refine names the argument (K, pose0, iters, ...) in its message
         raise SystemExit(f"deepim-warp refine: {e}") from None
     T, res_poses = T.cpu(), res.poses.cpu()
@@ -817,8 +818,10 @@ def cmd_track(args: argparse.Namespace) -> int:
     model = load_model(weights, device)
     _check_depth_given(model, weights, depth_files is not None, "a folder of depth images, one per frame")
     try:
-        tracker = Tracker(meshes, K, T0, model=model, iters=iters, device=device, reinit=source,
-                          window=args.window, max_rot_deg=args.max_rot_deg, max_trans_cm=args.max_trans_cm)
+        with _flags_named({"window": "--window", "max_rot_deg": "--max-rot-deg", "max_trans_cm": "--max-trans-cm",
+                           "iters": "--iters"}):
+            tracker = Tracker(meshes, K, T0, model=model, iters=iters, device=device, reinit=source,
+                              window=args.window, max_rot_deg=args.max_rot_deg, max_trans_cm=args.max_trans_cm)
     except (ValueError, TypeError) as e:
         raise SystemExit(f"deepim-warp track: {e}") from None
     n = len(meshes)

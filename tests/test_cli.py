@@ -294,7 +294,7 @@ def test_refine_command_names_bad_inputs(tmp_path, weights):
              ({"--pose": [str(tmp_path / "colmajor.txt")]}, "--pose: the last row of a 4x4 T_co must be 0 0 0 1"),
              ({"--weights": str(tmp_path / "none.safetensors")}, "--weights: no weights file"),
              ({"--K": "150,-150,79.5,59.5"}, "deepim-warp refine: K"),
-             ({"--iters": "0"}, "deepim-warp refine: iters"),
+             ({"--iters": "0"}, "^--iters: expected an int >= 1, got 0"),  # (was 'deepim-warp refine: iters:')
              ({"--depth": str(tmp_path / "depth.png")}, "--depth: given, but .* uses no depth")]
     for change, message in cases:
         with pytest.raises(SystemExit, match=message):
@@ -511,7 +511,9 @@ def test_track_command_names_bad_inputs(tmp_path, weights):
                             "--reinit: '0001.png': expected a list of 1 .*, got an object$"),
                            (["--frames", str(frames), "--reinit", str(tmp_path / "list.json")],
                             r"--reinit: expected a JSON object .*list\.json, got a list of 1$"),
-                           (["--frames", str(frames), "--window", "0"], "window:")):
+                           (["--frames", str(frames), "--window", "0"], "^--window: expected an int >= 1"),
+                           (["--frames", str(frames), "--max-trans-cm", "-1"], "^--max-trans-cm: expected a number"),
+                           (["--frames", str(frames), "--iters", "0"], "^--iters: expected an int >= 1")):
         with pytest.raises(SystemExit, match=message):
             main(base + extra)
     # a --weights file that is not a weights file: named, not a traceback (with --iters too: load_model read it)
