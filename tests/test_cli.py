@@ -644,7 +644,7 @@ def test_a_bad_device_or_a_mesh_file_trimesh_cannot_read_ends_the_command_naming
         with pytest.raises(SystemExit, match=f"^--device: expected cpu, cuda, cuda:N or auto, got '{device}'$"):
             main([*small, "--device", device])
     for argv in (small, ["bop-export", str(tmp_path / "bop"), "--images", "1"]):
-        with pytest.raises(SystemExit, match=r"^--mesh: .*notes\.txt: source: trimesh cannot read .*NotImplemented"):
+        with pytest.raises(SystemExit, match=r"^--mesh: .*notes\.txt: trimesh cannot read .*NotImplemented"):
             main([*argv, "--device", "cpu", "--mesh", str(tmp_path / "notes.txt")])
     assert not (tmp_path / "r.png").exists() and not (tmp_path / "bop").exists()
 
