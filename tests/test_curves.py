@@ -62,6 +62,18 @@ def test_series_are_drawn_where_their_values_say(tmp_path):
     assert ys.max() - ys.min() >= 0.8 * (boxes["lr"][3] - boxes["lr"][1])
 
 
+def test_tick_labels_differ_on_a_short_or_flat_run():
+    # A 3-step run's curves.png labelled its step axis 1, 2, 2, 2, 3 and a ratio near 1 as 1.01, 1, 1, 1, 0.999
+    from deepim_warp.training.curves import _ticks, _x_ticks, _y_labels
+
+    assert _x_ticks(1.0, 3.0) == [1.0, 2.0, 3.0]
+    assert _x_ticks(0.0, 8000.0) == _ticks(0.0, 8000.0)  # a real run's ticks as before
+    assert _x_ticks(4.0, 6.0) == [4.0, 5.0, 6.0] and _x_ticks(0.0, 1.0) == [0.0, 1.0]
+    labels = _y_labels(_ticks(0.9993, 1.0064))
+    assert len(set(labels)) == 5, labels
+    assert _y_labels(_ticks(0.0, 0.2)) == ["0", "0.05", "0.1", "0.15", "0.2"]  # (unchanged where they differ)
+
+
 def test_missing_cells_and_a_single_row_draw(tmp_path):
     rows = _rows(1)
     rows[0]["flow"] = ""

@@ -87,6 +87,24 @@ def _ticks(lo: float, hi: float, n: int = 4) -> list[float]:
     return [lo + (hi - lo) * k / n for k in range(n + 1)]
 
 
+def _y_labels(values: Sequence[float]) -> list[str]:
+    """:func:`_fmt` of each tick, with more digits where that leaves two ticks the same label (a range within
+    0.1 % of its values: 1.01, 1, 1, 1, 0.999)."""
+    labels = [_fmt(v) for v in values]
+    for digits in range(4, 10):
+        if len(set(labels)) == len(labels):
+            break
+        labels = [_fmt(v) if v == 0 or abs(v) >= 1e4 or abs(v) < 1e-3 else f"{v:.{digits}g}" for v in values]
+    return labels
+
+
+def _x_ticks(lo: float, hi: float) -> list[float]:
+    """The step axis' ticks: :func:`_ticks`, at whole steps without repeats (a run of 3 steps: 1, 2, 3, not
+    1, 2, 2, 2, 3)."""
+    whole = sorted({float(round(t)) for t in _ticks(lo, hi)})
+    return [t for t in whole if lo <= t <= hi] or [lo]
+
+
 def _panel(draw: ImageDraw.ImageDraw, origin: tuple[int, int], title: str, steps: Sequence[float],
            series: list[tuple[str, Sequence[float], tuple[int, int, int]]], log_y: bool = False,
            reference: float | None = None) -> tuple[int, int, int, int]:
@@ -114,12 +132,12 @@ def _panel(draw: ImageDraw.ImageDraw, origin: tuple[int, int], title: str, steps
     ylo, yhi = ylo - pad, yhi + pad
     px = lambda s: x0 + (s - xlo) / (xhi - xlo) * (x1 - x0)
     py = lambda v: y1 - (tf(v) - ylo) / (yhi - ylo) * (y1 - y0)
-    for t in _ticks(ylo, yhi):
+    yticks = _ticks(ylo, yhi)
+    for t, label in zip(yticks, _y_labels([10**t if log_y else t for t in yticks])):
         yy = y1 - (t - ylo) / (yhi - ylo) * (y1 - y0)
         draw.line((x0 + 1, yy, x1 - 1, yy), fill=_GRID)
-        label = _fmt(10**t if log_y else t)
         draw.text((x0 - 6 - draw.textlength(label, font=font), yy - 5), label, fill=_FG, font=font)
-    for t in _ticks(xlo, xhi):
+    for t in _x_ticks(xlo, xhi):
         xx = px(t)
         label = f"{t:,.0f}"
         draw.line((xx, y1, xx, y1 + 3), fill=_FG)
