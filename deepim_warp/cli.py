@@ -626,6 +626,8 @@ def cmd_refine(args: argparse.Namespace) -> int:
         raise SystemExit(f"--pose: expected one pose per --mesh ({len(args.mesh)}), got {len(args.pose)}")
     weights = _weights_file(args.weights)
     _out_path(args.out, "--out")
+    if args.overlay is None:  # beside the JSON: --out elsewhere left every image's picture on ./out/refine.png
+        args.overlay = str(Path(args.out).with_suffix(".png")) if Path(args.out).suffix.lower() != ".png" else ""
     if args.overlay:
         _out_path(args.overlay, "--overlay")
     image = _read_rgb(args.image, "--image")
@@ -1008,7 +1010,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="iterations (default: as many as the weights were trained to unroll, else 4)")
     f.add_argument("--weights", default=None, help="a .safetensors file (default: $DEEPIM_WARP_WEIGHTS or bundled)")
     f.add_argument("--out", default="out/refine.json", help="JSON with the refined poses and every iteration")
-    f.add_argument("--overlay", default="out/refine.png", help="PNG with the contours ('' for none)")
+    f.add_argument("--overlay", default=None,
+                   help="PNG with the contours (default: --out's path ending in .png, out/refine.png; '' for none)")
     f.add_argument("--device", default="auto", help="cpu, cuda or auto")
     f.set_defaults(func=cmd_refine)
 

@@ -143,6 +143,20 @@ def test_refine_reads_K_from_a_bop_camera_json(tmp_path, weights):
         main(args)
 
 
+def test_refine_overlay_goes_beside_the_json(tmp_path, weights, monkeypatch, capsys):
+    # With --out elsewhere, the picture still went to ./out/refine.png: refining several images, each overwrote
+    # the last one's, in a folder the user had not named.
+    _refine_inputs(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    args = ["refine", "--image", "image.png", "--K", "K.json", "--mesh", "box.ply", "--pose", "box_pose.txt",
+            "--iters", "1", "--weights", weights, "--device", "cpu"]
+    assert main([*args, "--out", "res/a.json"]) == 0
+    assert (tmp_path / "res" / "a.png").is_file() and not (tmp_path / "out").exists()
+    assert "wrote res/a.png (initial contours red" in capsys.readouterr().out
+    assert main(args) == 0  # the defaults as the README says: out/refine.json and out/refine.png
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["refine.json", "refine.png"]
+
+
 def test_a_missing_default_weights_file_says_where_it_came_from(tmp_path, monkeypatch):
     # Without --weights, a $DEEPIM_WARP_WEIGHTS naming no file was "--weights: no weights file at ...": a flag
     # the user never gave.
