@@ -147,9 +147,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     from deepim_warp.scenes import builtin_scene, colorize_instances, depth_to_image
 
     out_path = _out_path(args.out, "--out")
-    image_format = Image.registered_extensions().get(out_path.suffix.lower())
-    if image_format not in Image.SAVE:
-        raise SystemExit(f"--out: expected an image file name PIL writes (.png, .jpg, ...), got {args.out!r}")
+    image_format = _image_format(args.out, "--out")
     device = _device(args.device)
     size = (args.height, args.width)
     with _flags_named({"n_views": "--views", "size": "--height / --width", "seed": "--seed"}):
@@ -630,6 +628,7 @@ def cmd_refine(args: argparse.Namespace) -> int:
         args.overlay = str(Path(args.out).with_suffix(".png")) if Path(args.out).suffix.lower() != ".png" else ""
     if args.overlay:
         _out_path(args.overlay, "--overlay")
+        overlay_format = _image_format(args.overlay, "--overlay")  # (a .jpg was PNG data under that name)
     image = _read_rgb(args.image, "--image")
     depth = _depth_file(args.depth, args.depth_scale, image.shape[:2]) if args.depth else None
     K = _intrinsics(" ".join(args.K))
@@ -671,17 +670,29 @@ def cmd_refine(args: argparse.Namespace) -> int:
         pic = torch.from_numpy(image).permute(2, 0, 1).float() / 255
         for poses, colour in ((T0, RED), (T, GREEN)):  # every object's initial contour, then the refined on top
             pic = draw_contours(pic, meshes, poses, K, [colour] * len(meshes))
-        print(f"wrote {_write_png(args.overlay, pic)} (initial contours red, refined green)")
+        print(f"wrote {_write_png(args.overlay, pic, overlay_format)} (initial contours red, refined green)")
     return 0
 
 
-def _write_png(path, pic: torch.Tensor) -> Path:
-    """Write ``pic`` ``(3, H, W)`` float in [0, 1] as an 8-bit PNG at ``path`` (atomically); returns the path."""
+def _write_png(path, pic: torch.Tensor, image_format: str = "PNG") -> Path:
+    """Write ``pic`` ``(3, H, W)`` float in [0, 1] as an 8-bit PNG (or ``image_format``) at ``path`` (atomically);
+    returns the path."""
     import numpy as np
     from PIL import Image
 
     pixels = Image.fromarray((pic.clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255 + 0.5).astype(np.uint8))
-    return atomic_write(path, lambda tmp: pixels.save(tmp, format="PNG"))
+    return atomic_write(path, lambda tmp: pixels.save(tmp, format=image_format))
+
+
+def _image_format(path: str, flag: str) -> str:
+    """The PIL format an image output's name asks for (``.png``: PNG, ``.jpg``: JPEG, ...); another name ends the
+    command."""
+    from PIL import Image
+
+    image_format = Image.registered_extensions().get(Path(path).suffix.lower())
+    if image_format not in Image.SAVE:
+        raise SystemExit(f"{flag}: expected an image file name PIL writes (.png, .jpg, ...), got {path!r}")
+    return image_format
 
 
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")

@@ -155,6 +155,10 @@ def test_refine_overlay_goes_beside_the_json(tmp_path, weights, monkeypatch, cap
     assert "wrote res/a.png (initial contours red" in capsys.readouterr().out
     assert main(args) == 0  # the defaults as the README says: out/refine.json and out/refine.png
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["refine.json", "refine.png"]
+    # --overlay x.jpg was PNG data under a .jpg name; it is a JPEG now, and a name no image format has is refused
+    assert main([*args, "--overlay", "pic.jpg"]) == 0 and Image.open(tmp_path / "pic.jpg").format == "JPEG"
+    with pytest.raises(SystemExit, match=r"^--overlay: expected an image file name PIL writes .*'pic\.txt'"):
+        main([*args, "--overlay", "pic.txt"])
 
 
 def test_a_missing_default_weights_file_says_where_it_came_from(tmp_path, monkeypatch):
