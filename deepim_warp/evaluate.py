@@ -635,7 +635,7 @@ def run_evaluation(
             "overlays": None if png is None else png.name,
         }
         if print_fn is not None:
-            print_fn(f"\n== {res.name}: {res.n} objects, {iters} iterations "
+            print_fn(f"\n== {res.name}: {res.n} object instance{'s' * (res.n != 1)}, {iters} iterations "
                      f"({res.outside} flagged by refine); overlays: {png}")
             print_fn(res.evaluator.format_tables())
     path = atomic_write(out / "eval.json", lambda tmp: tmp.write_text(json.dumps(_jsonable(doc), indent=1) + "\n"))
