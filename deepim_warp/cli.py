@@ -1065,13 +1065,29 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None, *, default=None) -> None:
+    """A degraded asset source (:class:`~deepim_warp.training.assets.AssetSourceWarning`: an old bundle, a missing
+    package) is a note to the user, printed as the commands print theirs; other warnings as Python shows them."""
+    from deepim_warp.training.assets import AssetSourceWarning
+
+    if issubclass(category, AssetSourceWarning):
+        print(f"note: {message}")
+    else:
+        default(message, category, filename, lineno, file, line)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``deepim-warp`` with ``argv`` (default: the process arguments)."""
+    import functools
+    import warnings
+
     args = build_parser().parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except OSError as e:  # the machine's, not the input's (checked up front): a full disk, a folder that went away
-        raise SystemExit(f"deepim-warp: {e}") from None
+    with warnings.catch_warnings():
+        warnings.showwarning = functools.partial(_show_warning, default=warnings.showwarning)
+        try:
+            return int(args.func(args) or 0)
+        except OSError as e:  # the machine's, not the input's (checked up front): a full disk, a folder gone
+            raise SystemExit(f"deepim-warp: {e}") from None
 
 
 if __name__ == "__main__":

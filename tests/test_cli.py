@@ -800,3 +800,17 @@ def test_a_folder_or_file_in_the_wrong_place_ends_the_command_naming_its_flag(tm
     for argv, message in cases:
         with pytest.raises(SystemExit, match=f"^{message}"):
             main(argv)
+
+
+def test_a_degraded_asset_source_is_a_note_not_a_python_warning(tmp_path, bundle, capsys):
+    # eval (train, demo) on a bundle packed before symmetries were stored showed Python's warning line,
+    # 'assets.py:1298: AssetSourceWarning: ...' and the source line under it; the commands print notes.
+    with np.load(bundle) as z:
+        arrays = {k: z[k] for k in z.files if not k.startswith("mesh_symmetr")}
+    old = tmp_path / "old.npz"
+    np.savez_compressed(old, **arrays)
+    assert main(["eval", "--assets", str(old), "--splits", "seen", "--n", "1", "--out-dir", str(tmp_path / "e"),
+                 "--no-progress"]) == 0
+    out, err = capsys.readouterr()
+    assert "note: " in out and "a bundle packed before symmetries were stored" in out
+    assert "AssetSourceWarning" not in out + err and "warnings.warn" not in err
