@@ -443,9 +443,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _numbers(text: str, flag: str) -> list[float] | dict:
-    """Numbers given inline (``"572.4,573.6,325.3,242"``) or in a file: JSON (a list, nested lists, or a dict,
-    returned for the caller to read) or text separated by spaces, commas or new lines."""
+def _numbers(text: str, flag: str) -> list[float] | dict | list[dict]:
+    """Numbers given inline (``"572.4,573.6,325.3,242"``) or in a file: JSON (a list, nested lists, or a dict or
+    a list of dicts, returned for the caller to read) or text separated by spaces, commas or new lines."""
     path = Path(text)
     if path.is_file():
         raw = path.read_text()
@@ -457,7 +457,9 @@ def _numbers(text: str, flag: str) -> list[float] | dict:
         value = text.replace(",", " ").split()
     else:
         raise SystemExit(f"{flag}: no file {text!r} (and not a list of numbers)")
-    return value if isinstance(value, dict) else _flat(value, flag, text)
+    if isinstance(value, dict) or (isinstance(value, list) and value and all(isinstance(x, dict) for x in value)):
+        return value
+    return _flat(value, flag, text)
 
 
 def _flat(value, flag: str, text: str) -> list[float]:
@@ -474,6 +476,8 @@ def _intrinsics(text: str) -> torch.Tensor:
     """``--K``: fx,fy,cx,cy or the 9 entries of K (row-major), inline or in a file (BOP ``cam_K``, and a BOP
     dataset's ``camera.json`` with fx, fy, cx and cy, read too)."""
     v = _numbers(text, "--K")
+    if isinstance(v, list) and any(isinstance(x, dict) for x in v):
+        v = _flat(v, "--K", text)  # (a list of JSON objects is --pose's scene_gt entry, not a camera)
     if isinstance(v, dict):
         key = next((k for k in ("cam_K", "K") if k in v), None)
         if key is None and all(k in v for k in ("fx", "fy", "cx", "cy")):  # a BOP dataset's camera.json
@@ -499,6 +503,11 @@ def _pose(text: str) -> torch.Tensor:
 
 def _pose_value(v: list[float] | dict, text: str, flag: str = "--pose") -> torch.Tensor:
     """:func:`_pose` of numbers already read (a flat list, or a dict with R and t); ``text`` names the source."""
+    if isinstance(v, list) and v and all(isinstance(x, dict) for x in v):  # a BOP scene_gt entry: a list of dicts
+        if len(v) != 1:
+            raise SystemExit(f"{flag}: the JSON in {text!r} holds {len(v)} poses (a BOP scene_gt entry?); give one "
+                             f"{flag} per object, each one pose")
+        v = v[0]
     if isinstance(v, dict):
         if "cam_R_m2c" in v and "cam_t_m2c" in v:
             R, t, scale = v["cam_R_m2c"], v["cam_t_m2c"], 1e-3

@@ -814,3 +814,22 @@ def test_a_degraded_asset_source_is_a_note_not_a_python_warning(tmp_path, bundle
     out, err = capsys.readouterr()
     assert "note: " in out and "a bundle packed before symmetries were stored" in out
     assert "AssetSourceWarning" not in out + err and "warnings.warn" not in err
+
+
+def test_pose_takes_a_bop_scene_gt_entry_of_one_object(tmp_path):
+    # A scene_gt.json entry is a list of {cam_R_m2c, cam_t_m2c, obj_id}: one object's was refused with
+    # "float() argument must be a string or a real number, not 'dict'"; several name the count.
+    import torch
+
+    from deepim_warp.cli import _pose
+
+    R = [0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    gt = {"cam_R_m2c": R, "cam_t_m2c": [10.0, -20.0, 600.0], "obj_id": 5}
+    (tmp_path / "one.json").write_text(json.dumps(gt))
+    (tmp_path / "entry.json").write_text(json.dumps([gt]))
+    (tmp_path / "two.json").write_text(json.dumps([gt, gt]))
+    T = _pose(str(tmp_path / "one.json"))
+    torch.testing.assert_close(T[:3, 3], torch.tensor([0.01, -0.02, 0.6], dtype=torch.float64))
+    assert torch.equal(_pose(str(tmp_path / "entry.json")), T)
+    with pytest.raises(SystemExit, match=r"^--pose: the JSON in .*two.json' holds 2 poses \(a BOP scene_gt entry\?\)"):
+        _pose(str(tmp_path / "two.json"))
