@@ -443,9 +443,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _numbers(text: str, flag: str) -> list[float] | dict | list[dict]:
-    """Numbers given inline (``"572.4,573.6,325.3,242"``) or in a file: JSON (a list, nested lists, or a dict or
-    a list of dicts, returned for the caller to read) or text separated by spaces, commas or new lines."""
+def _numbers(text: str, flag: str, objects: bool = False) -> list[float] | dict | list[dict]:
+    """Numbers given inline (``"572.4,573.6,325.3,242"``) or in a file: JSON (a list, nested lists, or a dict,
+    returned for the caller to read; with ``objects`` a list of dicts too, as a BOP scene_gt entry is) or text
+    separated by spaces, commas or new lines."""
     path = Path(text)
     if path.is_file():
         raw = path.read_text()
@@ -457,9 +458,14 @@ def _numbers(text: str, flag: str) -> list[float] | dict | list[dict]:
         value = text.replace(",", " ").split()
     else:
         raise SystemExit(f"{flag}: no file {text!r} (and not a list of numbers)")
-    if isinstance(value, dict) or (isinstance(value, list) and value and all(isinstance(x, dict) for x in value)):
+    if isinstance(value, dict) or (objects and _dict_list(value)):
         return value
     return _flat(value, flag, text)
+
+
+def _dict_list(value: object) -> bool:
+    """A non-empty JSON list of objects (a BOP scene_gt entry: one dict per object)."""
+    return isinstance(value, list) and bool(value) and all(isinstance(x, dict) for x in value)
 
 
 def _flat(value, flag: str, text: str) -> list[float]:
@@ -476,8 +482,6 @@ def _intrinsics(text: str) -> torch.Tensor:
     """``--K``: fx,fy,cx,cy or the 9 entries of K (row-major), inline or in a file (BOP ``cam_K``, and a BOP
     dataset's ``camera.json`` with fx, fy, cx and cy, read too)."""
     v = _numbers(text, "--K")
-    if isinstance(v, list) and any(isinstance(x, dict) for x in v):
-        v = _flat(v, "--K", text)  # (a list of JSON objects is --pose's scene_gt entry, not a camera)
     if isinstance(v, dict):
         key = next((k for k in ("cam_K", "K") if k in v), None)
         if key is None and all(k in v for k in ("fx", "fy", "cx", "cy")):  # a BOP dataset's camera.json
@@ -498,12 +502,12 @@ def _intrinsics(text: str) -> torch.Tensor:
 def _pose(text: str) -> torch.Tensor:
     """``--pose``: T_co in metres as 16 or 12 numbers (row-major 4x4 or 3x4), or a JSON dict with ``R`` (9)
     and ``t`` (3, metres), or BOP's ``cam_R_m2c`` and ``cam_t_m2c`` (millimetres, as BOP stores them)."""
-    return _pose_value(_numbers(text, "--pose"), text)
+    return _pose_value(_numbers(text, "--pose", objects=True), text)
 
 
 def _pose_value(v: list[float] | dict, text: str, flag: str = "--pose") -> torch.Tensor:
     """:func:`_pose` of numbers already read (a flat list, or a dict with R and t); ``text`` names the source."""
-    if isinstance(v, list) and v and all(isinstance(x, dict) for x in v):  # a BOP scene_gt entry: a list of dicts
+    if _dict_list(v):  # a BOP scene_gt entry
         if len(v) != 1:
             raise SystemExit(f"{flag}: the JSON in {text!r} holds {len(v)} poses (a BOP scene_gt entry?); give one "
                              f"{flag} per object, each one pose")
