@@ -148,7 +148,7 @@ class Tracker:
             if name in refine_kwargs:
                 raise TypeError(f"{name}: not a Tracker argument (each step refines one frame; depth goes to step)")
         window = check_int(window, "window", 1)
-        _check_limits(max_rot_deg, max_trans_cm)
+        max_rot_deg, max_trans_cm = _check_limits(max_rot_deg, max_trans_cm)
         if reinit is not None and not callable(reinit):
             raise TypeError(f"reinit: expected None or a callable (frame, image, lost) -> poses, got "
                             f"{type(reinit).__name__}")
@@ -173,7 +173,7 @@ class Tracker:
         _prepare_K(K, 1, B, torch.zeros(B, dtype=torch.long), torch.device("cpu"), refine_kwargs.get("K_per", "auto"))
         self.mesh, self.K, self.model, self.iters, self.device = mesh, K, model, iters, device
         self.reinit, self.window = reinit, window
-        self.max_rot_deg, self.max_trans_cm = float(max_rot_deg), float(max_trans_cm)
+        self.max_rot_deg, self.max_trans_cm = max_rot_deg, max_trans_cm
         self.refine_kwargs = refine_kwargs
         self._rot = torch.zeros(B, window)
         self._trans = torch.zeros(B, window)
