@@ -92,7 +92,7 @@ class Light:
     def __post_init__(self) -> None:
         for name, shape in _LIGHT_SHAPES.items():
             value = getattr(self, name)
-            if value is _LIGHT_DEFAULTS[name]:  # (the default Light() is made on every render of refine's loop)
+            if value is _LIGHT_DEFAULTS[name]:  # (valid: a Light() or Light(ambient=0.3) checks none of them again)
                 continue
             t = _light_tensor(value, name)
             if t.dim() not in (len(shape), len(shape) + 1) or tuple(t.shape[t.dim() - len(shape):]) != shape:
@@ -168,9 +168,8 @@ def _light_tensor(value: object, name: str) -> torch.Tensor:
 
 def _host_values_ok(t: torch.Tensor, name: str) -> bool:
     """Whether a light entry made from Python numbers (a CPU tensor) holds the values :func:`_check_light_values`
-    takes, read with numpy: a few microseconds, where the torch ops cost about 25 each. The default ``Light()`` is
-    made on every render of refine's and training's loops. False where numpy cannot read it (the torch check
-    decides)."""
+    takes, read with numpy: a few microseconds, where the torch ops cost about 25 each. False where numpy cannot
+    read it (the torch check decides)."""
     if t.device.type != "cpu" or t.dtype == torch.bfloat16:
         return False
     a = t.numpy()

@@ -312,9 +312,9 @@ def test_light_refuses_bad_entries_when_made(kwargs, exc, match):
 
 
 def test_making_a_light_of_python_numbers_runs_no_torch_value_check(monkeypatch):
-    # refine's loop and the training step render with a fresh default Light() on every call: its checks read five
-    # torch reductions back (five Tensor.__bool__, about 130 us a Light against 2 us before the checks). The
-    # default is not checked again, and Python entries are checked with numpy.
+    # A Light's checks of its Python entries read five torch reductions back (five Tensor.__bool__, about 130 us a
+    # Light against 2 us before the checks). The defaults are not checked again, and Python entries are checked
+    # with numpy.
     reads = []
     real = torch.Tensor.__bool__
     monkeypatch.setattr(torch.Tensor, "__bool__", lambda t: reads.append(1) or real(t))
