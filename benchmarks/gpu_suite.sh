@@ -10,7 +10,9 @@
 #      visibility pass, for the demo set and ASSETS);
 #   6. benchmarks/train_throughput.py --device cuda (the training throughput and phase shares, at the
 #      target's 480x640 network input and at the h100_20min preset's 192x256, then at 480x640 with conv1 as a
-#      space-to-depth convolution; and a kernel profile of three steps at 480x640, per phase).
+#      space-to-depth convolution, then at 480x640 once per RASTER setting (default none: space-separated
+#      train_throughput.py --raster settings such as "groups=16384 fine=off"); and a kernel profile of three
+#      steps at 480x640, per phase).
 # Each step gets what is left of the budget (a step cut short keeps what it wrote; the tests at most a quarter
 # of it, so a short call still reaches the tables); outputs go to OUT_DIR. At the end of its share a step gets
 # SIGTERM, and SIGKILL 10 s later if it is still running (train_throughput.py stops at the end of a training
@@ -84,10 +86,10 @@ run refine "refine tables" 120 refine_cuda.txt 30 \
   --kernel-profile "$out/refine_kernels.txt" --json "$out/refine_cuda.json"
 run queue "large-triangle queue table" 60 raster_queue_cuda.txt 40 \
   $py "$here/raster_queue.py" --device cuda --assets demo "${a[@]:1}" --json "$out/raster_queue_cuda.json"
-run throughput "training throughput" 200 train_throughput.txt 15 \
+run throughput "training throughput" 300 train_throughput.txt 15 \
   $py "$here/train_throughput.py" --device cuda --steps 20 --input-sizes 480x640 192x256 \
   "${a[@]}" --json "$out/train_throughput.json" --kernel-profile "$out/train_kernels.txt" \
-  --conv1-s2d
+  --conv1-s2d ${RASTER:+--raster $RASTER}
 step "done"
 pack
 exit "$worst"

@@ -12,6 +12,11 @@ at 480x640, batch 64, auxiliary heads on)::
 
     python benchmarks/train_throughput.py --assets out/assets.npz --input-sizes 480x640 192x256 \\
         --json out/train_throughput.json
+
+``--raster groups=16384 fine=off,large=128`` adds a row per setting at the first input size with the
+rasterizer's large-triangle queue set so (``deepim_warp.render``'s ``LARGE_GROUPS`` and ``FINE_TILES``, the
+kernels' ``LARGE_TRI_PIXELS``; ``benchmarks/raster_queue.py`` times them alone): the z-buffer is the same, only
+the time differs.
 """
 
 from __future__ import annotations
@@ -19,17 +24,60 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import importlib
 import json
 import os
 import statistics
 import tempfile
 
 import torch
+from deepim_warp.kernels import raster as _raster
 from deepim_warp.training.config import PRESETS, replace_path
 from deepim_warp.training.train import LOG_NAME, PHASES, train
 
 from deepim_warp.bench import machine, profiler_options, size_arg
 from deepim_warp.files import atomic_write
+
+_render = importlib.import_module("deepim_warp.render")  # (the package's `render` is the function)
+_RASTER_KEYS = {"groups": (_render, "LARGE_GROUPS"), "large": (_raster, "LARGE_TRI_PIXELS"),
+                "fine": (_render, "FINE_TILES")}
+
+
+def raster_arg(text: str) -> dict:
+    """``{"groups": 16384, "fine": False, ...}`` from ``groups=16384,fine=off`` (argparse's ``type=``)."""
+    out = {}
+    for part in text.split(","):
+        key, _, value = part.partition("=")
+        key, value = key.strip(), value.strip().lower()
+        if key not in _RASTER_KEYS:
+            raise argparse.ArgumentTypeError(f"expected keys among {sorted(_RASTER_KEYS)}, got {key!r} in {text!r}")
+        if key == "fine":
+            if value not in ("on", "off"):
+                raise argparse.ArgumentTypeError(f"fine: expected on or off, got {value!r}")
+            out[key] = value == "on"
+        elif value.isdigit() and int(value) > 0 or key == "large" and value == "0":
+            out[key] = int(value)
+        else:
+            raise argparse.ArgumentTypeError(f"{key}: expected a whole number, got {value!r}")
+    return out
+
+
+class raster_setting:
+    """Context: the rasterizer's queue defaults set to ``setting`` (see :func:`raster_arg`), restored after."""
+
+    def __init__(self, setting: dict):
+        self.setting, self.saved = setting, {}
+
+    def __enter__(self):
+        for key, value in self.setting.items():
+            module, name = _RASTER_KEYS[key]
+            self.saved[key] = getattr(module, name)
+            setattr(module, name, value)
+
+    def __exit__(self, *exc):
+        for key, value in self.saved.items():
+            module, name = _RASTER_KEYS[key]
+            setattr(module, name, value)
 
 
 def main() -> None:
@@ -49,6 +97,9 @@ def main() -> None:
     ap.add_argument("--conv1-s2d", action="store_true",
                     help="also time the first input size with conv1 as a space-to-depth convolution "
                          "(conv1_space_to_depth: the same network, see benchmarks/conv1.py)")
+    ap.add_argument("--raster", type=raster_arg, nargs="+", default=[],
+                    help="also time the first input size with the rasterizer's queue set so, a row each: "
+                         "comma-separated groups=N, large=PIXELS, fine=on|off")
     args = ap.parse_args()
     if args.steps < 2 * args.log_interval:
         ap.error(f"--steps: expected at least 2 x --log-interval = {2 * args.log_interval}, got {args.steps}")
@@ -63,13 +114,14 @@ def main() -> None:
                    "complete": complete, "rows": rows}
             atomic_write(args.json, lambda tmp: tmp.write_text(json.dumps(doc, indent=1)))
 
-    runs = [(h, w, False) for h, w in args.input_sizes]
+    runs = [(h, w, False, {}) for h, w in args.input_sizes]
     if args.conv1_s2d:
-        runs.append((*args.input_sizes[0], True))
+        runs.append((*args.input_sizes[0], True, {}))
+    runs += [(*args.input_sizes[0], False, setting) for setting in args.raster]
     stopped = None
-    for h, w, s2d in runs:
+    for h, w, s2d, setting in runs:
         cfg = replace_path(_config(args, h, w), "conv1_space_to_depth", s2d)
-        with tempfile.TemporaryDirectory() as tmp:
+        with tempfile.TemporaryDirectory() as tmp, raster_setting(setting):
             cfg = dataclasses.replace(cfg, out_dir=tmp, log_interval=args.log_interval,
                                       checkpoint_interval=10**9, time_budget_minutes=None,
                                       total_steps=max(cfg.total_steps, args.steps))
@@ -81,6 +133,7 @@ def main() -> None:
                 with open(log_path, newline="") as f:
                     log = list(csv.DictReader(f))[1:]  # the first interval holds the warm-up
         row = _row(cfg, h, w, s2d, log)
+        row["raster"] = _raster_defaults() | setting
         if result.stop_reason not in (None, "max_steps"):  # "signal": SIGTERM / SIGINT (timeout, the host taken)
             stopped = result.stop_reason
             row.update(stopped=stopped, steps_done=result.step)
@@ -91,13 +144,16 @@ def main() -> None:
 
     print(f"machine: {machine(device)}; preset {args.preset}; assets {args.assets or 'the bundled demo set'}; "
           f"{args.steps} steps per row, medians of {args.log_interval}-step intervals after the first")
-    head = ["input", "conv1", "batch", "iters", "width", "samples/s", "sample-iters/s", "step ms"]
+    head = ["input", "conv1", "raster queue", "batch", "iters", "width", "samples/s", "sample-iters/s", "step ms"]
     head += [f"{p} %" for p in PHASES]
     print("| " + " | ".join(head) + " |")
     print("|" + "---:|" * len(head))
     for r in rows:
         conv1 = "space-to-depth" if r["conv1_space_to_depth"] else "direct"
-        cells = [f"{r['input_size'][0]}x{r['input_size'][1]}", conv1, r["batch_size"], r["train_iter"], r["width_mult"]]
+        q = r["raster"]
+        queue = f"groups {q['groups']}, large {q['large']}, fine {'on' if q['fine'] else 'off'}"
+        cells = [f"{r['input_size'][0]}x{r['input_size'][1]}", conv1, queue, r["batch_size"], r["train_iter"],
+                 r["width_mult"]]
         if r["measured"]:
             cells += [f"{r['samples_per_s']:.1f}", f"{r['sample_iters_per_s']:.1f}", f"{r['step_ms']:.1f}"]
             cells += [f"{100 * r['shares'][p]:.1f}" for p in PHASES]
@@ -120,6 +176,11 @@ def main() -> None:
         if stopped:
             raise SystemExit(f"train_throughput.py: --kernel-profile stopped ({stopped}); nothing written to "
                              f"{args.kernel_profile}")
+
+
+def _raster_defaults() -> dict:
+    """The rasterizer's queue settings now in force (``{"groups": ..., "large": ..., "fine": ...}``)."""
+    return {key: getattr(module, name) for key, (module, name) in _RASTER_KEYS.items()}
 
 
 def _row(cfg, h: int, w: int, s2d: bool, log: list[dict]) -> dict:

@@ -444,6 +444,9 @@ QUEUE_MAX = 1 << 22
 LARGE_GROUPS, LARGE_SPREAD = 4096, 32
 """CUDA launch of the large-triangle kernel: ``LARGE_GROUPS`` queue items in flight, ``LARGE_SPREAD`` threads
 (one warp) sharing each item's tiles (``benchmarks/raster_queue.py``)."""
+FINE_TILES = True
+"""Whether a queued triangle whose box has fewer 8x8 tiles than its item has threads is tiled 4x4
+(``benchmarks/raster_queue.py``); the z-buffer is the same either way."""
 
 
 def _zbuffer(
@@ -458,11 +461,15 @@ def _zbuffer(
     queue_cap: int | None = None,
     groups: int | None = None,
     spread: int | None = None,
+    large_pixels: int | None = None,
+    fine_tiles: bool | None = None,
 ) -> torch.Tensor:
     """Run the rasterization kernels; returns the (B, H, W) int64 z-buffer of ``depth << 32 | id`` keys.
 
-    ``queue_cap``, ``groups`` and ``spread`` override the large-triangle queue's capacity and the launch of
-    its kernel (``benchmarks/raster_queue.py`` compares settings); None: the defaults below."""
+    ``queue_cap``, ``groups``, ``spread``, ``large_pixels`` and ``fine_tiles`` override the large-triangle
+    queue's capacity, the launch of its kernel, the box size past which a triangle is queued and the finer
+    tiling of small queued boxes (``benchmarks/raster_queue.py`` compares settings; every setting gives the
+    same z-buffer); None: the defaults below."""
     near, far = _check_depth_range(near, far)
     B, N = mesh_ids.shape  # checked by the public entry points (_check_raster_inputs) or built by render()
     device = verts_pix.device
@@ -482,6 +489,8 @@ def _zbuffer(
     cuda = device.type == "cuda"
     groups = min(queue_cap, groups or (LARGE_GROUPS if cuda else 1))
     spread = spread or (LARGE_SPREAD if cuda else 1)
+    large_pixels = _raster.LARGE_TRI_PIXELS if large_pixels is None else large_pixels
+    fine_tiles = FINE_TILES if fine_tiles is None else fine_tiles
     queue = torch.empty(queue_cap, 3, dtype=torch.int32, device=device)
     queue_count = torch.zeros(1, dtype=torch.int32, device=device)
 
@@ -494,6 +503,7 @@ def _zbuffer(
     rp = _raster.RasterParams()
     rp.faces_per_slot, rp.width, rp.height = fmax, W, H
     rp.near, rp.far, rp.cull_back = float(near), float(far), int(bool(cull_backfaces))
+    rp.large_pixels = int(large_pixels)
     wp.launch(
         _raster.raster_triangles_kernel,
         dim=(B, N, fmax),
@@ -503,7 +513,7 @@ def _zbuffer(
     wp.launch(
         _raster.raster_large_kernel,
         dim=(groups, spread),
-        inputs=[w_verts, w_faces, w_slot, rp, w_queue, w_qcount, groups, spread, w_zbuf],
+        inputs=[w_verts, w_faces, w_slot, rp, w_queue, w_qcount, groups, spread, int(bool(fine_tiles)), w_zbuf],
         **common,
     )
     return zbuf

@@ -8,10 +8,13 @@ The pipeline (driven from ``deepim_warp.render``):
    exact integer edge functions and writes ``key = depth_q << 32 | id`` into the view's z-buffer with a
    64-bit ``atomic_min``. ``id = slot * faces_per_slot + face``, so equal depths resolve to the lower id and
    every run gives the same image (deterministic). A triangle whose box covers more than
-   ``LARGE_TRI_PIXELS`` pixels is not looped over by its own thread: it is appended to a queue.
+   ``RasterParams.large_pixels`` pixels (``LARGE_TRI_PIXELS`` by default) is not looped over by its own
+   thread: it is appended to a queue.
 2. ``raster_large_kernel`` splits each queued triangle's box into ``TILE x TILE`` pixel tiles and spreads
    the tiles over ``spread`` threads, so a few huge triangles (a box close to the camera) do not leave one
-   thread looping over a whole image while the others idle. A fixed grid of ``groups x spread`` threads
+   thread looping over a whole image while the others idle. A box of fewer ``TILE`` tiles than ``spread``
+   (a triangle a little over the threshold, the common case in a crop the object fills) is split into
+   ``FINE_TILE x FINE_TILE`` tiles instead, so that more of the item's threads get pixels to test. A fixed grid of ``groups x spread`` threads
    walks the queue (group g takes items g, g + groups, ...), so the launch does not grow with the queue's
    capacity; a tile that one edge of the triangle leaves wholly outside is skipped before its pixels are
    tested (long thin triangles, whose boxes are mostly empty, cost about their area).
@@ -44,6 +47,7 @@ GUARD_PX = 65536.0  # 2**16 px: with 12 sub-pixel bits, fixed-point edge product
 DEPTH_BITS = 22  # depth quantisation for the z-buffer key: 2**-22 m steps, so depths below 512 m fit
 LARGE_TRI_PIXELS = 256  # boxes bigger than this go to the tile queue
 TILE = 8  # tile side (pixels) for queued large triangles
+FINE_TILE = 4  # tile side for a queued triangle whose box has fewer TILE tiles than the item has threads
 EMPTY_KEY = 0x7FFFFFFFFFFFFFFF  # z-buffer value of an empty pixel
 
 _SUB = wp.constant(wp.int64(SUBPIXEL))
@@ -52,8 +56,8 @@ _SUB = wp.constant(wp.int64(SUBPIXEL))
 _EMPTY = wp.constant(wp.int64(EMPTY_KEY))
 _GUARD = wp.constant(GUARD_PX)
 _DEPTH_SCALE = wp.constant(float(2**DEPTH_BITS))
-_LARGE = wp.constant(LARGE_TRI_PIXELS)
 _TILE = wp.constant(TILE)
+_FINE_TILE = wp.constant(FINE_TILE)
 _ID_MASK = wp.constant(wp.int64(0xFFFFFFFF))
 
 
@@ -67,6 +71,7 @@ class RasterParams:
     near: float
     far: float
     cull_back: int
+    large_pixels: int  # a triangle whose pixel box is larger goes to the large-triangle queue
 
 
 @wp.struct
@@ -266,7 +271,7 @@ def raster_triangles_kernel(
         return
     tri_id = wp.int64(s * rp.faces_per_slot + f)
     npix = (t.umax - t.umin + 1) * (t.vmax - t.vmin + 1)
-    if npix > _LARGE:
+    if npix > rp.large_pixels:
         slot = wp.atomic_add(queue_count, 0, 1)
         if slot < queue.shape[0]:
             queue[slot] = wp.vec3i(b, s, f)
@@ -313,9 +318,11 @@ def raster_large_kernel(
     queue_count: wp.array(dtype=wp.int32),
     groups: int,
     spread: int,
+    fine: int,
     zbuf: wp.array3d(dtype=wp.int64),
 ):
-    """Thread (g, k) rasterizes tiles k, k + spread, ... of queued large triangles g, g + groups, ..."""
+    """Thread (g, k) rasterizes tiles k, k + spread, ... of queued large triangles g, g + groups, ...; with
+    ``fine`` 1, a triangle whose box has fewer ``TILE`` tiles than ``spread`` is tiled by ``FINE_TILE``."""
     g, k = wp.tid()
     n = wp.min(queue_count[0], queue.shape[0])
     for q in range(g, n, groups):
@@ -325,13 +332,18 @@ def raster_large_kernel(
         f = item[2]
         t = load_triangle(verts, faces, b, s, slot_mesh[b, s], f, rp)
         tri_id = wp.int64(s * rp.faces_per_slot + f)
-        ntx = (t.umax - t.umin) // _TILE + 1
-        nty = (t.vmax - t.vmin) // _TILE + 1
+        side = _TILE
+        ntx = (t.umax - t.umin) // side + 1
+        nty = (t.vmax - t.vmin) // side + 1
+        if fine != 0 and ntx * nty < spread:
+            side = _FINE_TILE
+            ntx = (t.umax - t.umin) // side + 1
+            nty = (t.vmax - t.vmin) // side + 1
         for tile in range(k, ntx * nty, spread):
-            u0 = t.umin + (tile % ntx) * _TILE
-            v0 = t.vmin + (tile // ntx) * _TILE
-            u1 = wp.min(u0 + _TILE - 1, t.umax)
-            v1 = wp.min(v0 + _TILE - 1, t.vmax)
+            u0 = t.umin + (tile % ntx) * side
+            v0 = t.vmin + (tile // ntx) * side
+            u1 = wp.min(u0 + side - 1, t.umax)
+            v1 = wp.min(v0 + side - 1, t.vmax)
             if tile_outside(t, u0, u1, v0, v1) == 0:
                 raster_box(t, b, tri_id, u0, u1, v0, v1, zbuf)
 

@@ -4,6 +4,8 @@ with a stand-in for Python, which is all these tests need; the benchmarks themse
 
 from __future__ import annotations
 
+import argparse
+import importlib
 import importlib.util
 import json
 import os
@@ -196,8 +198,29 @@ def test_raster_queue_benchmark_agrees_across_settings_on_cpu(tmp_path):
                         "--repeat", "1", "--json", str(out)], capture_output=True, text=True, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
     doc = json.loads(out.read_text())
-    assert doc["complete"] and {row["setting"] for row in doc["rows"]} >= {"default", "capped"}
+    assert doc["complete"] and {row["setting"] for row in doc["rows"]} >= {"default", "capped", "fine off"}
+    assert {row["workload"] for row in doc["rows"]} == {"visibility", "crop"}
     assert all(row["queued_per_view"] > 0 for row in doc["rows"])
+    crop = [row for row in doc["rows"] if row["workload"] == "crop"]
+    assert all(row["size"] == [480, 640] and row["views"] == 1 for row in crop)
+
+
+def test_train_throughput_raster_settings_parse_and_restore():
+    spec = importlib.util.spec_from_file_location("train_throughput", BENCH / "train_throughput.py")
+    tt = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tt)
+    render_mod = importlib.import_module("deepim_warp.render")
+    assert tt.raster_arg("groups=16384,fine=off") == {"groups": 16384, "fine": False}
+    assert tt.raster_arg("large=0") == {"large": 0}
+    for bad, words in (("bogus=1", "bogus"), ("groups=0", "whole number"), ("fine=yes", "on or off"),
+                       ("groups=1e4", "whole number")):
+        with pytest.raises(argparse.ArgumentTypeError, match=words):
+            tt.raster_arg(bad)
+    before = tt._raster_defaults()
+    with tt.raster_setting({"groups": 123, "fine": not before["fine"], "large": 7}):
+        assert tt._raster_defaults() == {"groups": 123, "fine": not before["fine"], "large": 7}
+        assert render_mod.LARGE_GROUPS == 123
+    assert tt._raster_defaults() == before
 
 
 def test_train_throughput_cut_by_a_signal_keeps_its_rows_flagged(tmp_path):

@@ -622,24 +622,54 @@ def _sliver_scene(seed: int, n_tri: int = 40, size=(90, 120)):
     return mesh, verts[None, None], xy
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_large_triangle_queue_and_tile_skipping_match_a_reference(device, seed):
-    """Long thin and wide triangles through the large-triangle queue (tiles one edge leaves outside skipped,
-    a small grid walking the queue) give the same z-buffer as every triangle rasterized by its own thread
-    (a queue of one entry), and the coverage of a float64 edge-function test of every pixel centre."""
+def _medium_scene(seed: int, n_tri: int = 60, size=(90, 120)):
+    """As :func:`_sliver_scene`, with triangles a little over the large-triangle threshold: boxes of 17 to
+    40 px a side (fewer 8x8 tiles than a warp has threads, the case the 4x4 tiling is for)."""
+    rng = np.random.default_rng(seed)
+    Hs, Ws = size
+    centre = rng.uniform([0, 0], [Ws, Hs], (n_tri, 1, 2))
+    radius = rng.uniform(9, 20, (n_tri, 1, 1))
+    angle = rng.uniform(0, 2 * np.pi, (n_tri, 1, 1)) + np.array([0, 2.1, 4.2])[None, :, None]
+    xy = centre + radius * np.concatenate([np.cos(angle), np.sin(angle)], 2)
+    z = rng.uniform(0.5, 2.0, (n_tri, 3, 1))
+    verts = torch.tensor(np.concatenate([xy, z], 2).reshape(-1, 3), dtype=torch.float32)
+    faces = torch.arange(3 * n_tri).reshape(n_tri, 3)
+    mesh = mesh_from_trimesh(trimesh.Trimesh(verts.numpy(), faces.numpy(), process=False), "m", 10,
+                             torch.tensor([0.5, 0.5, 0.5]), "medium", 0, 1.0)
+    return mesh, verts[None, None], xy
+
+
+@pytest.mark.parametrize("scene,seed", [("slivers", 0), ("slivers", 1), ("medium", 0)])
+def test_large_triangle_queue_and_tile_skipping_match_a_reference(device, scene, seed):
+    """Long thin and wide triangles, and triangles a little over the threshold, through the large-triangle
+    queue (tiles one edge leaves outside skipped, small boxes tiled 4x4, a small grid walking the queue) give
+    the same z-buffer as every triangle rasterized by its own thread (a queue of one entry), and the coverage
+    of a float64 edge-function test of every pixel centre."""
+    from deepim_warp.kernels.raster import LARGE_TRI_PIXELS, TILE
     from deepim_warp.mesh import as_mesh_set
     from deepim_warp.render import _zbuffer
 
     size = (90, 120)
-    mesh, vpix, xy = _sliver_scene(seed, size=size)
+    mesh, vpix, xy = (_sliver_scene if scene == "slivers" else _medium_scene)(seed, size=size)
+    if scene == "medium":  # most boxes are queued and have fewer 8x8 tiles than 32 threads
+        lo, hi = np.ceil(xy.min(1)).clip(0), np.floor(xy.max(1)).clip(None, [size[1] - 1, size[0] - 1])
+        side = hi - lo + 1
+        tiles = np.prod((hi - lo) // TILE + 1, 1)
+        assert ((np.prod(side, 1) > LARGE_TRI_PIXELS) & (tiles < 32)).mean() > 0.6
     ids = torch.zeros(1, 1, dtype=torch.long, device=device)
     vpix = vpix.to(device)
     args = (as_mesh_set(mesh), vpix, ids, *size, 0.01, 100.0, False)
     queued = _zbuffer(*args)
-    for groups, spread in ((1, 1), (3, 5), (None, None)):
-        assert torch.equal(_zbuffer(*args, groups=groups, spread=spread), queued), (groups, spread)
+    # groups x spread launches, the 4x4 tiling of boxes with fewer 8x8 tiles than the spread (spread 32 gives
+    # it most medium triangles, 5 a few, 1 none), and every triangle queued (large_pixels 0)
+    for groups, spread, fine, large in ((1, 1, True, None), (3, 5, True, None), (3, 5, False, None),
+                                        (2, 32, True, None), (2, 32, False, 0), (7, 32, True, 0),
+                                        (None, None, None, None)):
+        got = _zbuffer(*args, groups=groups, spread=spread, fine_tiles=fine, large_pixels=large)
+        assert torch.equal(got, queued), (groups, spread, fine, large)
     own_thread = _zbuffer(*args, queue_cap=1)
     assert torch.equal(queued, own_thread)
+    assert torch.equal(_zbuffer(*args, large_pixels=10**9), own_thread)  # nothing queued
     # Coverage against float64: pixel centres inside any triangle (those within 1e-6 px of an edge skipped).
     vv, uu = np.mgrid[0:size[0], 0:size[1]]
     p = np.stack([uu.ravel(), vv.ravel()], 1).astype(np.float64)
