@@ -50,14 +50,14 @@ def settings(B: int, N: int, fmax: int) -> dict[str, dict]:
     for s in (8, 16, 64, 128):
         if s != LARGE_SPREAD:
             out[f"spread {s}"] = {"spread": s}
-    for g in (1024, 16384, 32768):
+    for g in (4096, 16384, 32768, 65536):
         if g != LARGE_GROUPS:
             out[f"groups {g}"] = {"groups": g}
     for p in (64, 128, 512):
         if p != LARGE_TRI_PIXELS:
             out[f"large {p}"] = {"large_pixels": p}
     out[f"fine {'off' if FINE_TILES else 'on'}"] = {"fine_tiles": not FINE_TILES}
-    for g, p in ((16384, 128), (16384, 64)):
+    for g, p in ((65536, 128), (65536, 512)):
         out[f"groups {g}, large {p}"] = {"groups": g, "large_pixels": p}
     return out
 

@@ -46,7 +46,7 @@ from deepim_warp.kernels import raster as _raster
 from deepim_warp.kernels import shade as _shade
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
 from deepim_warp.transfer import to_device
-from deepim_warp.warp_runtime import warp_device, warp_stream
+from deepim_warp.warp_runtime import launch_array, warp_device, warp_stream
 
 __all__ = [
     "OUTPUTS",
@@ -441,9 +441,11 @@ def project_vertices(
 
 QUEUE_MAX = 1 << 22
 """Most entries of the large-triangle queue (12 bytes each: a 48 MiB buffer at most)."""
-LARGE_GROUPS, LARGE_SPREAD = 4096, 32
+LARGE_GROUPS, LARGE_SPREAD = 32768, 32
 """CUDA launch of the large-triangle kernel: ``LARGE_GROUPS`` queue items in flight, ``LARGE_SPREAD`` threads
-(one warp) sharing each item's tiles (``benchmarks/raster_queue.py``)."""
+(one warp) sharing each item's tiles (``benchmarks/raster_queue.py``: on an H100, 32,768 groups took 0.69x the
+time of 4,096 on the training crop render and 0.73x on the synthesis' visibility pass, whose queues hold about
+30,000 and 60,000 items; a group past the queue's end returns at once)."""
 FINE_TILES = True
 """Whether a queued triangle whose box has fewer 8x8 tiles than its item has threads is tiled 4x4
 (``benchmarks/raster_queue.py``); the z-buffer is the same either way."""
@@ -494,12 +496,13 @@ def _zbuffer(
     queue = torch.empty(queue_cap, 3, dtype=torch.int32, device=device)
     queue_count = torch.zeros(1, dtype=torch.int32, device=device)
 
-    w_verts = wp.from_torch(verts32, dtype=wp.vec3)
-    w_faces = wp.from_torch(faces, dtype=wp.vec3i)
-    w_slot = wp.from_torch(slot_mesh)
-    w_zbuf = wp.from_torch(zbuf)
-    w_queue = wp.from_torch(queue, dtype=wp.vec3i)
-    w_qcount = wp.from_torch(queue_count)
+    keep: list = []
+    w_verts = launch_array(verts32, keep, wp.vec3)
+    w_faces = launch_array(faces, keep, wp.vec3i)
+    w_slot = launch_array(slot_mesh, keep)
+    w_zbuf = launch_array(zbuf, keep)
+    w_queue = launch_array(queue, keep, wp.vec3i)
+    w_qcount = launch_array(queue_count, keep)
     rp = _raster.RasterParams()
     rp.faces_per_slot, rp.width, rp.height = fmax, W, H
     rp.near, rp.far, rp.cull_back = float(near), float(far), int(bool(cull_backfaces))
@@ -507,7 +510,7 @@ def _zbuffer(
     wp.launch(
         _raster.raster_triangles_kernel,
         dim=(B, N, fmax),
-        inputs=[w_verts, w_faces, wp.from_torch(face_count), w_slot, rp, w_zbuf, w_queue, w_qcount],
+        inputs=[w_verts, w_faces, launch_array(face_count, keep), w_slot, rp, w_zbuf, w_queue, w_qcount],
         **common,
     )
     wp.launch(
@@ -590,7 +593,8 @@ def _rasterize(mesh_set: MeshSet, verts_pix: torch.Tensor, mesh_ids: torch.Tenso
         wp.launch(
             _raster.resolve_kernel,
             dim=(B, H, W),
-            inputs=[wp.from_torch(zbuf), mesh_set.max_faces, wp.from_torch(slot), wp.from_torch(face)],
+            inputs=[launch_array(zbuf, keep := []), mesh_set.max_faces, launch_array(slot, keep),
+                    launch_array(face, keep)],
             device=wdev,
             stream=warp_stream(device),
         )
@@ -910,12 +914,13 @@ def _with_background(out: RenderOutput, background: torch.Tensor | None, H: int,
     return out
 
 
+_GRAD_FIELDS = ("vertices", "vertex_colors", "color", "texture", "uvs")
+
+
 def _wants_grad(mesh_set: MeshSet, T_co: torch.Tensor, K: torch.Tensor, lt: dict) -> bool:
-    """Whether any input of a render needs a gradient."""
-    tensors = [T_co, K, *lt.values()]
-    for m in mesh_set.meshes:
-        tensors += [m.vertices, m.vertex_colors, m.color, m.texture, m.uvs]
-    return any(t is not None and t.requires_grad for t in tensors)
+    """Whether any input of a render needs a gradient (the meshes' tensors from the set's cached list)."""
+    _, mesh_tensors = mesh_set._sources(_GRAD_FIELDS)
+    return any(t is not None and t.requires_grad for t in (T_co, K, *lt.values(), *mesh_tensors))
 
 
 def _render_fused(
@@ -957,31 +962,31 @@ def _render_fused(
         face = torch.empty(B, H, W, dtype=torch.int32, device=device)
         coef = torch.stack([lt["ambient"], lt["diffuse"], lt["specular"]], -1).to(f32).contiguous()
         wdev = warp_device(device)  # initialises warp, before any from_torch (no object drawn: the first call)
+        keep: list = []  # the tensors behind the descriptors, alive until the launch is issued
         wp.launch(
             _shade.shade_kernel,
             dim=(B, H, W),
             inputs=[
-                wp.from_torch(zbuf),
+                launch_array(zbuf, keep),
                 mesh_set.max_faces,
-                wp.from_torch(ids.to(torch.int32).contiguous()),
-                wp.from_torch(faces, dtype=wp.vec3i),
-                wp.from_torch(verts_pix.detach().to(f32).contiguous(), dtype=wp.vec3),
-                wp.from_torch(X_cam.detach().to(f32).contiguous(), dtype=wp.vec3),
-                wp.from_torch(T[..., :3, :3].detach().to(f32).contiguous(), dtype=wp.mat33),
-                wp.from_torch(mesh_set.padded("albedo", device, f32).detach().contiguous(), dtype=wp.vec3),
-                wp.from_torch(mesh_set.padded("uvs", device, f32).detach().contiguous(), dtype=wp.vec2),
-                wp.from_torch(normals.reshape(M, Fmax * 3, 3).contiguous(), dtype=wp.vec3),
-                wp.from_torch(tex_info, dtype=wp.vec3i),
-                wp.from_torch(atlas, dtype=wp.vec3),
-                wp.from_torch(lt["direction"].detach().to(f32).contiguous(), dtype=wp.vec3),
-                wp.from_torch(coef, dtype=wp.vec3),
-                wp.from_torch(lt["color"].detach().to(f32).contiguous(), dtype=wp.vec3),
+                launch_array(ids.to(torch.int32).contiguous(), keep),
+                launch_array(faces, keep, wp.vec3i),
+                launch_array(verts_pix.detach().to(f32).contiguous(), keep, wp.vec3),
+                launch_array(X_cam.detach().to(f32).contiguous(), keep, wp.vec3),
+                launch_array(T[..., :3, :3].detach().to(f32).contiguous(), keep, wp.mat33),
+                launch_array(mesh_set.padded("albedo", device, f32).detach().contiguous(), keep, wp.vec3),
+                launch_array(mesh_set.padded("uvs", device, f32).detach().contiguous(), keep, wp.vec2),
+                launch_array(normals.reshape(M, Fmax * 3, 3).contiguous(), keep, wp.vec3),
+                launch_array(tex_info, keep, wp.vec3i),
+                launch_array(atlas, keep, wp.vec3),
+                launch_array(lt["direction"].detach().to(f32).contiguous(), keep, wp.vec3),
+                launch_array(coef, keep, wp.vec3),
+                launch_array(lt["color"].detach().to(f32).contiguous(), keep, wp.vec3),
                 shininess,
                 int(bool(shading)),
                 int(want_bary),
             ],
-            outputs=[wp.from_torch(rgb), wp.from_torch(depth), wp.from_torch(bary), wp.from_torch(slot),
-                     wp.from_torch(face)],
+            outputs=[launch_array(t, keep) for t in (rgb, depth, bary, slot, face)],
             device=wdev,
             stream=warp_stream(device),
         )

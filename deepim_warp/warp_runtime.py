@@ -83,6 +83,15 @@ def warp_device(device: torch.device) -> wp.context.Device:
     return wp.device_from_torch(device)
 
 
+def launch_array(t: torch.Tensor, keep: list, dtype=None):
+    """A warp array descriptor of ``t`` (no gradient) for ``wp.launch``: a third of a ``wp.array``'s host cost
+    (``wp.from_torch(..., return_ctype=True)``). The descriptor does not keep ``t`` alive, so ``t`` is appended to
+    ``keep``, a list the caller holds until the launch has been issued (a temporary freed before it would let
+    the caching allocator hand its memory to the next tensor)."""
+    keep.append(t)
+    return wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
+
+
 def warp_stream(device: torch.device):
     """warp's view of torch's current stream on ``device`` (None on the CPU), so launches follow torch."""
     return wp.stream_from_torch(device) if device.type == "cuda" else None
