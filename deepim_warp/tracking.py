@@ -38,8 +38,18 @@ from deepim_warp.checks import (
     check_shape,
 )
 from deepim_warp.geometry import check_pose
-from deepim_warp.network import DeepIMNet
-from deepim_warp.refine import _check_model, _check_model_device, _check_options, _prepare_K, _resolve_device, refine
+from deepim_warp.network import DeepIMNet, weights_config
+from deepim_warp.refine import (
+    _check_light_rows,
+    _check_model,
+    _check_model_device,
+    _check_options,
+    _prepare_K,
+    _prepare_obj_idx,
+    _resolve_device,
+    refine,
+)
+from deepim_warp.render import check_light
 
 __all__ = ["TrackFrame", "Tracker", "lost_objects"]
 
@@ -162,15 +172,22 @@ class Tracker:
         # refine's own checks of its settings, model and device, here rather than at the first frame
         options = {k: v for k, v in refine_kwargs.items() if k in inspect.signature(_check_options).parameters}
         iters = _check_options(iters=iters, **options)[0]
-        dev = _resolve_device(device, {}, _check_model(model))  # (the frames' images may move it at a step)
+        checked_model = _check_model(model)
+        dev = _resolve_device(device, {}, checked_model)  # (the frames' images may move it at a step)
         if device is not None and isinstance(model, DeepIMNet):
             _check_model_device(model, dev)
         T = self._poses(pose0, "pose0")
         self._single = T.ndim == 2
         self.pose = T.reshape(-1, 4, 4)
         B = self.pose.shape[0]
-        # and of K
+        # and of K, light and obj_idx (the same for every frame)
         _prepare_K(K, 1, B, torch.zeros(B, dtype=torch.long), torch.device("cpu"), refine_kwargs.get("K_per", "auto"))
+        if refine_kwargs.get("light") is not None:
+            check_light(refine_kwargs["light"])
+            _check_light_rows(refine_kwargs["light"], B)
+        if refine_kwargs.get("obj_idx") is not None:
+            cfg = checked_model.config if isinstance(checked_model, DeepIMNet) else weights_config(checked_model)
+            _prepare_obj_idx(refine_kwargs["obj_idx"], B, cfg.num_objects, torch.device("cpu"))
         self.mesh, self.K, self.model, self.iters, self.device = mesh, K, model, iters, device
         self.reinit, self.window = reinit, window
         self.max_rot_deg, self.max_trans_cm = max_rot_deg, max_trans_cm

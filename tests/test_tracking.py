@@ -245,7 +245,7 @@ def test_bad_arguments_name_themselves(video, weights):
 
 @pytest.mark.parametrize("kw, error, message", [
     # refine's settings, model and device, passed on to every step: checked only when the first frame was
-    # refined ('no' even ran, as True)
+    # refined ('no' even ran, as True); the light and obj_idx likewise
     (dict(amp="no"), TypeError, r"^amp: expected a bool, got 'no'$"),
     (dict(cuda_graph=1), TypeError, r"^cuda_graph: expected a bool, got 1$"),
     (dict(layout="NCHW"), ValueError, r"^layout: expected 'auto', 'CHW' or 'HWC', got 'NCHW'$"),
@@ -258,16 +258,27 @@ def test_bad_arguments_name_themselves(video, weights):
     (dict(device="mps"), ValueError, r"^device: expected the CPU or a CUDA device, got mps$"),
     (dict(device="tpu"), ValueError, r"^device: expected a torch device such as 'cpu' or 'cuda', got 'tpu'"),
     (dict(foo=1), TypeError, r"^foo: not a Tracker argument, nor one of refine's it passes on \(K_per, amp, "),
+    # the light and the object indices, the same for every frame
+    (dict(light=3), TypeError, r"^light: expected None or a deepim_warp.render.Light, got int$"),
+    (dict(light="per-view rows"), ShapeError, r"^light.direction: expected shape \(3,\) \(shared\) or \(1, 3\)"),
+    (dict(obj_idx=torch.tensor([0.5])), TypeError, r"^obj_idx: expected an integer tensor or array"),
+    (dict(obj_idx=torch.tensor([7])), ValueError, r"^obj_idx: expected values in \[0, 1\)"),
+    (dict(obj_idx=torch.tensor([0, 0])), ShapeError, r"^obj_idx: expected shape \(1\), got \(2,\)$"),
 ])
 def test_refines_settings_are_checked_when_the_tracker_is_made(kw, error, message, weights):
     from deepim_warp.mesh import make_box
 
+    from deepim_warp.render import Light
+
+    if kw.get("light") == "per-view rows":  # three rows for one object
+        kw = dict(light=Light(direction=torch.tensor([[0.0, 0.0, 1.0]] * 3)))
     pose = torch.eye(4, dtype=torch.float64)
     pose[2, 3] = 0.5
     with pytest.raises(error, match=message):
         Tracker(make_box(n_points=100), K, pose, **{"model": weights, **kw})
     Tracker(make_box(n_points=100), K, pose, model=weights, amp=np.bool_(False), cuda_graph=False, layout="HWC",
-            K_per="image", mode="camera", profile={}, device="cpu")  # good ones pass
+            K_per="image", mode="camera", profile={}, device="cpu", light=Light(ambient=0.3),
+            obj_idx=torch.tensor([0]))  # good ones pass
 
 
 def test_a_source_without_a_pose_leaves_the_object_as_it_is(video, weights):
