@@ -189,7 +189,8 @@ def main() -> None:
             atomic_write(args.json, lambda tmp: tmp.write_text(json.dumps(doc, indent=1)))
 
     for path in args.assets:
-        bench_bundle(path, cfg, args.batch, args.crop_size, preset.zoom_lambda, device, repeat, rows, lambda: write(False))
+        bench_bundle(path, cfg, args.batch, args.crop_size, preset.zoom_lambda, device, repeat, rows,
+                     lambda: write(False))
     write(True)
     if args.json:
         print(f"\nwrote {args.json}")

@@ -55,10 +55,11 @@ def raster_arg(text: str) -> dict:
             if value not in ("on", "off"):
                 raise argparse.ArgumentTypeError(f"fine: expected on or off, got {value!r}")
             out[key] = value == "on"
-        elif value.isdigit() and int(value) > 0 or key == "large" and value == "0":
+        elif value.isdigit() and (int(value) > 0 or key == "large"):
             out[key] = int(value)
         else:
-            raise argparse.ArgumentTypeError(f"{key}: expected a whole number, got {value!r}")
+            least = 0 if key == "large" else 1
+            raise argparse.ArgumentTypeError(f"{key}: expected a whole number >= {least}, got {value!r}")
     return out
 
 

@@ -14,10 +14,11 @@ The pipeline (driven from ``deepim_warp.render``):
    the tiles over ``spread`` threads, so a few huge triangles (a box close to the camera) do not leave one
    thread looping over a whole image while the others idle. A box of fewer ``TILE`` tiles than ``spread``
    (a triangle a little over the threshold, the common case in a crop the object fills) is split into
-   ``FINE_TILE x FINE_TILE`` tiles instead, so that more of the item's threads get pixels to test. A fixed grid of ``groups x spread`` threads
-   walks the queue (group g takes items g, g + groups, ...), so the launch does not grow with the queue's
-   capacity; a tile that one edge of the triangle leaves wholly outside is skipped before its pixels are
-   tested (long thin triangles, whose boxes are mostly empty, cost about their area).
+   ``FINE_TILE x FINE_TILE`` tiles instead, so that more of the item's threads get pixels to test. A fixed
+   grid of ``groups x spread`` threads walks the queue (group g takes items g, g + groups, ...), so the launch
+   does not grow with the queue's capacity; a tile that one edge of the triangle leaves wholly outside is
+   skipped before its pixels are tested (long thin triangles, whose boxes are mostly empty, cost about their
+   area).
 3. ``resolve_kernel`` turns the z-buffer into per-pixel slot and face indices (-1 where empty).
 
 Coverage rules, for every triangle:

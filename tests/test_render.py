@@ -613,12 +613,17 @@ def _sliver_scene(seed: int, n_tri: int = 40, size=(90, 120)):
     b = rng.uniform([-5, -5], [Ws + 5, Hs + 5], (n_tri, 2))
     c = a + rng.uniform(-3, 3, (n_tri, 2))  # near a: a sliver from a towards b
     c[::4] = rng.uniform([0, 0], [Ws, Hs], (len(c[::4]), 2))  # some wide ones too
-    xy = np.stack([a, b, c], 1)
-    z = rng.uniform(0.5, 2.0, (n_tri, 3, 1))
+    return _triangle_soup(np.stack([a, b, c], 1), rng, "slivers")
+
+
+def _triangle_soup(xy: np.ndarray, rng, name: str):
+    """``(mesh, verts_pix (1, 1, 3 n, 3), xy)`` of ``n`` separate triangles with pixel corners ``xy (n, 3, 2)`` at
+    random depths in [0.5, 2] m (the mesh's vertices are the projected ones: only its faces are used)."""
+    z = rng.uniform(0.5, 2.0, (len(xy), 3, 1))
     verts = torch.tensor(np.concatenate([xy, z], 2).reshape(-1, 3), dtype=torch.float32)
-    faces = torch.arange(3 * n_tri).reshape(n_tri, 3)
+    faces = torch.arange(3 * len(xy)).reshape(len(xy), 3)
     mesh = mesh_from_trimesh(trimesh.Trimesh(verts.numpy(), faces.numpy(), process=False), "m", 10,
-                             torch.tensor([0.5, 0.5, 0.5]), "slivers", 0, 1.0)
+                             torch.tensor([0.5, 0.5, 0.5]), name, 0, 1.0)
     return mesh, verts[None, None], xy
 
 
@@ -630,13 +635,7 @@ def _medium_scene(seed: int, n_tri: int = 60, size=(90, 120)):
     centre = rng.uniform([0, 0], [Ws, Hs], (n_tri, 1, 2))
     radius = rng.uniform(9, 20, (n_tri, 1, 1))
     angle = rng.uniform(0, 2 * np.pi, (n_tri, 1, 1)) + np.array([0, 2.1, 4.2])[None, :, None]
-    xy = centre + radius * np.concatenate([np.cos(angle), np.sin(angle)], 2)
-    z = rng.uniform(0.5, 2.0, (n_tri, 3, 1))
-    verts = torch.tensor(np.concatenate([xy, z], 2).reshape(-1, 3), dtype=torch.float32)
-    faces = torch.arange(3 * n_tri).reshape(n_tri, 3)
-    mesh = mesh_from_trimesh(trimesh.Trimesh(verts.numpy(), faces.numpy(), process=False), "m", 10,
-                             torch.tensor([0.5, 0.5, 0.5]), "medium", 0, 1.0)
-    return mesh, verts[None, None], xy
+    return _triangle_soup(centre + radius * np.concatenate([np.cos(angle), np.sin(angle)], 2), rng, "medium")
 
 
 @pytest.mark.parametrize("scene,seed", [("slivers", 0), ("slivers", 1), ("medium", 0)])
@@ -646,6 +645,7 @@ def test_large_triangle_queue_and_tile_skipping_match_a_reference(device, scene,
     the same z-buffer as every triangle rasterized by its own thread (a queue of one entry), and the coverage
     of a float64 edge-function test of every pixel centre."""
     from deepim_warp.kernels.raster import LARGE_TRI_PIXELS, TILE
+
     from deepim_warp.mesh import as_mesh_set
     from deepim_warp.render import _zbuffer
 

@@ -267,7 +267,6 @@ def test_bad_arguments_name_themselves(video, weights):
 ])
 def test_refines_settings_are_checked_when_the_tracker_is_made(kw, error, message, weights):
     from deepim_warp.mesh import make_box
-
     from deepim_warp.render import Light
 
     if kw.get("light") == "per-view rows":  # three rows for one object
