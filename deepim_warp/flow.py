@@ -20,7 +20,7 @@ from deepim_warp.checks import check_finite, check_float, check_intrinsics, chec
 from deepim_warp.geometry import check_pose
 from deepim_warp.kernels.flow import flow_target_kernel
 from deepim_warp.render import rotation_tolerance
-from deepim_warp.warp_runtime import warp_device, warp_stream
+from deepim_warp.warp_runtime import launch_array, warp_device, warp_stream
 
 __all__ = ["flow_target"]
 
@@ -134,21 +134,22 @@ def _flow_kernel(z: torch.Tensor, K: torch.Tensor, T_rel: torch.Tensor, depth_ob
     flow = torch.empty(B, 2, h, w, dtype=f32, device=device)
     valid = torch.empty(B, 1, h, w, dtype=torch.uint8, device=device)
     if B * h * w:
+        keep: list = []  # the tensors behind the descriptors, alive until the launch is issued
         wp.launch(
             flow_target_kernel,
             dim=(B, h, w),
             inputs=[
-                wp.from_torch(z),
-                wp.from_torch(K.contiguous(), dtype=wp.mat33),
+                launch_array(z, keep),
+                launch_array(K.contiguous(), keep, wp.mat33),
                 # inv_ex: linalg.inv reads its error flag back to the host (a wait); K is checked upstream
-                wp.from_torch(torch.linalg.inv_ex(K)[0].contiguous(), dtype=wp.mat33),
-                wp.from_torch(T_rel[:, :3, :3].contiguous(), dtype=wp.mat33),
-                wp.from_torch(T_rel[:, :3, 3].contiguous(), dtype=wp.vec3),
-                wp.from_torch(obs),
+                launch_array(torch.linalg.inv_ex(K)[0].contiguous(), keep, wp.mat33),
+                launch_array(T_rel[:, :3, :3].contiguous(), keep, wp.mat33),
+                launch_array(T_rel[:, :3, 3].contiguous(), keep, wp.vec3),
+                launch_array(obs, keep),
                 int(depth_obs is not None),
                 float(tol),
-                wp.from_torch(flow),
-                wp.from_torch(valid[:, 0]),
+                launch_array(flow, keep),
+                launch_array(valid[:, 0], keep),
             ],
             device=wdev,
             stream=warp_stream(device),

@@ -14,7 +14,7 @@ import warp as wp
 from deepim_warp.checks import check_shape
 from deepim_warp.kernels import raycast as _raycast
 from deepim_warp.mesh import Mesh, MeshSet, as_mesh_set
-from deepim_warp.warp_runtime import warp_device, warp_stream
+from deepim_warp.warp_runtime import launch_array, warp_device, warp_stream
 
 __all__ = ["MeshBVH", "raycast"]
 
@@ -62,18 +62,19 @@ def raycast(
     depth = torch.empty(B, H, W, device=dev)
     slot = torch.empty(B, H, W, dtype=torch.int32, device=dev)
     face = torch.empty(B, H, W, dtype=torch.int32, device=dev)
+    keep: list = []  # the tensors behind the descriptors, alive until the launch is issued
     wp.launch(
         _raycast.raycast_kernel,
         dim=(B, H, W),
         inputs=[
             bvh.handles,
-            wp.from_torch(mesh_ids.to(torch.int32).contiguous()),
-            wp.from_torch(T_oc, dtype=wp.mat44),
-            wp.from_torch(K_inv, dtype=wp.mat33),
+            launch_array(mesh_ids.to(torch.int32).contiguous(), keep),
+            launch_array(T_oc, keep, wp.mat44),
+            launch_array(K_inv, keep, wp.mat33),
             float(far),
-            wp.from_torch(depth),
-            wp.from_torch(slot),
-            wp.from_torch(face),
+            launch_array(depth, keep),
+            launch_array(slot, keep),
+            launch_array(face, keep),
         ],
         device=warp_device(dev),
         stream=warp_stream(dev),
