@@ -590,11 +590,11 @@ def _rasterize(mesh_set: MeshSet, verts_pix: torch.Tensor, mesh_ids: torch.Tenso
     face = torch.empty(B, H, W, dtype=torch.int32, device=device)
     if B:  # (an empty batch: nothing to resolve, and warp cannot wrap the empty images)
         wdev = warp_device(device)  # initialises warp, before any from_torch (no object drawn: the first call)
+        keep: list = []  # the tensors behind the descriptors, alive until the launch is issued
         wp.launch(
             _raster.resolve_kernel,
             dim=(B, H, W),
-            inputs=[launch_array(zbuf, keep := []), mesh_set.max_faces, launch_array(slot, keep),
-                    launch_array(face, keep)],
+            inputs=[launch_array(zbuf, keep), mesh_set.max_faces, launch_array(slot, keep), launch_array(face, keep)],
             device=wdev,
             stream=warp_stream(device),
         )
