@@ -35,12 +35,11 @@ from deepim_warp.kernels.raster import LARGE_TRI_PIXELS
 from deepim_warp.training.assets import load_assets
 from deepim_warp.training.config import PRESETS
 from deepim_warp.training.synth import _scene_layout, synthesize
+from deepim_warp.training.train import _zoom_window
 
 from deepim_warp.bench import machine, size_arg, timeit
 from deepim_warp.files import atomic_write
-from deepim_warp.refine import projected_bounds
 from deepim_warp.render import FINE_TILES, LARGE_GROUPS, LARGE_SPREAD, _zbuffer, project_vertices
-from deepim_warp.zoom import crop_intrinsics, zoom_box
 
 
 def settings(B: int, N: int, fmax: int) -> dict[str, dict]:
@@ -69,11 +68,9 @@ def crop_views(assets, cfg, batch: int, crop_size, lam: float, device: torch.dev
     scenes = synthesize(assets, cfg, batch, generator, device)
     T, K = scenes.T_init.float(), scenes.K.float()
     ids = scenes.target.long()[:, None]
-    H, W = scenes.image.shape[-2:]
-    h, w = crop_size
-    bounds, _ = projected_bounds(assets.mesh_set, T, K, ids, (H, W))
-    box = zoom_box(None, T, K, mask_obs=scenes.mask_visible, lam=lam, aspect=w / h, rend_bounds=bounds)
-    return ids, T, crop_intrinsics(K, box, (h, w))
+    _, K_crop = _zoom_window(assets.mesh_set, T, K, ids, scenes.mask_visible, lam, tuple(scenes.image.shape[-2:]),
+                             tuple(crop_size))
+    return ids, T, K_crop
 
 
 def triangle_counts(mesh_set, vpix: torch.Tensor, ids: torch.Tensor, size) -> tuple[float, float]:

@@ -389,6 +389,18 @@ class _StepLosses:
         return sums
 
 
+def _zoom_window(mesh_set: MeshSet, T: torch.Tensor, K: torch.Tensor, mesh_ids: torch.Tensor, mask_obs: torch.Tensor,
+                 lam: float, image_size: tuple[int, int],
+                 crop_size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """An iteration's zoom window: ``(box (B, 4), K_crop (B, 3, 3))`` around refine()'s own bounds of the rendered
+    object (its projected vertices, clipped to the image: no rasterization) and the observed visible mask's, as
+    paper eq. 1 takes them in training (``benchmarks/raster_queue.py`` renders the same crops)."""
+    h, w = crop_size
+    bounds, _ = projected_bounds(mesh_set, T, K, mesh_ids, image_size)
+    box = zoom_box(None, T, K, mask_obs=mask_obs, lam=lam, aspect=w / h, rend_bounds=bounds)
+    return box, crop_intrinsics(K, box, crop_size)
+
+
 def _step(state: _State, step: int, timer: _Timer) -> _StepLosses:
     """Synthesise a batch and run ``train_iter`` iterations, each with one update; returns the loss terms,
     still on the device (:class:`_StepLosses`: nothing in the step waits for the GPU on CUDA).
@@ -418,11 +430,8 @@ def _step(state: _State, step: int, timer: _Timer) -> _StepLosses:
     per_iter, flags = [], []
     for it in range(cfg.train_iter):
         with timer("zoom"), torch.no_grad():
-            # refine()'s own bounds of the rendered object (its projected vertices, clipped to the image: no
-            # rasterization), and the observed visible mask's, as paper eq. 1 takes them in training
-            bounds, _ = projected_bounds(state.objects.mesh_set, T, K, mesh_ids, (H, W))
-            box = zoom_box(None, T, K, mask_obs=mask_obs, lam=cfg.zoom_lambda, aspect=w / h, rend_bounds=bounds)
-            K_crop = crop_intrinsics(K, box, (h, w))
+            box, K_crop = _zoom_window(state.objects.mesh_set, T, K, mesh_ids, mask_obs, cfg.zoom_lambda, (H, W),
+                                       (h, w))
             crops = {"rgb": image, "mask": mask_obs, "depth": depth_obs}
             if cfg.observed_mask_input == "observed":
                 crops["mask_dilated"] = mask_dilated
